@@ -1,0 +1,99 @@
+//! The seam between the predictive controller and a QP solver.
+//!
+//! Every QP this controller solves has *constant* matrices and per-step vectors (spec §5, §5a):
+//!
+//! ```text
+//! minimise   1/2 z' H z + q' z
+//! subject to A_ineq z <= b_ineq      (rows of absent limits are simply not there)
+//!            A_eq   z  = b_eq
+//! ```
+//!
+//! A backend is built once from the [`QpStructure`] (factorisations, KKT pattern and buffers
+//! allocated then) and afterwards only receives new `q`, `b_ineq`, `b_eq`. `solve` must not
+//! allocate.
+
+use nalgebra::DMatrix;
+use std::time::Instant;
+
+/// The constant part of a QP.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QpStructure {
+    /// Hessian, symmetric positive definite, `n x n`.
+    pub h: DMatrix<f64>,
+    /// Inequality rows, `m_ineq x n`.
+    pub a_ineq: DMatrix<f64>,
+    /// Equality rows, `m_eq x n`.
+    pub a_eq: DMatrix<f64>,
+}
+
+impl QpStructure {
+    /// Number of decision variables.
+    pub fn n(&self) -> usize {
+        self.h.nrows()
+    }
+    /// Number of inequality rows.
+    pub fn m_ineq(&self) -> usize {
+        self.a_ineq.nrows()
+    }
+    /// Number of equality rows.
+    pub fn m_eq(&self) -> usize {
+        self.a_eq.nrows()
+    }
+}
+
+/// How much work one solve may do. In `sim` and lockstep runs only `max_iter` is set, so runs
+/// are deterministic; in real-time runs `deadline` bounds the wall-clock time too (spec §5a).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct QpBudget {
+    pub max_iter: u32,
+    pub deadline: Option<Instant>,
+}
+
+/// How a solve ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum QpStatus {
+    /// Optimal to the backend's tolerance; `z` holds the solution.
+    Optimal,
+    /// The constraints admit no point (primal infeasible).
+    Infeasible,
+    /// Stopped at the iteration limit without a solution.
+    IterationLimit,
+    /// Stopped at the deadline without a solution.
+    TimeLimit,
+    /// Numerical trouble (singular system, NaN, …).
+    NumericalError,
+}
+
+/// What one solve reports.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct QpReport {
+    pub status: QpStatus,
+    pub iterations: u32,
+    /// Objective `1/2 z'Hz + q'z` at `z` (meaningful when `Optimal`).
+    pub objective: f64,
+}
+
+/// A QP solver for a fixed [`QpStructure`].
+pub trait QpBackend: Send {
+    /// Short name used in reports and on the command line (`clarabel`, …).
+    fn name(&self) -> &'static str;
+    /// Solve with new vectors. `warm`, when given, is a point that satisfies the hard rows (the
+    /// constraint-only warm point of spec §5a); backends may use or ignore it. On `Optimal` the
+    /// solution is written to `z` (length `n`). Must not allocate.
+    fn solve(
+        &mut self,
+        q: &[f64],
+        b_ineq: &[f64],
+        b_eq: &[f64],
+        warm: Option<&[f64]>,
+        budget: QpBudget,
+        z: &mut [f64],
+    ) -> QpReport;
+}
+
+/// A backend could not be built for a structure.
+#[derive(Debug, thiserror::Error)]
+pub enum QpSetupError {
+    #[error("QP backend `{backend}`: {message}")]
+    Setup { backend: &'static str, message: String },
+}

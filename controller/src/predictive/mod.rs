@@ -1,0 +1,3 @@
+//! The modified predictive controller (spec §5): prediction matrices, QP assembly and solver
+//! backends.
+pub mod backend;
