@@ -1,0 +1,109 @@
+//! The interface every controller of this crate offers: one deterministic, transport-agnostic
+//! `step` per sample. The same `step` runs in the in-process simulation (`madrpc sim`) and behind
+//! shared memory (`madrpc run`).
+
+use crate::predictive::backend::QpBudget;
+
+/// Which path produced the applied input of a step (spec §5, §5a, and the fault rules).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[repr(u8)]
+pub enum StepPath {
+    /// The QP was solved to optimality.
+    Optimal = 0,
+    /// The nominal QP was infeasible; the per-row terminal-slack QP was solved.
+    SlackFallback = 1,
+    /// The solver stopped without a solution (budget, iterations, numerics): constraint-only
+    /// warm point applied.
+    WarmPoint = 2,
+    /// Last resort: the previously applied input is held.
+    Hold = 3,
+    /// A control law without optimisation (LADRC, PID).
+    Law = 4,
+    /// The measurement was rejected (NaN, out of range, stale, …): observer predicted only, input
+    /// held.
+    RejectedSample = 5,
+    /// Too many consecutive rejected or missing samples: the plant is declared lost, input held.
+    PlantLost = 6,
+}
+
+impl StepPath {
+    /// Every path, in discriminant order.
+    pub const ALL: [StepPath; 7] = [
+        StepPath::Optimal,
+        StepPath::SlackFallback,
+        StepPath::WarmPoint,
+        StepPath::Hold,
+        StepPath::Law,
+        StepPath::RejectedSample,
+        StepPath::PlantLost,
+    ];
+
+    /// The name used in traces, reports and on the wire.
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            StepPath::Optimal => "optimal",
+            StepPath::SlackFallback => "slack_fallback",
+            StepPath::WarmPoint => "warm_point",
+            StepPath::Hold => "hold",
+            StepPath::Law => "law",
+            StepPath::RejectedSample => "rejected_sample",
+            StepPath::PlantLost => "plant_lost",
+        }
+    }
+
+    /// Inverse of the `repr(u8)` discriminant (for the wire).
+    pub fn from_u8(v: u8) -> Option<StepPath> {
+        StepPath::ALL.get(v as usize).copied()
+    }
+}
+
+/// What a controller is given at sample `k`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepInput {
+    /// Measured output `y_k`; `None` when the sample was rejected or is missing (the observer
+    /// then only predicts and the input is held).
+    pub y: Option<f64>,
+    /// Reference `r_k`.
+    pub r: f64,
+    /// The input the plant really applied over the last interval, `u_{k-1}` (in simulation the
+    /// previous step's output, over IPC the plant's echo).
+    pub u_applied_prev: f64,
+    /// Solver budget of this step.
+    pub budget: QpBudget,
+}
+
+/// Everything a step reports. `Copy` and fixed-size, so the hot loop never allocates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepOutput {
+    /// The input to apply, within the hard limits.
+    pub u: f64,
+    /// MPC output `u0_k` (re-based so that `u = u0 - ur`); NaN for controllers without one.
+    pub u0: f64,
+    /// Observer state `[xh1, xh2, xh3]`; NaN where a controller has no such state.
+    pub xh: [f64; 3],
+    /// Which path produced `u`.
+    pub path: StepPath,
+    /// Solver iterations of the step (all solves added up).
+    pub qp_iterations: u32,
+    /// Optimal cost `J` of the solved QP (NaN when no QP solution was used).
+    pub cost: f64,
+    /// Predicted terminal outputs `y_{k+p+1}, y_{k+p+2}` of the applied plan (NaN if none).
+    pub terminal: [f64; 2],
+    /// First planned move `du0_0` and the number of planned moves valid in the controller's
+    /// plan buffer (see `planned_moves`).
+    pub du0_first: f64,
+    /// Whether the final guard had to clamp `u` by more than 1e-9 (a defect signal).
+    pub guard_clamped: bool,
+}
+
+/// A sampled controller.
+pub trait Controller: Send {
+    /// Short name (`madrpc`, `ladrc`, `ofmpc`, `pid`).
+    fn name(&self) -> &'static str;
+    /// One control step. Deterministic given its inputs and the controller's state; allocation-free.
+    fn step(&mut self, input: &StepInput) -> StepOutput;
+    /// The planned moves of the last step (`du0_0 .. du0_{c-1}` for MPCs; empty otherwise).
+    fn planned_moves(&self) -> &[f64] {
+        &[]
+    }
+}
