@@ -1,5 +1,24 @@
 //! MADRPC: Modified Active Disturbance Rejection Predictive Control (spec `madrpc.md`).
+//!
+//! Layout mirrors the method:
+//! - [`rejector`]: the disturbance rejector (modified plant, current ESO, compensation), spec §3–§4;
+//! - [`predictive`]: the modified predictive controller (prediction matrices, QP assembly,
+//!   warm point, solver backends), spec §5, §5a;
+//! - [`madrpc`]: both blocks behind one deterministic [`Controller::step`];
+//! - [`config`]: configuration and start-up validation, spec §2;
+//! - [`sim`], [`trace`], [`metrics`]: the in-process closed loop and what it reports (spec §8).
+pub mod config;
 pub mod control;
+pub mod factory;
+pub mod madrpc;
+pub mod metrics;
 pub mod predictive;
+pub mod rejector;
+pub mod sim;
+pub mod trace;
 
+pub use config::{ConfigError, LoopSetup, MadrpcConfig};
 pub use control::{Controller, StepInput, StepOutput, StepPath};
+pub use factory::{build_controller, ControllerKind};
+pub use madrpc::Madrpc;
+pub mod report;

@@ -1,3 +1,23 @@
-//! The modified predictive controller (spec §5): prediction matrices, QP assembly and solver
-//! backends.
+//! The modified predictive controller (spec §5): prediction matrices, QP assembly, the
+//! constraint-only warm point, and solver backends behind [`backend::QpBackend`].
 pub mod backend;
+pub mod clarabel_backend;
+pub mod prediction;
+pub mod qp;
+pub mod warm_point;
+
+pub use backend::{QpBackend, QpBudget, QpReport, QpSetupError, QpStatus, QpStructure};
+pub use clarabel_backend::{ClarabelBackend, ClarabelSettings};
+pub use prediction::PredictionMatrices;
+pub use qp::{MpcQp, StepVectors, TerminalSlack, Weights};
+
+use crate::config::BackendKind;
+
+/// Build a backend of the given kind for a constant QP structure.
+pub fn build_backend(kind: BackendKind, structure: &QpStructure, max_iter: u32) -> Result<Box<dyn QpBackend>, QpSetupError> {
+    match kind {
+        BackendKind::Clarabel => {
+            Ok(Box::new(ClarabelBackend::new(structure, &ClarabelSettings { max_iter, ..Default::default() })?))
+        }
+    }
+}

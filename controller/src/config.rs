@@ -1,0 +1,274 @@
+//! Configuration of the MADRPC controller (spec §2) and its start-up validation.
+//!
+//! Every rule of spec §2 and the paper's stability Conditions 1–5 is checked before anything
+//! runs; a violation is refused with a [`ConfigError`] naming the field, the value and the rule.
+
+use plant_process::Limits;
+use serde::{Deserialize, Serialize};
+
+/// A refused configuration value.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("invalid configuration: `{field}` = {value}: {rule}")]
+pub struct ConfigError {
+    pub field: String,
+    pub value: String,
+    pub rule: String,
+}
+
+impl ConfigError {
+    pub fn new(field: impl Into<String>, value: impl std::fmt::Display, rule: impl Into<String>) -> Self {
+        ConfigError { field: field.into(), value: value.to_string(), rule: rule.into() }
+    }
+}
+
+/// Which QP backend solves the MPC problem.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum BackendKind {
+    /// Clarabel interior point (sparse, general).
+    #[default]
+    Clarabel,
+}
+
+impl BackendKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            BackendKind::Clarabel => "clarabel",
+        }
+    }
+}
+
+/// The `[controller.madrpc]` table of a scenario.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MadrpcConfig {
+    /// Apparent time constant of the modified plant.
+    pub tau: f64,
+    /// Nominal critical gain `K/tau`.
+    pub b0: f64,
+    /// ESO bandwidth (rad per time unit).
+    pub wo: f64,
+    /// Prediction horizon (samples).
+    pub p: usize,
+    /// Control horizon (samples).
+    pub c: usize,
+    /// Weight on the tracking error.
+    pub gamma: f64,
+    /// Weight on the input increments.
+    pub lambda: f64,
+    /// Weight of the output-constraint slack.
+    pub eps1: f64,
+    /// Weight of the terminal-equality slack.
+    pub eps2: f64,
+    /// Iteration budget of one QP solve (default 200).
+    #[serde(default = "default_max_iter")]
+    pub max_iter: u32,
+    /// QP backend (default `clarabel`).
+    #[serde(default)]
+    pub backend: BackendKind,
+}
+
+fn default_max_iter() -> u32 {
+    200
+}
+
+/// The loop-level facts a controller is validated against.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoopSetup {
+    pub ts: f64,
+    pub limits: Limits,
+    /// Input applied before the first sample (the plant is at rest under it).
+    pub u_ss: f64,
+    /// Output at the first sample.
+    pub y0: f64,
+}
+
+fn finite(field: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(ConfigError::new(field, v, "must be a finite number"))
+    }
+}
+
+fn positive(field: &str, v: f64) -> Result<(), ConfigError> {
+    finite(field, v)?;
+    if v > 0.0 {
+        Ok(())
+    } else {
+        Err(ConfigError::new(field, v, "must be > 0"))
+    }
+}
+
+/// Rules of spec §2 on the limits and the initial input, shared by every controller.
+pub fn validate_loop(setup: &LoopSetup) -> Result<(), ConfigError> {
+    positive("ts", setup.ts)?;
+    finite("u_ss", setup.u_ss)?;
+    finite("y0", setup.y0)?;
+    let l = &setup.limits;
+    for (name, v) in [("u_min", l.u_min), ("u_max", l.u_max), ("du_min", l.du_min), ("du_max", l.du_max), ("y_min", l.y_min), ("y_max", l.y_max)] {
+        if let Some(v) = v {
+            finite(&format!("limits.{name}"), v)?;
+        }
+    }
+    for (lo, hi, name) in [(l.u_min, l.u_max, "u"), (l.du_min, l.du_max, "du"), (l.y_min, l.y_max, "y")] {
+        if let (Some(lo), Some(hi)) = (lo, hi) {
+            if !(lo < hi) {
+                return Err(ConfigError::new(format!("limits.{name}_min"), lo, format!("must be < {name}_max = {hi}")));
+            }
+        }
+    }
+    if let Some(v) = l.du_min {
+        if v > 0.0 {
+            return Err(ConfigError::new("limits.du_min", v, "must be <= 0 (holding the input must be allowed)"));
+        }
+    }
+    if let Some(v) = l.du_max {
+        if v < 0.0 {
+            return Err(ConfigError::new("limits.du_max", v, "must be >= 0 (holding the input must be allowed)"));
+        }
+    }
+    if let Some(v) = l.u_min {
+        if setup.u_ss < v {
+            return Err(ConfigError::new("u_ss", setup.u_ss, format!("initial input must be >= limits.u_min = {v}")));
+        }
+    }
+    if let Some(v) = l.u_max {
+        if setup.u_ss > v {
+            return Err(ConfigError::new("u_ss", setup.u_ss, format!("initial input must be <= limits.u_max = {v}")));
+        }
+    }
+    Ok(())
+}
+
+impl MadrpcConfig {
+    /// Parse a `[controller.madrpc]` table.
+    pub fn from_table(table: &toml::Table) -> Result<Self, ConfigError> {
+        MadrpcConfig::deserialize(toml::Value::Table(table.clone()))
+            .map_err(|e| ConfigError::new("controller.madrpc", "(table)", e.to_string()))
+    }
+
+    /// Check every rule of spec §2 and Conditions 1–5. Returns the warnings (rules of thumb
+    /// that are not violated hard), or the first error.
+    pub fn validate(&self, setup: &LoopSetup) -> Result<Vec<String>, ConfigError> {
+        validate_loop(setup)?;
+        let mut warnings = Vec::new();
+        positive("controller.madrpc.tau", self.tau)?;
+        finite("controller.madrpc.b0", self.b0)?;
+        if self.b0 == 0.0 {
+            return Err(ConfigError::new("controller.madrpc.b0", self.b0, "must be != 0 (its sign is the plant gain's)"));
+        }
+        positive("controller.madrpc.wo", self.wo)?;
+        let nyquist_like = 2.0 * std::f64::consts::PI / setup.ts;
+        if self.wo > nyquist_like {
+            return Err(ConfigError::new(
+                "controller.madrpc.wo",
+                self.wo,
+                format!("must be <= 2*pi/Ts = {nyquist_like:.4}: a faster observer than the sampling supports"),
+            ));
+        }
+        if self.wo > nyquist_like / 5.0 {
+            warnings.push(format!(
+                "controller.madrpc.wo = {} is above (2*pi/Ts)/5 = {:.4}: the paper recommends an observer five to ten times slower than the sampling",
+                self.wo,
+                nyquist_like / 5.0
+            ));
+        }
+        if self.c < 2 {
+            return Err(ConfigError::new("controller.madrpc.c", self.c, "must be >= n = 2 (Condition: c >= n)"));
+        }
+        if self.p < self.c {
+            return Err(ConfigError::new("controller.madrpc.p", self.p, format!("must be >= c = {} (Condition: p >= c)", self.c)));
+        }
+        finite("controller.madrpc.gamma", self.gamma)?;
+        finite("controller.madrpc.lambda", self.lambda)?;
+        if self.gamma < 0.0 {
+            return Err(ConfigError::new("controller.madrpc.gamma", self.gamma, "must be >= 0"));
+        }
+        if self.lambda < 0.0 {
+            return Err(ConfigError::new("controller.madrpc.lambda", self.lambda, "must be >= 0"));
+        }
+        if self.gamma == 0.0 && self.lambda == 0.0 {
+            return Err(ConfigError::new("controller.madrpc.gamma", self.gamma, "gamma or lambda must be > 0 (the QP Hessian must be positive definite)"));
+        }
+        positive("controller.madrpc.eps1", self.eps1)?;
+        positive("controller.madrpc.eps2", self.eps2)?;
+        if self.max_iter == 0 {
+            return Err(ConfigError::new("controller.madrpc.max_iter", self.max_iter, "must be >= 1"));
+        }
+        // Condition 1 (observer poles inside the unit circle) and the numerical sanity check of
+        // spec §4: the characteristic polynomial of the error matrix.
+        let model = crate::rejector::ModifiedPlant::new(setup.ts, self.tau, self.b0);
+        crate::rejector::CurrentEso::new(model, self.wo)
+            .map_err(|e| ConfigError::new("controller.madrpc.wo", self.wo, e.to_string()))?;
+        Ok(warnings)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn valid() -> (MadrpcConfig, LoopSetup) {
+        let cfg = MadrpcConfig { tau: 0.9, b0: 2.8, wo: 20.0, p: 40, c: 9, gamma: 1.0, lambda: 0.1, eps1: 1e5, eps2: 1e5, max_iter: 200, backend: BackendKind::Clarabel };
+        let limits = Limits { u_min: Some(-24.0), u_max: Some(24.0), du_min: Some(-5.0), du_max: Some(5.0), y_min: None, y_max: None };
+        (cfg, LoopSetup { ts: 0.05, limits, u_ss: 0.0, y0: 0.0 })
+    }
+
+    fn refused(f: impl FnOnce(&mut MadrpcConfig, &mut LoopSetup), field: &str) {
+        let (mut cfg, mut setup) = valid();
+        f(&mut cfg, &mut setup);
+        let err = cfg.validate(&setup).expect_err("must be refused");
+        assert_eq!(err.field, field, "{err}");
+        assert!(err.to_string().contains(field), "{err}");
+    }
+
+    #[test]
+    fn the_paper_tuning_is_valid() {
+        let (cfg, setup) = valid();
+        assert_eq!(cfg.validate(&setup).unwrap(), Vec::<String>::new());
+    }
+
+    #[test]
+    fn each_rule_of_spec_2_is_refused_with_the_field_named() {
+        refused(|_, s| s.ts = 0.0, "ts");
+        refused(|_, s| s.ts = f64::NAN, "ts");
+        refused(|c, _| c.tau = -1.0, "controller.madrpc.tau");
+        refused(|c, _| c.b0 = 0.0, "controller.madrpc.b0");
+        refused(|c, _| c.wo = 0.0, "controller.madrpc.wo");
+        refused(|c, _| c.wo = 2.0 * std::f64::consts::PI / 0.05 + 1.0, "controller.madrpc.wo");
+        refused(|c, _| c.c = 1, "controller.madrpc.c");
+        refused(|c, _| c.p = 8, "controller.madrpc.p");
+        refused(|c, _| c.gamma = -1.0, "controller.madrpc.gamma");
+        refused(|c, _| c.lambda = -0.1, "controller.madrpc.lambda");
+        refused(|c, _| { c.gamma = 0.0; c.lambda = 0.0 }, "controller.madrpc.gamma");
+        refused(|c, _| c.eps1 = 0.0, "controller.madrpc.eps1");
+        refused(|c, _| c.eps2 = -1.0, "controller.madrpc.eps2");
+        refused(|_, s| s.limits.u_min = Some(30.0), "limits.u_min");
+        refused(|_, s| s.limits.du_min = Some(0.5), "limits.du_min");
+        refused(|_, s| s.limits.du_max = Some(-0.5), "limits.du_max");
+        refused(|_, s| { s.limits.du_min = Some(1.0); s.limits.du_max = Some(1.0) }, "limits.du_min");
+        refused(|_, s| { s.limits.y_min = Some(2.0); s.limits.y_max = Some(1.0) }, "limits.y_min");
+        refused(|_, s| s.u_ss = 25.0, "u_ss");
+        refused(|_, s| s.u_ss = -25.0, "u_ss");
+        refused(|c, _| c.max_iter = 0, "controller.madrpc.max_iter");
+    }
+
+    #[test]
+    fn a_fast_observer_is_warned_about() {
+        let (mut cfg, setup) = valid();
+        cfg.wo = 40.0; // (2 pi / 0.05)/5 = 25.1
+        let w = cfg.validate(&setup).unwrap();
+        assert_eq!(w.len(), 1);
+        assert!(w[0].contains("controller.madrpc.wo"));
+    }
+
+    #[test]
+    fn unknown_keys_and_missing_fields_are_refused() {
+        let t: toml::Table = toml::from_str("tau = 1\nb0 = 1\nwo = 1\np = 5\nc = 2\ngamma = 1\nlambda = 1\neps1 = 1\neps2 = 1\nfoo = 3").unwrap();
+        let e = MadrpcConfig::from_table(&t).unwrap_err();
+        assert!(e.to_string().contains("foo"), "{e}");
+        let t: toml::Table = toml::from_str("tau = 1").unwrap();
+        assert!(MadrpcConfig::from_table(&t).unwrap_err().to_string().contains("b0"));
+    }
+}

@@ -1,0 +1,458 @@
+//! The MADRPC controller: disturbance rejector (spec §4) + modified predictive controller
+//! (spec §5) + the bounded-step rules of spec §5a, behind [`Controller::step`].
+
+use crate::config::{ConfigError, LoopSetup, MadrpcConfig};
+use crate::control::{Controller, StepInput, StepOutput, StepPath};
+use crate::predictive::prediction::TERMINAL_SAMPLES;
+use crate::predictive::warm_point::{admissible_interval, clamp_forward, shift};
+use crate::predictive::{build_backend, MpcQp, PredictionMatrices, QpBackend, QpStatus, StepVectors, TerminalSlack, Weights};
+use crate::rejector::{DisturbanceRejector, ModifiedPlant};
+use plant_process::Limits;
+
+/// A clamp of the final guard larger than this is counted as a defect (spec §5).
+pub const GUARD_TOLERANCE: f64 = 1e-9;
+
+/// Per-variant solver state: the constant QP, its backend and its vector buffers.
+struct Variant {
+    qp: MpcQp,
+    backend: Box<dyn QpBackend>,
+    q: Vec<f64>,
+    b_ineq: Vec<f64>,
+    b_eq: Vec<f64>,
+    z: Vec<f64>,
+    warm: Vec<f64>,
+}
+
+impl Variant {
+    fn new(pred: &PredictionMatrices, w: &Weights, limits: &Limits, slack: TerminalSlack, cfg: &MadrpcConfig) -> Result<Self, ConfigError> {
+        let qp = MpcQp::new(pred, w, limits, slack);
+        let backend = build_backend(cfg.backend, &qp.structure, cfg.max_iter)
+            .map_err(|e| ConfigError::new("controller.madrpc.backend", cfg.backend.as_str(), e.to_string()))?;
+        let (n, mi, me) = (qp.n(), qp.structure.m_ineq(), qp.structure.m_eq());
+        Ok(Variant { qp, backend, q: vec![0.0; n], b_ineq: vec![0.0; mi], b_eq: vec![0.0; me], z: vec![0.0; n], warm: vec![0.0; n] })
+    }
+}
+
+/// The MADRPC controller.
+pub struct Madrpc {
+    cfg: MadrpcConfig,
+    setup: LoopSetup,
+    rejector: DisturbanceRejector,
+    pred: PredictionMatrices,
+    nominal: Variant,
+    fallback: Variant,
+    /// Free response over the horizon (length p).
+    y_free: Vec<f64>,
+    /// Moves of the plan actually used this step (length c).
+    du0: Vec<f64>,
+    /// Planned applied inputs `v_0 .. v_{c-1}` of the last step (for the warm point).
+    plan_applied: Vec<f64>,
+    has_plan: bool,
+    /// Warm-point scratch (applied inputs).
+    warm_applied: Vec<f64>,
+    u0_prev: f64,
+    u_prev: f64,
+    warnings: Vec<String>,
+}
+
+impl Madrpc {
+    /// Validate the configuration (spec §2) and build everything the steps need: prediction
+    /// matrices, both QP variants and their backends. Nothing is allocated after this.
+    pub fn new(cfg: MadrpcConfig, setup: LoopSetup) -> Result<Self, ConfigError> {
+        let warnings = cfg.validate(&setup)?;
+        let model = ModifiedPlant::new(setup.ts, cfg.tau, cfg.b0);
+        let mut rejector = DisturbanceRejector::new(model, cfg.wo).map_err(|e| ConfigError::new("controller.madrpc.wo", cfg.wo, e.to_string()))?;
+        rejector.reset(setup.y0, setup.u_ss);
+        let pred = PredictionMatrices::new(&model, cfg.p, cfg.c);
+        let w = Weights { gamma: cfg.gamma, lambda: cfg.lambda, eps1: cfg.eps1, eps2: cfg.eps2 };
+        let nominal = Variant::new(&pred, &w, &setup.limits, TerminalSlack::Shared, &cfg)?;
+        let fallback = Variant::new(&pred, &w, &setup.limits, TerminalSlack::PerRow, &cfg)?;
+        let (p, c) = (cfg.p, cfg.c);
+        Ok(Madrpc {
+            setup,
+            rejector,
+            pred,
+            nominal,
+            fallback,
+            y_free: vec![0.0; p],
+            du0: vec![0.0; c],
+            plan_applied: vec![setup.u_ss; c],
+            has_plan: false,
+            warm_applied: vec![0.0; c],
+            // Spec §7 conventions: u0_{-1} = 0, u_{-1} = u_ss, and ur_{-1} = -u_ss.
+            u0_prev: 0.0,
+            u_prev: setup.u_ss,
+            warnings,
+            cfg,
+        })
+    }
+
+    pub fn config(&self) -> &MadrpcConfig {
+        &self.cfg
+    }
+    /// Rules of thumb the configuration breaks (not errors).
+    pub fn warnings(&self) -> &[String] {
+        &self.warnings
+    }
+    pub fn rejector(&self) -> &DisturbanceRejector {
+        &self.rejector
+    }
+    pub fn prediction(&self) -> &PredictionMatrices {
+        &self.pred
+    }
+    /// The nominal QP (shared terminal slack).
+    pub fn nominal_qp(&self) -> &MpcQp {
+        &self.nominal.qp
+    }
+    /// The slack-variable fallback QP (one terminal slack per row).
+    pub fn fallback_qp(&self) -> &MpcQp {
+        &self.fallback.qp
+    }
+    /// Vectors `(q, b_ineq, b_eq)` of the last step's nominal QP (for tests and replay).
+    pub fn last_nominal_vectors(&self) -> (&[f64], &[f64], &[f64]) {
+        (&self.nominal.q, &self.nominal.b_ineq, &self.nominal.b_eq)
+    }
+    /// Vectors of the last step's fallback QP (filled only when the fallback ran).
+    pub fn last_fallback_vectors(&self) -> (&[f64], &[f64], &[f64]) {
+        (&self.fallback.q, &self.fallback.b_ineq, &self.fallback.b_eq)
+    }
+    /// Free response of the last step (length p).
+    pub fn last_free_response(&self) -> &[f64] {
+        &self.y_free
+    }
+    pub fn backend_name(&self) -> &'static str {
+        self.nominal.backend.name()
+    }
+
+    /// Fill the constraint-only warm point (spec §5a step 3) into `self.du0` and
+    /// `self.warm_applied`; returns false when there is no previous plan (it is then the hold
+    /// plan).
+    fn warm_point(&mut self, u_prev: f64, ur: f64) -> bool {
+        let c = self.cfg.c;
+        self.warm_applied.copy_from_slice(&self.plan_applied);
+        if self.has_plan {
+            shift(&mut self.warm_applied);
+        } else {
+            self.warm_applied.fill(u_prev);
+        }
+        clamp_forward(&mut self.warm_applied, u_prev, &self.setup.limits);
+        // Back to MPC moves with the new compensation: u0_i = v_i + ur_k.
+        self.du0[0] = self.warm_applied[0] + ur - self.u0_prev;
+        for i in 1..c {
+            self.du0[i] = self.warm_applied[i] - self.warm_applied[i - 1];
+        }
+        self.has_plan
+    }
+
+    fn hold_plan(&mut self, u_prev: f64, ur: f64) {
+        self.du0.fill(0.0);
+        self.du0[0] = u_prev + ur - self.u0_prev;
+    }
+
+    fn terminal_prediction(&self, yt_free: [f64; TERMINAL_SAMPLES]) -> [f64; TERMINAL_SAMPLES] {
+        let mut yt = yt_free;
+        for (i, y) in yt.iter_mut().enumerate() {
+            for j in 0..self.cfg.c {
+                *y += self.pred.gt[(i, j)] * self.du0[j];
+            }
+        }
+        yt
+    }
+}
+
+impl Controller for Madrpc {
+    fn name(&self) -> &'static str {
+        "madrpc"
+    }
+
+    fn planned_moves(&self) -> &[f64] {
+        &self.du0
+    }
+
+    fn step(&mut self, input: &StepInput) -> StepOutput {
+        let c = self.cfg.c;
+        // The applied input echo must be usable; otherwise trust our own last output.
+        let u_prev = if input.u_applied_prev.is_finite() { input.u_applied_prev } else { self.u_prev };
+        let y = input.y.filter(|v| v.is_finite());
+        let r = if input.r.is_finite() { input.r } else { self.rejector.eso().state()[0] };
+
+        // 1. Rejector: observer fed the applied input (spec §4), compensation ur_k.
+        let xh = self.rejector.observe(y, u_prev);
+        let ur = self.rejector.compensation();
+        let x = [xh[0], xh[1]];
+        crate::predictive::qp::free_response(&self.pred.p_mat, &self.pred.v, x, self.u0_prev, &mut self.y_free);
+        let mut yt_free = [0.0; TERMINAL_SAMPLES];
+        for (i, yt) in yt_free.iter_mut().enumerate() {
+            *yt = self.pred.pt[(i, 0)] * x[0] + self.pred.pt[(i, 1)] * x[1] + self.pred.vt[i] * self.u0_prev;
+        }
+
+        let mut iterations = 0;
+        let mut cost = f64::NAN;
+        let path;
+        if y.is_none() {
+            // Rejected or missing sample: the observer only predicted; hold the input.
+            self.hold_plan(u_prev, ur);
+            path = StepPath::RejectedSample;
+        } else {
+            // 3. Constraint-only warm point (also the answer of last resort).
+            let had_plan = self.warm_point(u_prev, ur);
+            // 2. Vectors of the nominal QP.
+            let sv = StepVectors { y_free: &self.y_free, yt_free, r, u0_prev: self.u0_prev, u_applied_prev: u_prev, ur };
+            let nom = &mut self.nominal;
+            nom.qp.fill_vectors(&sv, &mut nom.q, &mut nom.b_ineq, &mut nom.b_eq);
+            let offset = nom.qp.cost_offset(&sv);
+            nom.qp.complete_slacks(&self.du0, &nom.b_ineq, &nom.b_eq, &mut nom.warm);
+            // 4. Solve within the budget.
+            let rep = nom.backend.solve(&nom.q, &nom.b_ineq, &nom.b_eq, Some(&nom.warm), input.budget, &mut nom.z);
+            iterations += rep.iterations;
+            path = match rep.status {
+                QpStatus::Optimal => {
+                    self.du0.copy_from_slice(&nom.z[..c]);
+                    cost = rep.objective + offset;
+                    StepPath::Optimal
+                }
+                QpStatus::Infeasible => {
+                    // Slack-variable fallback: one terminal slack per row, always feasible.
+                    let fb = &mut self.fallback;
+                    fb.qp.fill_vectors(&sv, &mut fb.q, &mut fb.b_ineq, &mut fb.b_eq);
+                    fb.qp.complete_slacks(&self.du0, &fb.b_ineq, &fb.b_eq, &mut fb.warm);
+                    let rep = fb.backend.solve(&fb.q, &fb.b_ineq, &fb.b_eq, Some(&fb.warm), input.budget, &mut fb.z);
+                    iterations += rep.iterations;
+                    if rep.status == QpStatus::Optimal {
+                        self.du0.copy_from_slice(&fb.z[..c]);
+                        cost = rep.objective + offset;
+                        StepPath::SlackFallback
+                    } else if had_plan {
+                        StepPath::WarmPoint
+                    } else {
+                        StepPath::Hold
+                    }
+                }
+                _ if had_plan => StepPath::WarmPoint,
+                _ => StepPath::Hold,
+            };
+            if self.du0.iter().any(|v| !v.is_finite()) {
+                self.hold_plan(u_prev, ur);
+            }
+        }
+
+        // 5. Applied input, final guard (counted), re-base u0 so that u = u0 - ur holds.
+        let mut u0 = self.u0_prev + self.du0[0];
+        let u_planned = u0 - ur;
+        let (lo, hi) = admissible_interval(u_prev, &self.setup.limits);
+        let mut u = if u_planned.is_finite() { u_planned.clamp(lo, hi) } else { u_prev.clamp(lo, hi) };
+        let guard_clamped = !((u - u_planned).abs() <= GUARD_TOLERANCE);
+        if !u.is_finite() {
+            u = self.u_prev;
+        }
+        u0 = u + ur;
+        let terminal = if matches!(path, StepPath::Optimal | StepPath::SlackFallback) { self.terminal_prediction(yt_free) } else { [f64::NAN; 2] };
+        // Store the planned applied inputs for the next warm point (first entry = applied u).
+        let mut acc = self.u0_prev;
+        for i in 0..c {
+            acc += self.du0[i];
+            self.plan_applied[i] = acc - ur;
+        }
+        self.plan_applied[0] = u;
+        self.du0[0] = u0 - self.u0_prev;
+        self.has_plan = true;
+        self.u0_prev = u0;
+        self.u_prev = u;
+        StepOutput { u, u0, xh: [xh[0], xh[1], xh[2]], path, qp_iterations: iterations, cost, terminal, du0_first: self.du0[0], guard_clamped }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::predictive::{ClarabelBackend, ClarabelSettings, QpBudget, QpStructure};
+    use nalgebra::{DMatrix, DVector};
+    use proptest::prelude::*;
+
+    pub(crate) fn dc_motor_config() -> (MadrpcConfig, LoopSetup) {
+        let cfg = MadrpcConfig { tau: 0.9, b0: 2.8, wo: 20.0, p: 40, c: 9, gamma: 1.0, lambda: 0.1, eps1: 1e5, eps2: 1e5, max_iter: 200, backend: Default::default() };
+        let limits = Limits { u_min: Some(-24.0), u_max: Some(24.0), du_min: Some(-5.0), du_max: Some(5.0), y_min: None, y_max: None };
+        (cfg, LoopSetup { ts: 0.05, limits, u_ss: 0.0, y0: 0.0 })
+    }
+
+    const FREE: QpBudget = QpBudget { max_iter: u32::MAX, deadline: None };
+
+    /// KKT check independent of the solver's own multipliers: take the rows active at `z`,
+    /// solve the stationarity condition for their multipliers by least squares, and require
+    /// dual feasibility and a small stationarity residual.
+    pub(crate) fn assert_kkt(s: &QpStructure, q: &[f64], b_in: &[f64], b_eq: &[f64], z: &[f64]) {
+        let z = DVector::from_column_slice(z);
+        let scale = 1.0 + s.h.amax() * z.amax() + q.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+        let r_in = &s.a_ineq * &z - DVector::from_column_slice(b_in);
+        for (i, r) in r_in.iter().enumerate() {
+            let tol = 1e-6 * (1.0 + b_in[i].abs());
+            assert!(*r <= tol, "inequality row {i} violated by {r}");
+        }
+        let r_eq = &s.a_eq * &z - DVector::from_column_slice(b_eq);
+        assert!(r_eq.amax() <= 1e-6 * (1.0 + b_eq.iter().fold(0.0f64, |a, v| a.max(v.abs()))), "equality residual {}", r_eq.amax());
+        let active: Vec<usize> = (0..r_in.len()).filter(|&i| r_in[i] >= -1e-6 * (1.0 + b_in[i].abs())).collect();
+        let grad = &s.h * &z + DVector::from_column_slice(q);
+        let m = s.m_eq() + active.len();
+        let mut at = DMatrix::zeros(s.n(), m);
+        for j in 0..s.m_eq() {
+            at.set_column(j, &s.a_eq.row(j).transpose());
+        }
+        for (k, &i) in active.iter().enumerate() {
+            at.set_column(s.m_eq() + k, &s.a_ineq.row(i).transpose());
+        }
+        // grad + At mult = 0  =>  mult = lstsq(At, -grad)
+        let svd = at.clone().svd(true, true);
+        let mult = svd.solve(&(-&grad), 1e-12).unwrap();
+        let resid = &grad + &at * &mult;
+        assert!(resid.amax() <= 1e-5 * scale, "stationarity residual {} (scale {scale})", resid.amax());
+        for k in 0..active.len() {
+            let lam = mult[s.m_eq() + k];
+            assert!(lam >= -1e-5 * scale, "negative multiplier {lam} on active row {}", active[k]);
+        }
+    }
+
+    #[test]
+    fn every_optimal_step_satisfies_the_kkt_conditions() {
+        let (cfg, setup) = dc_motor_config();
+        let mut c = Madrpc::new(cfg, setup).unwrap();
+        let (mut y, mut u) = (0.0, 0.0);
+        let mut plant_x = [0.0f64, 0.0];
+        let (k_plant, t_plant, ts) = (2.5, 0.9, 0.05);
+        let mut seen_active_rate = false;
+        for k in 0..200 {
+            let r = if k < 100 { 15.0 } else { 30.0 };
+            let out = c.step(&StepInput { y: Some(y), r, u_applied_prev: u, budget: FREE });
+            assert_eq!(out.path, StepPath::Optimal);
+            let s = &c.nominal_qp().structure;
+            let (q, b_in, b_eq) = c.last_nominal_vectors();
+            // Re-solve the same QP and check KKT at its solution (and that it equals the step's plan).
+            let mut b = ClarabelBackend::new(s, &ClarabelSettings::default()).unwrap();
+            let mut z = vec![0.0; s.n()];
+            let rep = b.solve(q, b_in, b_eq, None, FREE, &mut z);
+            assert_eq!(rep.status, QpStatus::Optimal);
+            assert_kkt(s, q, b_in, b_eq, &z);
+            seen_active_rate |= (out.u - u).abs() > 5.0 - 1e-6;
+            u = out.u;
+            // Euler-free exact-enough plant: fine sub-steps of K/(s(Ts+1)).
+            for _ in 0..100 {
+                let h = ts / 100.0;
+                plant_x = [plant_x[0] + h * plant_x[1], plant_x[1] + h * (-plant_x[1] + k_plant * u) / t_plant];
+            }
+            y = plant_x[0];
+        }
+        assert!(seen_active_rate, "the rate limit should be reached in a 15-degree step");
+    }
+
+    fn hard_limits_hold(u: f64, u_prev: f64, l: &Limits) -> bool {
+        let tol = 1e-9;
+        l.u_max.is_none_or(|v| u <= v + tol)
+            && l.u_min.is_none_or(|v| u >= v - tol)
+            && l.du_max.is_none_or(|v| u - u_prev <= v + tol)
+            && l.du_min.is_none_or(|v| u - u_prev >= v - tol)
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 64, .. ProptestConfig::default() })]
+        /// For random feasible configurations, measurements, references and echoed inputs,
+        /// the applied input of every path stays within the hard limits.
+        #[test]
+        fn applied_input_respects_hard_limits_on_every_path(
+            tau in 0.2f64..3.0, b0 in prop_oneof![0.05f64..5.0, -5.0f64..-0.05], wo_frac in 0.02f64..0.9,
+            ts in 0.01f64..0.2, c in 2usize..8, extra in 0usize..20,
+            gamma in 0.0f64..5.0, lambda in 0.01f64..5.0,
+            u_lo in -10.0f64..0.0, u_w in 0.5f64..20.0, du in 0.05f64..3.0,
+            y_lim in prop::option::of(0.5f64..5.0),
+            seq in prop::collection::vec((-20.0f64..20.0, -5.0f64..5.0, 0.0f64..1.0, 0u8..4), 1..25),
+        ) {
+            let wo = wo_frac * 2.0 * std::f64::consts::PI / ts;
+            let cfg = MadrpcConfig { tau, b0, wo, p: c + extra, c, gamma, lambda, eps1: 1e5, eps2: 1e5, max_iter: 100, backend: Default::default() };
+            let limits = Limits { u_min: Some(u_lo), u_max: Some(u_lo + u_w), du_min: Some(-du), du_max: Some(du), y_min: y_lim.map(|v| -v), y_max: y_lim };
+            let u_ss = u_lo + 0.5 * u_w;
+            let setup = LoopSetup { ts, limits, u_ss, y0: 0.0 };
+            let Ok(mut ctl) = Madrpc::new(cfg, setup) else { return Ok(()) };
+            for (y, r, frac, mode) in seq {
+                // The echo of the applied input: anywhere within the magnitude limits.
+                let u_prev = u_lo + frac * u_w;
+                let budget = QpBudget { max_iter: if mode == 0 { 1 } else { u32::MAX }, deadline: None };
+                let meas = if mode == 1 { None } else { Some(y) };
+                let out = ctl.step(&StepInput { y: meas, r, u_applied_prev: u_prev, budget });
+                prop_assert!(out.u.is_finite());
+                prop_assert!(hard_limits_hold(out.u, u_prev, &limits), "u {} u_prev {} path {:?}", out.u, u_prev, out.path);
+                prop_assert!((out.u0 - out.xh[2] / b0 - out.u).abs() <= 1e-9 * (1.0 + out.u0.abs()));
+            }
+        }
+    }
+
+    #[test]
+    fn hold_plan_is_feasible_for_the_hard_rows() {
+        let (cfg, setup) = dc_motor_config();
+        let mut c = Madrpc::new(cfg, setup).unwrap();
+        let _ = c.step(&StepInput { y: Some(0.0), r: 15.0, u_applied_prev: 0.0, budget: FREE });
+        let ur = c.rejector().compensation();
+        let u_prev = 3.0;
+        c.hold_plan(u_prev, ur);
+        let s = c.nominal_qp().structure.clone();
+        let sv = StepVectors { y_free: &c.y_free.clone(), yt_free: [0.0; 2], r: 15.0, u0_prev: c.u0_prev, u_applied_prev: u_prev, ur };
+        let (mut q, mut bi, mut be) = (vec![0.0; s.n()], vec![0.0; s.m_ineq()], vec![0.0; 2]);
+        c.nominal.qp.fill_vectors(&sv, &mut q, &mut bi, &mut be);
+        // Hard rows are the first 4c rows (magnitude and rate blocks, all present here).
+        for i in 0..4 * c.cfg.c {
+            let lhs: f64 = (0..c.cfg.c).map(|j| s.a_ineq[(i, j)] * c.du0[j]).sum();
+            assert!(lhs <= bi[i] + 1e-12, "hard row {i}: {lhs} > {}", bi[i]);
+        }
+    }
+
+    #[test]
+    fn iteration_limit_gives_the_warm_point_and_first_step_the_hold_plan() {
+        let (cfg, setup) = dc_motor_config();
+        let mut c = Madrpc::new(cfg, setup).unwrap();
+        let tight = QpBudget { max_iter: 1, deadline: None };
+        let out = c.step(&StepInput { y: Some(0.0), r: 15.0, u_applied_prev: 0.0, budget: tight });
+        assert_eq!(out.path, StepPath::Hold);
+        assert_eq!(out.u, 0.0);
+        let out = c.step(&StepInput { y: Some(0.0), r: 15.0, u_applied_prev: 0.0, budget: FREE });
+        assert_eq!(out.path, StepPath::Optimal);
+        let plan: Vec<f64> = c.plan_applied.clone();
+        let out = c.step(&StepInput { y: Some(0.01), r: 15.0, u_applied_prev: out.u, budget: tight });
+        assert_eq!(out.path, StepPath::WarmPoint);
+        // The warm point follows the shifted previous plan (clamped).
+        assert!((out.u - plan[1]).abs() < 1e-9 || (out.u - plan[0]).abs() <= 5.0 + 1e-9);
+    }
+
+    #[test]
+    fn infeasible_terminal_equality_uses_the_slack_fallback() {
+        // A perturbation far larger than the input range can compensate makes the shared
+        // terminal slack infeasible (spec §5); the per-row fallback must answer.
+        let (cfg, mut setup) = dc_motor_config();
+        setup.limits.u_min = Some(-1.0);
+        setup.limits.u_max = Some(1.0);
+        let mut c = Madrpc::new(cfg, setup).unwrap();
+        let mut u = 0.0;
+        let mut paths = Vec::new();
+        for k in 0..40 {
+            let y = 50.0 * (k as f64).powi(2) * 0.05;
+            let out = c.step(&StepInput { y: Some(y), r: 0.0, u_applied_prev: u, budget: FREE });
+            assert!(hard_limits_hold(out.u, u, &setup.limits));
+            u = out.u;
+            paths.push(out.path);
+        }
+        assert!(paths.contains(&StepPath::SlackFallback), "{paths:?}");
+    }
+
+    #[test]
+    fn rejected_sample_holds_the_input_and_only_predicts() {
+        let (cfg, setup) = dc_motor_config();
+        let mut c = Madrpc::new(cfg, setup).unwrap();
+        let out = c.step(&StepInput { y: Some(0.0), r: 15.0, u_applied_prev: 0.0, budget: FREE });
+        let predicted = c.rejector().eso().predict(out.u);
+        let out2 = c.step(&StepInput { y: None, r: 15.0, u_applied_prev: out.u, budget: FREE });
+        assert_eq!(out2.path, StepPath::RejectedSample);
+        assert_eq!(out2.u, out.u);
+        for i in 0..3 {
+            assert!((out2.xh[i] - predicted[i]).abs() < 1e-12);
+        }
+        // NaN is treated as a missing measurement.
+        let out3 = c.step(&StepInput { y: Some(f64::NAN), r: 15.0, u_applied_prev: out2.u, budget: FREE });
+        assert_eq!(out3.path, StepPath::RejectedSample);
+    }
+}

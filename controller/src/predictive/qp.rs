@@ -1,0 +1,261 @@
+//! Assembly of the MADRPC QP (spec §5, [37], [40]–[44], [50]–[52]).
+//!
+//! Decision vector `z = [du0_0 .. du0_{c-1}, xi1, xi2]` (nominal, one terminal slack shared by
+//! both terminal rows) or `z = [du0, xi1, xi2_1, xi2_2]` (the slack-variable fallback, one slack
+//! per terminal row). The matrices are constant and built here once; per step only `q`,
+//! `b_ineq`, `b_eq` are filled, in O(p c).
+//!
+//! Inequality rows, in this order, each block present only when its limit is:
+//!
+//! | block | rows | left-hand side | right-hand side |
+//! |---|---|---|---|
+//! | `u_max` | c | `L du0` | `u_max - u0_{k-1} + ur_k` |
+//! | `u_min` | c | `-L du0` | `-u_min + u0_{k-1} - ur_k` |
+//! | `du_max` | c | `du0_i` | `du_max (+ u_{k-1} - u0_{k-1} + ur_k for i = 0)` |
+//! | `du_min` | c | `-du0_i` | `-du_min (- u_{k-1} + u0_{k-1} - ur_k for i = 0)` |
+//! | `y_max` | p | `G du0 - xi1` | `y_max - y_free` |
+//! | `y_min` | p | `-G du0 - xi1` | `-y_min + y_free` |
+//! | `xi1 >= 0` | 1 | `-xi1` | `0` |
+//!
+//! Equality rows (2): `Gt du0 - xi2 = yr - yt_free`.
+
+use super::backend::QpStructure;
+use super::prediction::{PredictionMatrices, TERMINAL_SAMPLES};
+use nalgebra::{DMatrix, DVector};
+use plant_process::Limits;
+
+/// Cost weights of [51]/[52].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Weights {
+    pub gamma: f64,
+    pub lambda: f64,
+    pub eps1: f64,
+    pub eps2: f64,
+}
+
+/// How the terminal equality is softened.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TerminalSlack {
+    /// One slack `xi2` for both rows (the paper's [52]).
+    Shared,
+    /// One slack per row: the always-feasible fallback of spec §5.
+    PerRow,
+}
+
+/// First row of each present inequality block.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct RowLayout {
+    u_max: Option<usize>,
+    u_min: Option<usize>,
+    du_max: Option<usize>,
+    du_min: Option<usize>,
+    y_max: Option<usize>,
+    y_min: Option<usize>,
+    xi1: usize,
+}
+
+/// Per-step data the vectors depend on.
+#[derive(Debug, Clone, Copy)]
+pub struct StepVectors<'a> {
+    /// Free response over the horizon, `P x_k + V u0_{k-1}` (length p).
+    pub y_free: &'a [f64],
+    /// Free terminal response `Pt x_k + Vt u0_{k-1}`.
+    pub yt_free: [f64; TERMINAL_SAMPLES],
+    /// Reference over the horizon (constant: no preview).
+    pub r: f64,
+    /// Last MPC output `u0_{k-1}`.
+    pub u0_prev: f64,
+    /// The input actually applied over the last interval, `u_{k-1}`.
+    pub u_applied_prev: f64,
+    /// Compensation `ur_k = xh3_k / b0`.
+    pub ur: f64,
+}
+
+/// The constant QP of one variant plus what is needed to fill its vectors.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MpcQp {
+    pub structure: QpStructure,
+    pub slack: TerminalSlack,
+    pub p: usize,
+    pub c: usize,
+    limits: Limits,
+    layout: RowLayout,
+    /// `-2 gamma G'` (c x p), so `q_du = neg2_gamma_gt (r - y_free)`.
+    neg2_gamma_gt: DMatrix<f64>,
+    gamma: f64,
+}
+
+impl MpcQp {
+    pub fn new(pred: &PredictionMatrices, w: &Weights, limits: &Limits, slack: TerminalSlack) -> Self {
+        let (p, c) = (pred.p, pred.c);
+        let n_slack2 = match slack {
+            TerminalSlack::Shared => 1,
+            TerminalSlack::PerRow => TERMINAL_SAMPLES,
+        };
+        let n = c + 1 + n_slack2;
+        let xi1 = c;
+        let xi2 = c + 1;
+
+        // H = blockdiag(2 (gamma G'G + lambda I), 2 p eps1, slack-2 block).
+        let mut h = DMatrix::zeros(n, n);
+        let gtg = pred.g.transpose() * &pred.g;
+        for i in 0..c {
+            for j in 0..c {
+                h[(i, j)] = 2.0 * w.gamma * gtg[(i, j)];
+            }
+            h[(i, i)] += 2.0 * w.lambda;
+        }
+        h[(xi1, xi1)] = 2.0 * p as f64 * w.eps1;
+        match slack {
+            // 2 eps2 xi2^2 = 1/2 (4 eps2) xi2^2
+            TerminalSlack::Shared => h[(xi2, xi2)] = 4.0 * w.eps2,
+            // eps2 (xi2_1^2 + xi2_2^2)
+            TerminalSlack::PerRow => {
+                h[(xi2, xi2)] = 2.0 * w.eps2;
+                h[(xi2 + 1, xi2 + 1)] = 2.0 * w.eps2;
+            }
+        }
+
+        let mut rows: Vec<Vec<f64>> = Vec::new();
+        let mut layout = RowLayout::default();
+        let block = |present: bool, slot: &mut Option<usize>, rows: &mut Vec<Vec<f64>>, make: &dyn Fn(usize) -> Vec<f64>, count: usize| {
+            if present {
+                *slot = Some(rows.len());
+                for i in 0..count {
+                    rows.push(make(i));
+                }
+            }
+        };
+        let lower_ones = |sign: f64| move |i: usize| (0..n).map(|j| if j <= i { sign } else { 0.0 }).collect::<Vec<_>>();
+        let unit = |sign: f64| move |i: usize| (0..n).map(|j| if j == i { sign } else { 0.0 }).collect::<Vec<_>>();
+        let g = &pred.g;
+        let output = |sign: f64| {
+            move |i: usize| (0..n).map(|j| if j < c { sign * g[(i, j)] } else if j == xi1 { -1.0 } else { 0.0 }).collect::<Vec<_>>()
+        };
+        block(limits.u_max.is_some(), &mut layout.u_max, &mut rows, &lower_ones(1.0), c);
+        block(limits.u_min.is_some(), &mut layout.u_min, &mut rows, &lower_ones(-1.0), c);
+        block(limits.du_max.is_some(), &mut layout.du_max, &mut rows, &unit(1.0), c);
+        block(limits.du_min.is_some(), &mut layout.du_min, &mut rows, &unit(-1.0), c);
+        block(limits.y_max.is_some(), &mut layout.y_max, &mut rows, &output(1.0), p);
+        block(limits.y_min.is_some(), &mut layout.y_min, &mut rows, &output(-1.0), p);
+        layout.xi1 = rows.len();
+        rows.push((0..n).map(|j| if j == xi1 { -1.0 } else { 0.0 }).collect());
+
+        let a_ineq = DMatrix::from_fn(rows.len(), n, |i, j| rows[i][j]);
+        let a_eq = DMatrix::from_fn(TERMINAL_SAMPLES, n, |i, j| {
+            if j < c {
+                pred.gt[(i, j)]
+            } else {
+                match slack {
+                    TerminalSlack::Shared if j == xi2 => -1.0,
+                    TerminalSlack::PerRow if j == xi2 + i => -1.0,
+                    _ => 0.0,
+                }
+            }
+        });
+        MpcQp {
+            structure: QpStructure { h, a_ineq, a_eq },
+            slack,
+            p,
+            c,
+            limits: *limits,
+            layout,
+            neg2_gamma_gt: pred.g.transpose() * (-2.0 * w.gamma),
+            gamma: w.gamma,
+        }
+    }
+
+    pub fn n(&self) -> usize {
+        self.structure.n()
+    }
+
+    /// Fill `q` (length n), `b_ineq` (m_ineq) and `b_eq` (2) for one step. Allocation-free.
+    pub fn fill_vectors(&self, s: &StepVectors<'_>, q: &mut [f64], b_ineq: &mut [f64], b_eq: &mut [f64]) {
+        let (c, p) = (self.c, self.p);
+        q.fill(0.0);
+        for (j, qj) in q.iter_mut().enumerate().take(c) {
+            let row = self.neg2_gamma_gt.row(j);
+            let mut acc = 0.0;
+            for i in 0..p {
+                acc += row[i] * (s.r - s.y_free[i]);
+            }
+            *qj = acc;
+        }
+        let l = &self.limits;
+        // Applied first increment = du0_0 + u0_{k-1} - ur_k - u_{k-1}  ([40]-[42], spec §5.2).
+        let first_move_shift = s.u_applied_prev - s.u0_prev + s.ur;
+        if let (Some(r0), Some(v)) = (self.layout.u_max, l.u_max) {
+            b_ineq[r0..r0 + c].fill(v - s.u0_prev + s.ur);
+        }
+        if let (Some(r0), Some(v)) = (self.layout.u_min, l.u_min) {
+            b_ineq[r0..r0 + c].fill(-v + s.u0_prev - s.ur);
+        }
+        if let (Some(r0), Some(v)) = (self.layout.du_max, l.du_max) {
+            b_ineq[r0..r0 + c].fill(v);
+            b_ineq[r0] = v + first_move_shift;
+        }
+        if let (Some(r0), Some(v)) = (self.layout.du_min, l.du_min) {
+            b_ineq[r0..r0 + c].fill(-v);
+            b_ineq[r0] = -v - first_move_shift;
+        }
+        if let (Some(r0), Some(v)) = (self.layout.y_max, l.y_max) {
+            for i in 0..p {
+                b_ineq[r0 + i] = v - s.y_free[i];
+            }
+        }
+        if let (Some(r0), Some(v)) = (self.layout.y_min, l.y_min) {
+            for i in 0..p {
+                b_ineq[r0 + i] = -v + s.y_free[i];
+            }
+        }
+        b_ineq[self.layout.xi1] = 0.0;
+        for (i, b) in b_eq.iter_mut().enumerate() {
+            *b = s.r - s.yt_free[i];
+        }
+    }
+
+    /// The constant that turns the QP objective into the cost `J` of [51]:
+    /// `J = 1/2 z'Hz + q'z + gamma ||yr - y_free||^2`.
+    pub fn cost_offset(&self, s: &StepVectors<'_>) -> f64 {
+        self.gamma * s.y_free.iter().map(|y| (s.r - y) * (s.r - y)).sum::<f64>()
+    }
+
+    /// Slack values that make the soft rows of a given move plan feasible (used to complete a
+    /// warm point): `xi1` the largest output-row violation (or 0), `xi2` the terminal residuals.
+    pub fn complete_slacks(&self, du0: &[f64], b_ineq: &[f64], b_eq: &[f64], z: &mut [f64]) {
+        let c = self.c;
+        z[..c].copy_from_slice(&du0[..c]);
+        let a = &self.structure.a_ineq;
+        let mut xi1: f64 = 0.0;
+        for block in [self.layout.y_max, self.layout.y_min].into_iter().flatten() {
+            for i in block..block + self.p {
+                let mut lhs = 0.0;
+                for j in 0..c {
+                    lhs += a[(i, j)] * du0[j];
+                }
+                xi1 = xi1.max(lhs - b_ineq[i]);
+            }
+        }
+        z[c] = xi1;
+        let ae = &self.structure.a_eq;
+        let mut resid = [0.0; TERMINAL_SAMPLES];
+        for (i, r) in resid.iter_mut().enumerate() {
+            let mut lhs = 0.0;
+            for j in 0..c {
+                lhs += ae[(i, j)] * du0[j];
+            }
+            *r = lhs - b_eq[i];
+        }
+        match self.slack {
+            TerminalSlack::Shared => z[c + 1] = 0.5 * (resid[0] + resid[1]),
+            TerminalSlack::PerRow => z[c + 1..c + 3].copy_from_slice(&resid),
+        }
+    }
+}
+
+/// `y = M x` into a preallocated slice, for the free responses (no temporaries).
+pub fn free_response(p_mat: &DMatrix<f64>, v: &DVector<f64>, x: [f64; 2], u0_prev: f64, out: &mut [f64]) {
+    for (i, o) in out.iter_mut().enumerate() {
+        *o = p_mat[(i, 0)] * x[0] + p_mat[(i, 1)] * x[1] + v[i] * u0_prev;
+    }
+}

@@ -1,0 +1,71 @@
+//! One row per sample of a closed-loop run, and its CSV form (`trace.csv`).
+
+use crate::control::{StepOutput, StepPath};
+use std::fmt::Write as _;
+
+/// One sample of a closed-loop run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TraceRow {
+    pub k: usize,
+    pub t: f64,
+    pub r: f64,
+    pub y: f64,
+    pub step: StepOutput,
+}
+
+/// The columns of `trace.csv`, in order.
+pub const TRACE_COLUMNS: &[&str] = &["t", "r", "y", "u", "u0", "xh1", "xh2", "xh3", "path", "qp_iterations", "cost", "yt1", "yt2", "guard_clamped"];
+
+/// A whole run.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Trace {
+    pub rows: Vec<TraceRow>,
+}
+
+/// Full `f64` precision (shortest representation that round-trips); empty for NaN (a column a
+/// controller does not have).
+fn num(out: &mut String, v: f64) {
+    if !v.is_nan() {
+        let _ = write!(out, "{v}");
+    }
+}
+
+impl Trace {
+    pub fn to_csv(&self) -> String {
+        let mut s = String::with_capacity(self.rows.len() * 160 + 128);
+        s.push_str(&TRACE_COLUMNS.join(","));
+        s.push('\n');
+        for row in &self.rows {
+            let o = &row.step;
+            for (i, v) in [row.t, row.r, row.y, o.u, o.u0, o.xh[0], o.xh[1], o.xh[2]].into_iter().enumerate() {
+                if i > 0 {
+                    s.push(',');
+                }
+                num(&mut s, v);
+            }
+            s.push(',');
+            s.push_str(o.path.as_str());
+            s.push(',');
+            if o.path != StepPath::Law {
+                let _ = write!(s, "{}", o.qp_iterations);
+            }
+            for v in [o.cost, o.terminal[0], o.terminal[1]] {
+                s.push(',');
+                num(&mut s, v);
+            }
+            s.push(',');
+            s.push_str(if o.guard_clamped { "1" } else { "0" });
+            s.push('\n');
+        }
+        s
+    }
+
+    /// Count of rows per path, in [`StepPath::ALL`] order.
+    pub fn path_counts(&self) -> [usize; StepPath::ALL.len()] {
+        let mut counts = [0; StepPath::ALL.len()];
+        for row in &self.rows {
+            counts[row.step.path as usize] += 1;
+        }
+        counts
+    }
+}
