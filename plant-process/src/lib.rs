@@ -7,6 +7,7 @@
 //! adaptive Runge–Kutta integrator for the CSTR.
 
 pub mod plant;
+pub mod plants;
 pub mod scenario;
 
 pub use plant::{build_plant, Plant, PlantError, PlantEvent};

@@ -22,6 +22,19 @@ pub trait Plant: Send {
     fn apply(&mut self, event: &PlantEvent) -> Result<(), PlantError>;
     /// The continuous-time state (for traces and tests).
     fn state(&self) -> &[f64];
+    /// Current value of a named parameter (`None` if the plant has no such parameter).
+    fn param(&self, name: &str) -> Option<f64> {
+        let _ = name;
+        None
+    }
+    /// Names of the parameters that `SetParam`/`ScaleParam` events may change.
+    fn param_names(&self) -> Vec<&'static str> {
+        Vec::new()
+    }
+    /// The input disturbance currently added to the input.
+    fn input_disturbance(&self) -> f64 {
+        0.0
+    }
 }
 
 /// Something that happens to the plant at a scheduled sample.
@@ -41,13 +54,47 @@ pub enum PlantEvent {
 #[derive(Debug, Error, PartialEq)]
 pub enum PlantError {
     #[error("plant `{model}` has no parameter `{param}` (known: {known})")]
-    UnknownParam { model: &'static str, param: String, known: String },
+    UnknownParam {
+        model: &'static str,
+        param: String,
+        known: String,
+    },
     #[error("plant `{model}`: parameter `{param}` = {value} is invalid: {rule}")]
-    InvalidParam { model: &'static str, param: String, value: f64, rule: &'static str },
+    InvalidParam {
+        model: &'static str,
+        param: String,
+        value: f64,
+        rule: &'static str,
+    },
+    #[error("plant `{model}` has no steady state under u_ss = {u_ss}: {reason}")]
+    NoSteadyState {
+        model: &'static str,
+        u_ss: f64,
+        reason: String,
+    },
+    #[error("plant `{model}`: {message}")]
+    InvalidModel {
+        model: &'static str,
+        message: String,
+    },
 }
 
 /// Build a plant from its scenario description, in steady state under the input `u_ss`.
-pub fn build_plant(spec: &crate::scenario::PlantSpec, ts: f64, u_ss: f64) -> Result<Box<dyn Plant>, PlantError> {
-    let _ = (spec, ts, u_ss);
-    todo!("plants: issue 2")
+///
+/// Integrating plants (the DC motor) have a steady state only for `u_ss = 0` (the zero state);
+/// any other `u_ss` is refused with [`PlantError::NoSteadyState`]. The CSTR starts in its
+/// high-temperature steady state (Newton from `CA = 0.1, T = 439`).
+pub fn build_plant(
+    spec: &crate::scenario::PlantSpec,
+    ts: f64,
+    u_ss: f64,
+) -> Result<Box<dyn Plant>, PlantError> {
+    use crate::plants;
+    use crate::scenario::PlantSpec;
+    Ok(match spec {
+        PlantSpec::DcMotor { k, t } => Box::new(plants::dc_motor(*k, *t, ts, u_ss)?),
+        PlantSpec::Gf { k, b } => Box::new(plants::gf(*k, *b, ts, u_ss)?),
+        PlantSpec::Gr { b, t, order } => Box::new(plants::gr(*b, *t, *order, ts, u_ss)?),
+        PlantSpec::Cstr(p) => Box::new(plants::Cstr::new(p.clone(), ts, u_ss)?),
+    })
 }
