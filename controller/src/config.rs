@@ -106,7 +106,9 @@ pub fn validate_loop(setup: &LoopSetup) -> Result<(), ConfigError> {
     finite("u_ss", setup.u_ss)?;
     finite("y0", setup.y0)?;
     let l = &setup.limits;
-    for (name, v) in [("u_min", l.u_min), ("u_max", l.u_max), ("du_min", l.du_min), ("du_max", l.du_max), ("y_min", l.y_min), ("y_max", l.y_max)] {
+    for (name, v) in
+        [("u_min", l.u_min), ("u_max", l.u_max), ("du_min", l.du_min), ("du_max", l.du_max), ("y_min", l.y_min), ("y_max", l.y_max)]
+    {
         if let Some(v) = v {
             finite(&format!("limits.{name}"), v)?;
         }
@@ -189,7 +191,11 @@ impl MadrpcConfig {
             return Err(ConfigError::new("controller.madrpc.lambda", self.lambda, "must be >= 0"));
         }
         if self.gamma == 0.0 && self.lambda == 0.0 {
-            return Err(ConfigError::new("controller.madrpc.gamma", self.gamma, "gamma or lambda must be > 0 (the QP Hessian must be positive definite)"));
+            return Err(ConfigError::new(
+                "controller.madrpc.gamma",
+                self.gamma,
+                "gamma or lambda must be > 0 (the QP Hessian must be positive definite)",
+            ));
         }
         positive("controller.madrpc.eps1", self.eps1)?;
         positive("controller.madrpc.eps2", self.eps2)?;
@@ -199,8 +205,7 @@ impl MadrpcConfig {
         // Condition 1 (observer poles inside the unit circle) and the numerical sanity check of
         // spec §4: the characteristic polynomial of the error matrix.
         let model = crate::rejector::ModifiedPlant::new(setup.ts, self.tau, self.b0);
-        crate::rejector::CurrentEso::new(model, self.wo)
-            .map_err(|e| ConfigError::new("controller.madrpc.wo", self.wo, e.to_string()))?;
+        crate::rejector::CurrentEso::new(model, self.wo).map_err(|e| ConfigError::new("controller.madrpc.wo", self.wo, e.to_string()))?;
         Ok(warnings)
     }
 }
@@ -210,7 +215,19 @@ mod tests {
     use super::*;
 
     fn valid() -> (MadrpcConfig, LoopSetup) {
-        let cfg = MadrpcConfig { tau: 0.9, b0: 2.8, wo: 20.0, p: 40, c: 9, gamma: 1.0, lambda: 0.1, eps1: 1e5, eps2: 1e5, max_iter: 200, backend: BackendKind::Clarabel };
+        let cfg = MadrpcConfig {
+            tau: 0.9,
+            b0: 2.8,
+            wo: 20.0,
+            p: 40,
+            c: 9,
+            gamma: 1.0,
+            lambda: 0.1,
+            eps1: 1e5,
+            eps2: 1e5,
+            max_iter: 200,
+            backend: BackendKind::Clarabel,
+        };
         let limits = Limits { u_min: Some(-24.0), u_max: Some(24.0), du_min: Some(-5.0), du_max: Some(5.0), y_min: None, y_max: None };
         (cfg, LoopSetup { ts: 0.05, limits, u_ss: 0.0, y0: 0.0 })
     }
@@ -241,14 +258,32 @@ mod tests {
         refused(|c, _| c.p = 8, "controller.madrpc.p");
         refused(|c, _| c.gamma = -1.0, "controller.madrpc.gamma");
         refused(|c, _| c.lambda = -0.1, "controller.madrpc.lambda");
-        refused(|c, _| { c.gamma = 0.0; c.lambda = 0.0 }, "controller.madrpc.gamma");
+        refused(
+            |c, _| {
+                c.gamma = 0.0;
+                c.lambda = 0.0
+            },
+            "controller.madrpc.gamma",
+        );
         refused(|c, _| c.eps1 = 0.0, "controller.madrpc.eps1");
         refused(|c, _| c.eps2 = -1.0, "controller.madrpc.eps2");
         refused(|_, s| s.limits.u_min = Some(30.0), "limits.u_min");
         refused(|_, s| s.limits.du_min = Some(0.5), "limits.du_min");
         refused(|_, s| s.limits.du_max = Some(-0.5), "limits.du_max");
-        refused(|_, s| { s.limits.du_min = Some(1.0); s.limits.du_max = Some(1.0) }, "limits.du_min");
-        refused(|_, s| { s.limits.y_min = Some(2.0); s.limits.y_max = Some(1.0) }, "limits.y_min");
+        refused(
+            |_, s| {
+                s.limits.du_min = Some(1.0);
+                s.limits.du_max = Some(1.0)
+            },
+            "limits.du_min",
+        );
+        refused(
+            |_, s| {
+                s.limits.y_min = Some(2.0);
+                s.limits.y_max = Some(1.0)
+            },
+            "limits.y_min",
+        );
         refused(|_, s| s.u_ss = 25.0, "u_ss");
         refused(|_, s| s.u_ss = -25.0, "u_ss");
         refused(|c, _| c.max_iter = 0, "controller.madrpc.max_iter");
@@ -265,7 +300,8 @@ mod tests {
 
     #[test]
     fn unknown_keys_and_missing_fields_are_refused() {
-        let t: toml::Table = toml::from_str("tau = 1\nb0 = 1\nwo = 1\np = 5\nc = 2\ngamma = 1\nlambda = 1\neps1 = 1\neps2 = 1\nfoo = 3").unwrap();
+        let t: toml::Table =
+            toml::from_str("tau = 1\nb0 = 1\nwo = 1\np = 5\nc = 2\ngamma = 1\nlambda = 1\neps1 = 1\neps2 = 1\nfoo = 3").unwrap();
         let e = MadrpcConfig::from_table(&t).unwrap_err();
         assert!(e.to_string().contains("foo"), "{e}");
         let t: toml::Table = toml::from_str("tau = 1").unwrap();

@@ -22,10 +22,13 @@ impl ControllerKind {
 
 /// The scenario's tuning table for a controller, or an error naming the missing table.
 pub fn tuning<'a>(scenario: &'a Scenario, name: &str) -> Result<&'a toml::Table, ConfigError> {
-    scenario
-        .controller
-        .get(name)
-        .ok_or_else(|| ConfigError::new(format!("controller.{name}"), "(missing)", format!("scenario `{}` has no [controller.{name}] table", scenario.name)))
+    scenario.controller.get(name).ok_or_else(|| {
+        ConfigError::new(
+            format!("controller.{name}"),
+            "(missing)",
+            format!("scenario `{}` has no [controller.{name}] table", scenario.name),
+        )
+    })
 }
 
 /// The loop facts of a scenario, with `y0` the plant's output at the first sample.

@@ -61,7 +61,8 @@ impl Madrpc {
     pub fn new(cfg: MadrpcConfig, setup: LoopSetup) -> Result<Self, ConfigError> {
         let warnings = cfg.validate(&setup)?;
         let model = ModifiedPlant::new(setup.ts, cfg.tau, cfg.b0);
-        let mut rejector = DisturbanceRejector::new(model, cfg.wo).map_err(|e| ConfigError::new("controller.madrpc.wo", cfg.wo, e.to_string()))?;
+        let mut rejector =
+            DisturbanceRejector::new(model, cfg.wo).map_err(|e| ConfigError::new("controller.madrpc.wo", cfg.wo, e.to_string()))?;
         rejector.reset(setup.y0, setup.u_ss);
         let pred = PredictionMatrices::new(&model, cfg.p, cfg.c);
         let w = Weights { gamma: cfg.gamma, lambda: cfg.lambda, eps1: cfg.eps1, eps2: cfg.eps2 };
@@ -246,7 +247,8 @@ impl Controller for Madrpc {
             u = self.u_prev;
         }
         u0 = u + ur;
-        let terminal = if matches!(path, StepPath::Optimal | StepPath::SlackFallback) { self.terminal_prediction(yt_free) } else { [f64::NAN; 2] };
+        let terminal =
+            if matches!(path, StepPath::Optimal | StepPath::SlackFallback) { self.terminal_prediction(yt_free) } else { [f64::NAN; 2] };
         // Store the planned applied inputs for the next warm point (first entry = applied u).
         let mut acc = self.u0_prev;
         for i in 0..c {
@@ -258,7 +260,17 @@ impl Controller for Madrpc {
         self.has_plan = true;
         self.u0_prev = u0;
         self.u_prev = u;
-        StepOutput { u, u0, xh: [xh[0], xh[1], xh[2]], path, qp_iterations: iterations, cost, terminal, du0_first: self.du0[0], guard_clamped }
+        StepOutput {
+            u,
+            u0,
+            xh: [xh[0], xh[1], xh[2]],
+            path,
+            qp_iterations: iterations,
+            cost,
+            terminal,
+            du0_first: self.du0[0],
+            guard_clamped,
+        }
     }
 }
 
@@ -270,7 +282,19 @@ mod tests {
     use proptest::prelude::*;
 
     pub(crate) fn dc_motor_config() -> (MadrpcConfig, LoopSetup) {
-        let cfg = MadrpcConfig { tau: 0.9, b0: 2.8, wo: 20.0, p: 40, c: 9, gamma: 1.0, lambda: 0.1, eps1: 1e5, eps2: 1e5, max_iter: 200, backend: Default::default() };
+        let cfg = MadrpcConfig {
+            tau: 0.9,
+            b0: 2.8,
+            wo: 20.0,
+            p: 40,
+            c: 9,
+            gamma: 1.0,
+            lambda: 0.1,
+            eps1: 1e5,
+            eps2: 1e5,
+            max_iter: 200,
+            backend: Default::default(),
+        };
         let limits = Limits { u_min: Some(-24.0), u_max: Some(24.0), du_min: Some(-5.0), du_max: Some(5.0), y_min: None, y_max: None };
         (cfg, LoopSetup { ts: 0.05, limits, u_ss: 0.0, y0: 0.0 })
     }

@@ -146,7 +146,12 @@ pub fn compute(scenario: &Scenario, controller: &str, trace: &Trace) -> Metrics 
         });
     }
     segments.sort_by(|a, b| start(a).total_cmp(&start(b)));
-    Metrics { scenario: scenario.name.clone(), controller: controller.to_owned(), segments, audit: audit(&scenario.limits, scenario.u_ss, trace) }
+    Metrics {
+        scenario: scenario.name.clone(),
+        controller: controller.to_owned(),
+        segments,
+        audit: audit(&scenario.limits, scenario.u_ss, trace),
+    }
 }
 
 fn start(s: &Segment) -> f64 {

@@ -40,14 +40,34 @@ fn opt(v: Option<f64>) -> String {
 pub fn metrics_table(m: &Metrics, time_unit: &str) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "scenario {} · controller {}", m.scenario, m.controller);
-    let _ = writeln!(s, "{:<11} {:>9} {:>9} {:>10} {:>10} {:>9} {:>9} {:>9} {:>10}", "segment", "start", "end", "r_from", "r_to", "t98", "OS %", "US", "TV");
+    let _ = writeln!(
+        s,
+        "{:<11} {:>9} {:>9} {:>10} {:>10} {:>9} {:>9} {:>9} {:>10}",
+        "segment", "start", "end", "r_from", "r_to", "t98", "OS %", "US", "TV"
+    );
     for seg in &m.segments {
         match seg {
             Segment::Servo { t_start, t_end, r_from, r_to, t98, os_pct, us, tv } => {
-                let _ = writeln!(s, "{:<11} {:>9.3} {:>9.3} {:>10.4} {:>10.4} {:>9} {:>9.3} {:>9.4} {:>10.4}", "servo", t_start, t_end, r_from, r_to, opt(*t98), os_pct, us, tv);
+                let _ = writeln!(
+                    s,
+                    "{:<11} {:>9.3} {:>9.3} {:>10.4} {:>10.4} {:>9} {:>9.3} {:>9.4} {:>10.4}",
+                    "servo",
+                    t_start,
+                    t_end,
+                    r_from,
+                    r_to,
+                    opt(*t98),
+                    os_pct,
+                    us,
+                    tv
+                );
             }
             Segment::Regulatory { t_start, t_end, md_pct, itae, tv } => {
-                let _ = writeln!(s, "{:<11} {:>9.3} {:>9.3} {:>10} {:>10} {:>9} {:>9} {:>9} {:>10.4}   MD {:.3} %  ITAE {:.4}", "regulatory", t_start, t_end, "", "", "", "", "", tv, md_pct, itae);
+                let _ = writeln!(
+                    s,
+                    "{:<11} {:>9.3} {:>9.3} {:>10} {:>10} {:>9} {:>9} {:>9} {:>10.4}   MD {:.3} %  ITAE {:.4}",
+                    "regulatory", t_start, t_end, "", "", "", "", "", tv, md_pct, itae
+                );
             }
         }
     }

@@ -14,7 +14,8 @@ pub struct TraceRow {
 }
 
 /// The columns of `trace.csv`, in order.
-pub const TRACE_COLUMNS: &[&str] = &["t", "r", "y", "u", "u0", "xh1", "xh2", "xh3", "path", "qp_iterations", "cost", "yt1", "yt2", "guard_clamped"];
+pub const TRACE_COLUMNS: &[&str] =
+    &["t", "r", "y", "u", "u0", "xh1", "xh2", "xh3", "path", "qp_iterations", "cost", "yt1", "yt2", "guard_clamped"];
 
 /// A whole run.
 #[derive(Debug, Clone, Default, PartialEq)]

@@ -54,29 +54,13 @@ pub enum PlantEvent {
 #[derive(Debug, Error, PartialEq)]
 pub enum PlantError {
     #[error("plant `{model}` has no parameter `{param}` (known: {known})")]
-    UnknownParam {
-        model: &'static str,
-        param: String,
-        known: String,
-    },
+    UnknownParam { model: &'static str, param: String, known: String },
     #[error("plant `{model}`: parameter `{param}` = {value} is invalid: {rule}")]
-    InvalidParam {
-        model: &'static str,
-        param: String,
-        value: f64,
-        rule: &'static str,
-    },
+    InvalidParam { model: &'static str, param: String, value: f64, rule: &'static str },
     #[error("plant `{model}` has no steady state under u_ss = {u_ss}: {reason}")]
-    NoSteadyState {
-        model: &'static str,
-        u_ss: f64,
-        reason: String,
-    },
+    NoSteadyState { model: &'static str, u_ss: f64, reason: String },
     #[error("plant `{model}`: {message}")]
-    InvalidModel {
-        model: &'static str,
-        message: String,
-    },
+    InvalidModel { model: &'static str, message: String },
 }
 
 /// Build a plant from its scenario description, in steady state under the input `u_ss`.
@@ -84,11 +68,7 @@ pub enum PlantError {
 /// Integrating plants (the DC motor) have a steady state only for `u_ss = 0` (the zero state);
 /// any other `u_ss` is refused with [`PlantError::NoSteadyState`]. The CSTR starts in its
 /// high-temperature steady state (Newton from `CA = 0.1, T = 439`).
-pub fn build_plant(
-    spec: &crate::scenario::PlantSpec,
-    ts: f64,
-    u_ss: f64,
-) -> Result<Box<dyn Plant>, PlantError> {
+pub fn build_plant(spec: &crate::scenario::PlantSpec, ts: f64, u_ss: f64) -> Result<Box<dyn Plant>, PlantError> {
     use crate::plants;
     use crate::scenario::PlantSpec;
     Ok(match spec {

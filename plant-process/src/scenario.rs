@@ -145,19 +145,11 @@ pub enum ScenarioError {
     #[error("unknown scenario `{name}` (built in: {known}); pass a path to load a file")]
     Unknown { name: String, known: String },
     #[error("cannot read scenario file {path}: {source}")]
-    Io {
-        path: String,
-        source: std::io::Error,
-    },
+    Io { path: String, source: std::io::Error },
     #[error("scenario {origin}: {message}")]
     Parse { origin: String, message: String },
     #[error("scenario {origin}: field `{field}` = {value}: {rule}")]
-    Invalid {
-        origin: String,
-        field: String,
-        value: String,
-        rule: String,
-    },
+    Invalid { origin: String, field: String, value: String, rule: String },
 }
 
 /// Largest number of samples a scenario may have (guards against absurd `duration/ts`).
@@ -166,37 +158,16 @@ pub const MAX_SAMPLES: f64 = 1e8;
 /// The built-in scenarios: name and embedded TOML source.
 const BUILTIN: &[(&str, &str)] = &[
     ("dcmotor", include_str!("../scenarios/dcmotor.toml")),
-    (
-        "dcmotor-uncertain",
-        include_str!("../scenarios/dcmotor-uncertain.toml"),
-    ),
+    ("dcmotor-uncertain", include_str!("../scenarios/dcmotor-uncertain.toml")),
     ("gf", include_str!("../scenarios/gf.toml")),
-    (
-        "gf-uncertain",
-        include_str!("../scenarios/gf-uncertain.toml"),
-    ),
-    (
-        "gf-uncertain-plus",
-        include_str!("../scenarios/gf-uncertain-plus.toml"),
-    ),
+    ("gf-uncertain", include_str!("../scenarios/gf-uncertain.toml")),
+    ("gf-uncertain-plus", include_str!("../scenarios/gf-uncertain-plus.toml")),
     ("gr", include_str!("../scenarios/gr.toml")),
-    (
-        "gr-uncertain",
-        include_str!("../scenarios/gr-uncertain.toml"),
-    ),
+    ("gr-uncertain", include_str!("../scenarios/gr-uncertain.toml")),
     ("cstr", include_str!("../scenarios/cstr.toml")),
 ];
 
-const BUILTIN_NAMES: &[&str] = &[
-    "dcmotor",
-    "dcmotor-uncertain",
-    "gf",
-    "gf-uncertain",
-    "gf-uncertain-plus",
-    "gr",
-    "gr-uncertain",
-    "cstr",
-];
+const BUILTIN_NAMES: &[&str] = &["dcmotor", "dcmotor-uncertain", "gf", "gf-uncertain", "gf-uncertain-plus", "gr", "gr-uncertain", "cstr"];
 
 impl PlantSpec {
     /// The model name, as returned by [`crate::Plant::model`].
@@ -222,43 +193,20 @@ impl PlantSpec {
     }
 }
 
-fn invalid(
-    origin: &str,
-    field: impl Into<String>,
-    value: impl std::fmt::Display,
-    rule: impl Into<String>,
-) -> ScenarioError {
-    ScenarioError::Invalid {
-        origin: origin.to_owned(),
-        field: field.into(),
-        value: value.to_string(),
-        rule: rule.into(),
-    }
+fn invalid(origin: &str, field: impl Into<String>, value: impl std::fmt::Display, rule: impl Into<String>) -> ScenarioError {
+    ScenarioError::Invalid { origin: origin.to_owned(), field: field.into(), value: value.to_string(), rule: rule.into() }
 }
 
-fn plant_error_to_scenario(
-    origin: &str,
-    prefix: &str,
-    e: crate::plant::PlantError,
-) -> ScenarioError {
+fn plant_error_to_scenario(origin: &str, prefix: &str, e: crate::plant::PlantError) -> ScenarioError {
     use crate::plant::PlantError;
     match e {
-        PlantError::InvalidParam {
-            param, value, rule, ..
-        } => {
-            let field = if param == "ts" {
-                "ts".to_owned()
-            } else {
-                format!("{prefix}.{param}")
-            };
+        PlantError::InvalidParam { param, value, rule, .. } => {
+            let field = if param == "ts" { "ts".to_owned() } else { format!("{prefix}.{param}") };
             invalid(origin, field, value, rule)
         }
-        PlantError::UnknownParam { param, known, .. } => invalid(
-            origin,
-            format!("{prefix}.param"),
-            param,
-            format!("unknown parameter (known: {known})"),
-        ),
+        PlantError::UnknownParam { param, known, .. } => {
+            invalid(origin, format!("{prefix}.param"), param, format!("unknown parameter (known: {known})"))
+        }
         PlantError::NoSteadyState { u_ss, reason, .. } => invalid(origin, "u_ss", u_ss, reason),
         PlantError::InvalidModel { message, .. } => invalid(origin, prefix, "(model)", message),
     }
@@ -277,10 +225,8 @@ impl Scenario {
 
     /// A built-in scenario, parsed and validated.
     pub fn builtin(name: &str) -> Result<Scenario, ScenarioError> {
-        let src = Self::builtin_source(name).ok_or_else(|| ScenarioError::Unknown {
-            name: name.to_owned(),
-            known: BUILTIN_NAMES.join(", "),
-        })?;
+        let src =
+            Self::builtin_source(name).ok_or_else(|| ScenarioError::Unknown { name: name.to_owned(), known: BUILTIN_NAMES.join(", ") })?;
         Self::from_toml_str(src, &format!("builtin `{name}`"))
     }
 
@@ -291,10 +237,7 @@ impl Scenario {
         }
         let path = std::path::Path::new(name_or_path);
         if !path.exists() && !name_or_path.contains(['/', '\\', '.']) {
-            return Err(ScenarioError::Unknown {
-                name: name_or_path.to_owned(),
-                known: BUILTIN_NAMES.join(", "),
-            });
+            return Err(ScenarioError::Unknown { name: name_or_path.to_owned(), known: BUILTIN_NAMES.join(", ") });
         }
         Self::from_path(path)
     }
@@ -302,19 +245,13 @@ impl Scenario {
     /// A scenario file by path, parsed and validated.
     pub fn from_path(path: impl AsRef<std::path::Path>) -> Result<Scenario, ScenarioError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Io { path: path.display().to_string(), source })?;
         Self::from_toml_str(&text, &path.display().to_string())
     }
 
     /// Parse and validate TOML text; `origin` names the source in error messages.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Scenario, ScenarioError> {
-        let sc: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
-            origin: origin.to_owned(),
-            message: e.to_string(),
-        })?;
+        let sc: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse { origin: origin.to_owned(), message: e.to_string() })?;
         sc.validate_with_origin(origin)?;
         Ok(sc)
     }
@@ -337,12 +274,7 @@ impl Scenario {
             return Err(invalid(o, "ts", self.ts, "must be finite and > 0"));
         }
         if !(self.duration.is_finite() && self.duration > 0.0) {
-            return Err(invalid(
-                o,
-                "duration",
-                self.duration,
-                "must be finite and > 0",
-            ));
+            return Err(invalid(o, "duration", self.duration, "must be finite and > 0"));
         }
         let steps = (self.duration / self.ts).round();
         if steps < 1.0 {
@@ -350,48 +282,25 @@ impl Scenario {
                 o,
                 "duration",
                 self.duration,
-                format!(
-                    "must span at least one sample step (round(duration/ts) >= 1 with ts = {})",
-                    self.ts
-                ),
+                format!("must span at least one sample step (round(duration/ts) >= 1 with ts = {})", self.ts),
             ));
         }
         if steps > MAX_SAMPLES {
-            return Err(invalid(
-                o,
-                "duration",
-                self.duration,
-                format!("more than {MAX_SAMPLES:e} samples at ts = {}", self.ts),
-            ));
+            return Err(invalid(o, "duration", self.duration, format!("more than {MAX_SAMPLES:e} samples at ts = {}", self.ts)));
         }
         if !matches!(self.time_unit.as_str(), "s" | "min") {
-            return Err(invalid(
-                o,
-                "time_unit",
-                &self.time_unit,
-                "must be `s` or `min`",
-            ));
+            return Err(invalid(o, "time_unit", &self.time_unit, "must be `s` or `min`"));
         }
         let check_time = |field: String, t: f64, prev: Option<f64>| -> Result<(), ScenarioError> {
             if !t.is_finite() {
                 return Err(invalid(o, field, t, "must be finite"));
             }
             if !(0.0..=self.duration).contains(&t) {
-                return Err(invalid(
-                    o,
-                    field,
-                    t,
-                    format!("must be within [0, duration = {}]", self.duration),
-                ));
+                return Err(invalid(o, field, t, format!("must be within [0, duration = {}]", self.duration)));
             }
             if let Some(p) = prev {
                 if t < p {
-                    return Err(invalid(
-                        o,
-                        field,
-                        t,
-                        format!("times must be non-decreasing (previous entry at {p})"),
-                    ));
+                    return Err(invalid(o, field, t, format!("times must be non-decreasing (previous entry at {p})")));
                 }
             }
             Ok(())
@@ -400,12 +309,7 @@ impl Scenario {
         for (i, sp) in self.setpoints.iter().enumerate() {
             check_time(format!("setpoints[{i}].t"), sp.t, prev)?;
             if !sp.r.is_finite() {
-                return Err(invalid(
-                    o,
-                    format!("setpoints[{i}].r"),
-                    sp.r,
-                    "must be finite",
-                ));
+                return Err(invalid(o, format!("setpoints[{i}].r"), sp.r, "must be finite"));
             }
             prev = Some(sp.t);
         }
@@ -421,26 +325,15 @@ impl Scenario {
                 PlantEvent::ScaleParam { factor, .. } => ("factor", *factor),
             };
             if !v.is_finite() {
-                return Err(invalid(
-                    o,
-                    format!("events[{i}].{field}"),
-                    v,
-                    "must be finite",
-                ));
+                return Err(invalid(o, format!("events[{i}].{field}"), v, "must be finite"));
             }
-            if let PlantEvent::SetParam { param, .. } | PlantEvent::ScaleParam { param, .. } =
-                &ev.event
-            {
+            if let PlantEvent::SetParam { param, .. } | PlantEvent::ScaleParam { param, .. } = &ev.event {
                 if !names.contains(&param.as_str()) {
                     return Err(invalid(
                         o,
                         format!("events[{i}].param"),
                         param,
-                        format!(
-                            "unknown parameter of plant `{}` (known: {})",
-                            self.plant.model_name(),
-                            names.join(", ")
-                        ),
+                        format!("unknown parameter of plant `{}` (known: {})", self.plant.model_name(), names.join(", ")),
                     ));
                 }
             }
@@ -456,12 +349,7 @@ impl Scenario {
         ] {
             if let Some(v) = v {
                 if !v.is_finite() {
-                    return Err(invalid(
-                        o,
-                        field,
-                        v,
-                        "must be finite (omit the key for no limit)",
-                    ));
+                    return Err(invalid(o, field, v, "must be finite (omit the key for no limit)"));
                 }
             }
         }
@@ -472,33 +360,18 @@ impl Scenario {
         ] {
             if let (Some(lo), Some(hi)) = (lo, hi) {
                 if lo >= hi {
-                    return Err(invalid(
-                        o,
-                        lo_name,
-                        lo,
-                        format!("must be < {hi_name} = {hi}"),
-                    ));
+                    return Err(invalid(o, lo_name, lo, format!("must be < {hi_name} = {hi}")));
                 }
             }
         }
         if let Some(v) = l.du_min {
             if v > 0.0 {
-                return Err(invalid(
-                    o,
-                    "limits.du_min",
-                    v,
-                    "must be <= 0 (holding the input must be allowed)",
-                ));
+                return Err(invalid(o, "limits.du_min", v, "must be <= 0 (holding the input must be allowed)"));
             }
         }
         if let Some(v) = l.du_max {
             if v < 0.0 {
-                return Err(invalid(
-                    o,
-                    "limits.du_max",
-                    v,
-                    "must be >= 0 (holding the input must be allowed)",
-                ));
+                return Err(invalid(o, "limits.du_max", v, "must be >= 0 (holding the input must be allowed)"));
             }
         }
         if !self.u_ss.is_finite() {
@@ -506,30 +379,17 @@ impl Scenario {
         }
         if let Some(lo) = l.u_min {
             if self.u_ss < lo {
-                return Err(invalid(
-                    o,
-                    "u_ss",
-                    self.u_ss,
-                    format!("must be >= limits.u_min = {lo}"),
-                ));
+                return Err(invalid(o, "u_ss", self.u_ss, format!("must be >= limits.u_min = {lo}")));
             }
         }
         if let Some(hi) = l.u_max {
             if self.u_ss > hi {
-                return Err(invalid(
-                    o,
-                    "u_ss",
-                    self.u_ss,
-                    format!("must be <= limits.u_max = {hi}"),
-                ));
+                return Err(invalid(o, "u_ss", self.u_ss, format!("must be <= limits.u_max = {hi}")));
             }
         }
-        let mut plant = crate::plant::build_plant(&self.plant, self.ts, self.u_ss)
-            .map_err(|e| plant_error_to_scenario(o, "plant", e))?;
+        let mut plant = crate::plant::build_plant(&self.plant, self.ts, self.u_ss).map_err(|e| plant_error_to_scenario(o, "plant", e))?;
         for (i, ev) in self.events.iter().enumerate() {
-            plant
-                .apply(&ev.event)
-                .map_err(|e| plant_error_to_scenario(o, &format!("events[{i}]"), e))?;
+            plant.apply(&ev.event).map_err(|e| plant_error_to_scenario(o, &format!("events[{i}]"), e))?;
         }
         Ok(())
     }
@@ -551,36 +411,23 @@ impl Scenario {
 
     /// Setpoint steps as `(sample, r)`, in order.
     pub fn setpoint_schedule(&self) -> Vec<(usize, f64)> {
-        self.setpoints
-            .iter()
-            .map(|s| (self.sample_of(s.t), s.r))
-            .collect()
+        self.setpoints.iter().map(|s| (self.sample_of(s.t), s.r)).collect()
     }
 
     /// The setpoint in force at sample `k`: the last step with `sample_of(t) <= k`, else `y0`
     /// (the initial output) before the first step or when there is none.
     pub fn reference_at(&self, k: usize, y0: f64) -> f64 {
-        self.setpoints
-            .iter()
-            .take_while(|s| self.sample_of(s.t) <= k)
-            .last()
-            .map_or(y0, |s| s.r)
+        self.setpoints.iter().take_while(|s| self.sample_of(s.t) <= k).last().map_or(y0, |s| s.r)
     }
 
     /// Plant events as `(sample, event)`, in order of application.
     pub fn event_schedule(&self) -> Vec<(usize, crate::plant::PlantEvent)> {
-        self.events
-            .iter()
-            .map(|e| (self.sample_of(e.t), e.event.clone()))
-            .collect()
+        self.events.iter().map(|e| (self.sample_of(e.t), e.event.clone())).collect()
     }
 
     /// The plant events taking effect at sample `k`, in order.
     pub fn events_at(&self, k: usize) -> impl Iterator<Item = &crate::plant::PlantEvent> + '_ {
-        self.events
-            .iter()
-            .filter(move |e| self.sample_of(e.t) == k)
-            .map(|e| &e.event)
+        self.events.iter().filter(move |e| self.sample_of(e.t) == k).map(|e| &e.event)
     }
 
     /// The plant of the scenario, in steady state under `u_ss`.

@@ -80,15 +80,7 @@ pub trait QpBackend: Send {
     /// Solve with new vectors. `warm`, when given, is a point that satisfies the hard rows (the
     /// constraint-only warm point of spec §5a); backends may use or ignore it. On `Optimal` the
     /// solution is written to `z` (length `n`). Must not allocate.
-    fn solve(
-        &mut self,
-        q: &[f64],
-        b_ineq: &[f64],
-        b_eq: &[f64],
-        warm: Option<&[f64]>,
-        budget: QpBudget,
-        z: &mut [f64],
-    ) -> QpReport;
+    fn solve(&mut self, q: &[f64], b_ineq: &[f64], b_eq: &[f64], warm: Option<&[f64]>, budget: QpBudget, z: &mut [f64]) -> QpReport;
 }
 
 /// A backend could not be built for a structure.

@@ -16,8 +16,6 @@ use crate::config::BackendKind;
 /// Build a backend of the given kind for a constant QP structure.
 pub fn build_backend(kind: BackendKind, structure: &QpStructure, max_iter: u32) -> Result<Box<dyn QpBackend>, QpSetupError> {
     match kind {
-        BackendKind::Clarabel => {
-            Ok(Box::new(ClarabelBackend::new(structure, &ClarabelSettings { max_iter, ..Default::default() })?))
-        }
+        BackendKind::Clarabel => Ok(Box::new(ClarabelBackend::new(structure, &ClarabelSettings { max_iter, ..Default::default() })?)),
     }
 }

@@ -130,7 +130,19 @@ impl MpcQp {
         let unit = |sign: f64| move |i: usize| (0..n).map(|j| if j == i { sign } else { 0.0 }).collect::<Vec<_>>();
         let g = &pred.g;
         let output = |sign: f64| {
-            move |i: usize| (0..n).map(|j| if j < c { sign * g[(i, j)] } else if j == xi1 { -1.0 } else { 0.0 }).collect::<Vec<_>>()
+            move |i: usize| {
+                (0..n)
+                    .map(|j| {
+                        if j < c {
+                            sign * g[(i, j)]
+                        } else if j == xi1 {
+                            -1.0
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect::<Vec<_>>()
+            }
         };
         block(limits.u_max.is_some(), &mut layout.u_max, &mut rows, &lower_ones(1.0), c);
         block(limits.u_min.is_some(), &mut layout.u_min, &mut rows, &lower_ones(-1.0), c);

@@ -52,8 +52,7 @@ impl CurrentEso {
         let zo = (-wo * ts).exp();
         let l1 = 1.0 - zo.powi(3) / a;
         let l3 = (1.0 - zo).powi(3) / (tau * ts * one_minus_a);
-        let l2 = (2.0 * a - l1 * (1.0 + a) + l3 * (tau * tau * one_minus_a - a * tau * ts) - 3.0 * zo * zo + 1.0)
-            / (tau * one_minus_a);
+        let l2 = (2.0 * a - l1 * (1.0 + a) + l3 * (tau * tau * one_minus_a - a * tau * ts) - 3.0 * zo * zo + 1.0) / (tau * one_minus_a);
         let l = Vector3::new(l1, l2, l3);
         if !(l1.is_finite() && l2.is_finite() && l3.is_finite()) {
             return Err(EsoError::NonFinite { ts, tau, wo });
@@ -144,13 +143,9 @@ mod tests {
 
     #[test]
     fn error_matrix_has_the_triple_pole_for_the_paper_tunings() {
-        for &(ts, tau, b0, wo) in &[
-            (0.05, 0.9, 2.8, 20.0),
-            (0.05, 0.9, 2.8, 5.0),
-            (0.1, 1.0, 2.4, 5.0),
-            (0.1, 1.62, 4.5, 12.0),
-            (0.083, 1.0, 0.03, 15.0),
-        ] {
+        for &(ts, tau, b0, wo) in
+            &[(0.05, 0.9, 2.8, 20.0), (0.05, 0.9, 2.8, 5.0), (0.1, 1.0, 2.4, 5.0), (0.1, 1.62, 4.5, 12.0), (0.083, 1.0, 0.03, 15.0)]
+        {
             let eso = CurrentEso::new(ModifiedPlant::new(ts, tau, b0), wo).unwrap();
             let zo = (-wo * ts).exp();
             let want = polynomial_of_roots(zo);
@@ -171,7 +166,7 @@ mod tests {
             let eso = CurrentEso::new(ModifiedPlant::new(ts, tau, b0), wo).unwrap();
             let ao = *eso.ao();
             let c = ao.row(0).into_owned(); // Co Ao
-            // Observability matrix of (Ao, C): rows C, C Ao, C Ao^2.
+                                            // Observability matrix of (Ao, C): rows C, C Ao, C Ao^2.
             let obs = Matrix3::from_rows(&[c, c * ao, c * ao * ao]);
             let zo = (-wo * ts).exp();
             let phi = (ao - Matrix3::identity() * zo).pow(3);

@@ -69,12 +69,7 @@ impl CstrParams {
     /// integrator cannot meet it in double precision).
     pub fn validate(&self) -> Result<(), PlantError> {
         for d in CSTR_PARAMS {
-            params::check(
-                MODEL,
-                d,
-                self.get(d.name)
-                    .expect("every CSTR_PARAMS entry is a field"),
-            )?;
+            params::check(MODEL, d, self.get(d.name).expect("every CSTR_PARAMS entry is a field"))?;
         }
         if self.rtol < 1e-14 {
             return Err(PlantError::InvalidParam {
@@ -114,10 +109,7 @@ impl CstrParams {
         let (ca, t) = (x[0], x[1]);
         let dil = self.f / self.v;
         let r = self.k0 * (-self.e_over_r / t).exp();
-        [
-            dil * (self.caf - ca) - r * ca,
-            dil * (self.tf - t) - self.dh * r * ca / (self.rho * self.cp) + hq * (self.tc - t),
-        ]
+        [dil * (self.caf - ca) - r * ca, dil * (self.tf - t) - self.dh * r * ca / (self.rho * self.cp) + hq * (self.tc - t)]
     }
 
     /// The right-hand side `[CA', T']` under coolant flow `q`.
@@ -133,10 +125,7 @@ impl CstrParams {
         let dr_dt = r * self.e_over_r / (t * t);
         let rc = self.rho * self.cp;
         let hq = self.coolant_coefficient(q);
-        let j = [
-            [-dil - r, -dr_dt * ca],
-            [-self.dh * r / rc, -dil - self.dh * dr_dt * ca / rc - hq],
-        ];
+        let j = [[-dil - r, -dr_dt * ca], [-self.dh * r / rc, -dil - self.dh * dr_dt * ca / rc - hq]];
         let jq = [0.0, self.coolant_coefficient_dq(q) * (self.tc - t)];
         (j, jq)
     }
@@ -163,11 +152,7 @@ pub struct CstrSteadyState {
 pub const HIGH_TEMPERATURE_GUESS: [f64; 2] = [0.1, 439.0];
 
 /// Solve `rhs(x, q) = 0` by damped Newton from `guess`.
-pub fn steady_state_from(
-    p: &CstrParams,
-    q: f64,
-    guess: [f64; 2],
-) -> Result<CstrSteadyState, String> {
+pub fn steady_state_from(p: &CstrParams, q: f64, guess: [f64; 2]) -> Result<CstrSteadyState, String> {
     if !q.is_finite() {
         return Err(format!("coolant flow {q} must be finite"));
     }
@@ -182,10 +167,7 @@ pub fn steady_state_from(
         if !(det.is_finite() && det != 0.0) {
             return Err(format!("singular Jacobian at CA = {}, T = {}", x[0], x[1]));
         }
-        let dx = [
-            -(j[1][1] * r[0] - j[0][1] * r[1]) / det,
-            -(-j[1][0] * r[0] + j[0][0] * r[1]) / det,
-        ];
+        let dx = [-(j[1][1] * r[0] - j[0][1] * r[1]) / det, -(-j[1][0] * r[0] + j[0][0] * r[1]) / det];
         let n0 = norm(&r);
         let mut lambda = 1.0;
         let (xn, rn) = loop {
@@ -214,14 +196,7 @@ pub fn steady_state_from(
                 let s = (-disc).sqrt();
                 [(tr / 2.0, -s), (tr / 2.0, s)]
             };
-            return Ok(CstrSteadyState {
-                x,
-                residual: r,
-                jacobian: j,
-                eigenvalues,
-                stable: tr < 0.0 && det > 0.0,
-                iterations: it,
-            });
+            return Ok(CstrSteadyState { x, residual: r, jacobian: j, eigenvalues, stable: tr < 0.0 && det > 0.0, iterations: it });
         }
     }
     Err("Newton iteration did not converge in 100 iterations".to_owned())
@@ -249,35 +224,15 @@ impl Cstr {
     pub fn new(p: CstrParams, ts: f64, u_ss: f64) -> Result<Self, PlantError> {
         p.validate()?;
         if !(ts.is_finite() && ts > 0.0) {
-            return Err(PlantError::InvalidParam {
-                model: MODEL,
-                param: "ts".to_owned(),
-                value: ts,
-                rule: "must be finite and > 0",
-            });
+            return Err(PlantError::InvalidParam { model: MODEL, param: "ts".to_owned(), value: ts, rule: "must be finite and > 0" });
         }
-        let ss = steady_state(&p, u_ss).map_err(|reason| PlantError::NoSteadyState {
-            model: MODEL,
-            u_ss,
-            reason,
-        })?;
+        let ss = steady_state(&p, u_ss).map_err(|reason| PlantError::NoSteadyState { model: MODEL, u_ss, reason })?;
         let tol = 1e-9 * (1.0 + ss.x[0].abs().max(ss.x[1].abs()));
         if ss.residual.iter().any(|r| r.abs() > tol) {
-            return Err(PlantError::NoSteadyState {
-                model: MODEL,
-                u_ss,
-                reason: format!("Newton residual {:?} too large", ss.residual),
-            });
+            return Err(PlantError::NoSteadyState { model: MODEL, u_ss, reason: format!("Newton residual {:?} too large", ss.residual) });
         }
         let rk = Dopri5::new(p.rtol, p.atol);
-        Ok(Self {
-            p,
-            ts,
-            x: ss.x,
-            disturbance: 0.0,
-            rk,
-            initial: ss,
-        })
+        Ok(Self { p, ts, x: ss.x, disturbance: 0.0, rk, initial: ss })
     }
 
     /// The steady state the plant started from (with its Jacobian eigenvalues).

@@ -30,23 +30,12 @@ impl StateSpace {
     pub fn new(a: DMatrix<f64>, b: DVector<f64>, c: DVector<f64>) -> Result<Self, String> {
         let n = a.nrows();
         if n == 0 || a.ncols() != n || b.len() != n || c.len() != n {
-            return Err(format!(
-                "inconsistent dimensions: A {}x{}, B {}, C {}",
-                a.nrows(),
-                a.ncols(),
-                b.len(),
-                c.len()
-            ));
+            return Err(format!("inconsistent dimensions: A {}x{}, B {}, C {}", a.nrows(), a.ncols(), b.len(), c.len()));
         }
         if n > MAX_ORDER {
             return Err(format!("order {n} exceeds the maximum {MAX_ORDER}"));
         }
-        if !(a
-            .iter()
-            .chain(b.iter())
-            .chain(c.iter())
-            .all(|v| v.is_finite()))
-        {
+        if !(a.iter().chain(b.iter()).chain(c.iter()).all(|v| v.is_finite())) {
             return Err("non-finite entry in A, B or C".to_owned());
         }
         Ok(Self { a, b, c })
@@ -66,10 +55,7 @@ impl StateSpace {
             return Err("denominator of degree 0: a static gain is not a dynamic plant".to_owned());
         }
         if num.len() > n {
-            return Err(format!(
-                "transfer function must be strictly proper (deg num = {} >= deg den = {n})",
-                num.len() - 1
-            ));
+            return Err(format!("transfer function must be strictly proper (deg num = {} >= deg den = {n})", num.len() - 1));
         }
         let lead = den[0];
         // x = [v, v', ..., v^(n-1)], v^(n) = u - sum a_i v^(i); y = sum b_i v^(i).
@@ -104,9 +90,7 @@ impl StateSpace {
         let mut m = DMatrix::zeros(n + 1, n + 1);
         m.view_mut((0, 0), (n, n)).copy_from(&(&self.a * ts));
         m.view_mut((0, n), (n, 1)).copy_from(&(&self.b * ts));
-        let norm1 = (0..n + 1)
-            .map(|j| m.column(j).iter().map(|v| v.abs()).sum::<f64>())
-            .fold(0.0, f64::max);
+        let norm1 = (0..n + 1).map(|j| m.column(j).iter().map(|v| v.abs()).sum::<f64>()).fold(0.0, f64::max);
         if !(norm1.is_finite() && norm1 <= MAX_EXP_NORM) {
             return Err(format!(
                 "||[A B; 0 0] Ts||_1 = {norm1:e} exceeds {MAX_EXP_NORM:e}: sample time far too long for the model's time constants"
@@ -145,12 +129,7 @@ impl StateSpace {
             ));
         }
         let rhs = -&self.b * u;
-        let x = self
-            .a
-            .clone()
-            .lu()
-            .solve(&rhs)
-            .ok_or_else(|| "A is singular".to_owned())?;
+        let x = self.a.clone().lu().solve(&rhs).ok_or_else(|| "A is singular".to_owned())?;
         if x.iter().all(|v| v.is_finite()) {
             Ok(x)
         } else {
@@ -192,22 +171,12 @@ fn model_err(model: &'static str, message: String) -> PlantError {
 
 impl LinearPlant {
     /// A plant from a fixed realisation (no parameters), in steady state under `u_ss`.
-    pub fn from_state_space(
-        model: &'static str,
-        ss: StateSpace,
-        ts: f64,
-        u_ss: f64,
-    ) -> Result<Self, PlantError> {
+    pub fn from_state_space(model: &'static str, ss: StateSpace, ts: f64, u_ss: f64) -> Result<Self, PlantError> {
         Self::build(model, &[], Vec::new(), None, ss, ts, u_ss)
     }
 
     /// A plant from `num(s)/den(s)` (descending powers of `s`, strictly proper), model name `tf`.
-    pub fn from_transfer_function(
-        num: &[f64],
-        den: &[f64],
-        ts: f64,
-        u_ss: f64,
-    ) -> Result<Self, PlantError> {
+    pub fn from_transfer_function(num: &[f64], den: &[f64], ts: f64, u_ss: f64) -> Result<Self, PlantError> {
         let ss = StateSpace::from_transfer_function(num, den).map_err(|m| model_err("tf", m))?;
         Self::from_state_space("tf", ss, ts, u_ss)
     }
@@ -222,11 +191,7 @@ impl LinearPlant {
         ts: f64,
         u_ss: f64,
     ) -> Result<Self, PlantError> {
-        assert_eq!(
-            defs.len(),
-            values.len(),
-            "one value per parameter definition"
-        );
+        assert_eq!(defs.len(), values.len(), "one value per parameter definition");
         params::check_all(model, defs, &values)?;
         let ss = realise(&values).map_err(|m| model_err(model, m))?;
         Self::build(model, defs, values, Some(realise), ss, ts, u_ss)
@@ -242,35 +207,12 @@ impl LinearPlant {
         u_ss: f64,
     ) -> Result<Self, PlantError> {
         if !(ts.is_finite() && ts > 0.0) {
-            return Err(PlantError::InvalidParam {
-                model,
-                param: "ts".to_owned(),
-                value: ts,
-                rule: "must be finite and > 0",
-            });
+            return Err(PlantError::InvalidParam { model, param: "ts".to_owned(), value: ts, rule: "must be finite and > 0" });
         }
         let (ad, bd) = ss.zoh(ts).map_err(|m| model_err(model, m))?;
-        let x = ss
-            .steady_state(u_ss)
-            .map_err(|reason| PlantError::NoSteadyState {
-                model,
-                u_ss,
-                reason,
-            })?;
+        let x = ss.steady_state(u_ss).map_err(|reason| PlantError::NoSteadyState { model, u_ss, reason })?;
         let n = ss.order();
-        Ok(Self {
-            model,
-            defs,
-            values,
-            realise,
-            ts,
-            ss,
-            ad,
-            bd,
-            x,
-            scratch: DVector::zeros(n),
-            disturbance: 0.0,
-        })
+        Ok(Self { model, defs, values, realise, ts, ss, ad, bd, x, scratch: DVector::zeros(n), disturbance: 0.0 })
     }
 
     /// The continuous realisation currently simulated.
@@ -296,11 +238,7 @@ impl LinearPlant {
         let result = realise(&self.values)
             .and_then(|ss| {
                 if ss.order() != self.x.len() {
-                    return Err(format!(
-                        "state dimension changed from {} to {}",
-                        self.x.len(),
-                        ss.order()
-                    ));
+                    return Err(format!("state dimension changed from {} to {}", self.x.len(), ss.order()));
                 }
                 let (ad, bd) = ss.zoh(self.ts)?;
                 Ok((ss, ad, bd))
@@ -362,10 +300,7 @@ impl Plant for LinearPlant {
     }
 
     fn param(&self, name: &str) -> Option<f64> {
-        self.defs
-            .iter()
-            .position(|d| d.name == name)
-            .map(|i| self.values[i])
+        self.defs.iter().position(|d| d.name == name).map(|i| self.values[i])
     }
 
     fn param_names(&self) -> Vec<&'static str> {

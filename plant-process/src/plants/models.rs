@@ -83,14 +83,7 @@ gr_order_fn!(2 => gr2, 3 => gr3, 4 => gr4, 5 => gr5, 6 => gr6, 7 => gr7, 8 => gr
 
 /// The DC motor `K/(s (T s + 1))` (model `dc_motor`); integrating, so `u_ss` must be 0.
 pub fn dc_motor(k: f64, t: f64, ts: f64, u_ss: f64) -> Result<LinearPlant, PlantError> {
-    LinearPlant::with_params(
-        "dc_motor",
-        DC_MOTOR_PARAMS,
-        vec![k, t],
-        dc_motor_ss,
-        ts,
-        u_ss,
-    )
+    LinearPlant::with_params("dc_motor", DC_MOTOR_PARAMS, vec![k, t], dc_motor_ss, ts, u_ss)
 }
 
 /// `G_F` (model `gf`).

@@ -60,13 +60,11 @@ pub fn known_list(defs: &[ParamDef]) -> String {
 
 /// Index of `param` in `defs`, or [`PlantError::UnknownParam`].
 pub fn index_of(model: &'static str, defs: &[ParamDef], param: &str) -> Result<usize, PlantError> {
-    defs.iter()
-        .position(|d| d.name == param)
-        .ok_or_else(|| PlantError::UnknownParam {
-            model,
-            param: param.to_owned(),
-            known: known_list(defs),
-        })
+    defs.iter().position(|d| d.name == param).ok_or_else(|| PlantError::UnknownParam {
+        model,
+        param: param.to_owned(),
+        known: known_list(defs),
+    })
 }
 
 /// Check `value` against the rule of `defs[i]`.
@@ -74,29 +72,17 @@ pub fn check(model: &'static str, d: &ParamDef, value: f64) -> Result<(), PlantE
     if d.rule.holds(value) {
         Ok(())
     } else {
-        Err(PlantError::InvalidParam {
-            model,
-            param: d.name.to_owned(),
-            value,
-            rule: d.rule.text(),
-        })
+        Err(PlantError::InvalidParam { model, param: d.name.to_owned(), value, rule: d.rule.text() })
     }
 }
 
 /// Check every value of a parameter vector (same order as `defs`).
 pub fn check_all(model: &'static str, defs: &[ParamDef], values: &[f64]) -> Result<(), PlantError> {
-    defs.iter()
-        .zip(values)
-        .try_for_each(|(d, &v)| check(model, d, v))
+    defs.iter().zip(values).try_for_each(|(d, &v)| check(model, d, v))
 }
 
 /// The new value of a parameter under a `SetParam`/`ScaleParam` event; refuses a non-finite factor.
-pub fn new_value(
-    model: &'static str,
-    d: &ParamDef,
-    old: f64,
-    event: &crate::plant::PlantEvent,
-) -> Result<f64, PlantError> {
+pub fn new_value(model: &'static str, d: &ParamDef, old: f64, event: &crate::plant::PlantEvent) -> Result<f64, PlantError> {
     use crate::plant::PlantEvent;
     let v = match event {
         PlantEvent::SetParam { value, .. } => *value,
@@ -122,11 +108,6 @@ pub fn check_disturbance(model: &'static str, value: f64) -> Result<(), PlantErr
     if value.is_finite() {
         Ok(())
     } else {
-        Err(PlantError::InvalidParam {
-            model,
-            param: "input_disturbance".to_owned(),
-            value,
-            rule: "must be finite",
-        })
+        Err(PlantError::InvalidParam { model, param: "input_disturbance".to_owned(), value, rule: "must be finite" })
     }
 }

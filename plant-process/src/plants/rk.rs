@@ -66,22 +66,11 @@ fn lin<const N: usize>(x: &[f64; N], h: f64, terms: &[(f64, &[f64; N])]) -> [f64
 
 impl Dopri5 {
     pub fn new(rtol: f64, atol: f64) -> Self {
-        Self {
-            rtol,
-            atol,
-            max_steps: 1_000_000,
-            h: 0.0,
-            stats: RkStats::default(),
-        }
+        Self { rtol, atol, max_steps: 1_000_000, h: 0.0, stats: RkStats::default() }
     }
 
     /// Integrate `x' = f(x)` over `span > 0` in place.
-    pub fn integrate<const N: usize, F: FnMut(&[f64; N]) -> [f64; N]>(
-        &mut self,
-        mut f: F,
-        x: &mut [f64; N],
-        span: f64,
-    ) {
+    pub fn integrate<const N: usize, F: FnMut(&[f64; N]) -> [f64; N]>(&mut self, mut f: F, x: &mut [f64; N], span: f64) {
         if !(span > 0.0) {
             return;
         }
@@ -104,26 +93,13 @@ impl Dopri5 {
             let k2 = f(&lin(x, h, &[(A21, &k1)]));
             let k3 = f(&lin(x, h, &[(A31, &k1), (A32, &k2)]));
             let k4 = f(&lin(x, h, &[(A41, &k1), (A42, &k2), (A43, &k3)]));
-            let k5 = f(&lin(
-                x,
-                h,
-                &[(A51, &k1), (A52, &k2), (A53, &k3), (A54, &k4)],
-            ));
-            let k6 = f(&lin(
-                x,
-                h,
-                &[(A61, &k1), (A62, &k2), (A63, &k3), (A64, &k4), (A65, &k5)],
-            ));
-            let xn = lin(
-                x,
-                h,
-                &[(A71, &k1), (A73, &k3), (A74, &k4), (A75, &k5), (A76, &k6)],
-            );
+            let k5 = f(&lin(x, h, &[(A51, &k1), (A52, &k2), (A53, &k3), (A54, &k4)]));
+            let k6 = f(&lin(x, h, &[(A61, &k1), (A62, &k2), (A63, &k3), (A64, &k4), (A65, &k5)]));
+            let xn = lin(x, h, &[(A71, &k1), (A73, &k3), (A74, &k4), (A75, &k5), (A76, &k6)]);
             let k7 = f(&xn);
             let mut err2 = 0.0;
             for i in 0..N {
-                let e = h
-                    * (E1 * k1[i] + E3 * k3[i] + E4 * k4[i] + E5 * k5[i] + E6 * k6[i] + E7 * k7[i]);
+                let e = h * (E1 * k1[i] + E3 * k3[i] + E4 * k4[i] + E5 * k5[i] + E6 * k6[i] + E7 * k7[i]);
                 let sc = self.atol + self.rtol * x[i].abs().max(xn[i].abs());
                 err2 += (e / sc) * (e / sc);
             }
@@ -136,19 +112,11 @@ impl Dopri5 {
                 t = if last { span } else { t + h };
                 *x = xn;
                 k1 = k7; // first same as last
-                let fac = if err == 0.0 {
-                    5.0
-                } else {
-                    (0.9 * err.powf(-0.2)).clamp(0.2, 5.0)
-                };
+                let fac = if err == 0.0 { 5.0 } else { (0.9 * err.powf(-0.2)).clamp(0.2, 5.0) };
                 h_prop = if last { h_prop.max(h * fac) } else { h * fac }.max(h_min);
             } else {
                 self.stats.rejected += 1;
-                let fac = if err.is_finite() {
-                    (0.9 * err.powf(-0.2)).clamp(0.2, 1.0)
-                } else {
-                    0.2
-                };
+                let fac = if err.is_finite() { (0.9 * err.powf(-0.2)).clamp(0.2, 1.0) } else { 0.2 };
                 h_prop = (h * fac).max(h_min);
             }
         }
