@@ -43,7 +43,11 @@ fn check_zoh_against_rk4(plant: &mut LinearPlant, rng: &mut Rng, trials: usize) 
         plant.advance(u);
         let reference = rk4(plant.continuous(), &x0, u + d, plant.ts(), 4000);
         for (a, b) in plant.state().iter().zip(reference.iter()) {
-            assert!((a - b).abs() <= 1e-9 * (1.0 + b.abs()), "{}: ZOH {a} vs RK4 {b}", plant.model());
+            assert!(
+                (a - b).abs() <= 1e-9 * (1.0 + b.abs()),
+                "{}: ZOH {a} vs RK4 {b}",
+                plant.model()
+            );
         }
     }
 }
@@ -68,9 +72,14 @@ fn zoh_equals_fine_rk4_for_every_linear_plant() {
     }
     // With an input disturbance and after a re-discretisation.
     let mut p = plants::gf(1.0, 0.5, 0.1, 0.0).unwrap();
-    p.apply(&PlantEvent::InputDisturbance { value: 0.7 }).unwrap();
+    p.apply(&PlantEvent::InputDisturbance { value: 0.7 })
+        .unwrap();
     check_zoh_against_rk4(&mut p, &mut rng, 3);
-    p.apply(&PlantEvent::SetParam { param: "b".into(), value: 0.3 }).unwrap();
+    p.apply(&PlantEvent::SetParam {
+        param: "b".into(),
+        value: 0.3,
+    })
+    .unwrap();
     check_zoh_against_rk4(&mut p, &mut rng, 3);
 }
 
@@ -123,7 +132,16 @@ fn dc_motor_integrates_at_slope_k_u() {
 #[test]
 fn integrating_plant_refuses_nonzero_u_ss() {
     let err = plants::dc_motor(2.5, 0.9, 0.05, 1.0).unwrap_err();
-    assert!(matches!(err, PlantError::NoSteadyState { model: "dc_motor", .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            PlantError::NoSteadyState {
+                model: "dc_motor",
+                ..
+            }
+        ),
+        "{err}"
+    );
     assert!(err.to_string().contains("integrating"), "{err}");
 }
 
@@ -137,7 +155,12 @@ fn tf_at(ss: &StateSpace, s: f64) -> f64 {
 
 #[test]
 fn gr_has_rhp_zero_and_honours_order() {
-    for (b, t, order) in [(1.0, 1.0, 3u32), (1.2, 0.98, 3), (1.0, 1.0, 2), (0.8, 1.5, 6)] {
+    for (b, t, order) in [
+        (1.0, 1.0, 3u32),
+        (1.2, 0.98, 3),
+        (1.0, 1.0, 2),
+        (0.8, 1.5, 6),
+    ] {
         let p = plants::gr(b, t, order, 0.1, 0.0).unwrap();
         let ss = p.continuous();
         assert_eq!(ss.order(), order as usize);
@@ -151,7 +174,10 @@ fn gr_has_rhp_zero_and_honours_order() {
     let mut p = plants::gr(1.0, 1.0, 3, 0.1, 0.0).unwrap();
     let y = run_constant(&mut p, 1.0, 100);
     let min = y.iter().cloned().fold(f64::INFINITY, f64::min);
-    assert!(min < -1e-3, "non-minimum phase: initial undershoot, min {min}");
+    assert!(
+        min < -1e-3,
+        "non-minimum phase: initial undershoot, min {min}"
+    );
     assert!(y[1] < 0.0);
     assert!(plants::gr(1.0, 1.0, 1, 0.1, 0.0).is_err());
     assert!(plants::gr(1.0, 1.0, 100, 0.1, 0.0).is_err());
@@ -185,7 +211,8 @@ fn input_disturbance_and_param_change_act_at_the_right_sample() {
     let mut y = Vec::new();
     for k in 0..200 {
         if k == 150 {
-            p.apply(&PlantEvent::InputDisturbance { value: 1.0 }).unwrap();
+            p.apply(&PlantEvent::InputDisturbance { value: 1.0 })
+                .unwrap();
         }
         y.push(p.output());
         p.advance(0.0);
@@ -199,7 +226,11 @@ fn input_disturbance_and_param_change_act_at_the_right_sample() {
     let mut y = Vec::new();
     for k in 0..40 {
         if k == 10 {
-            p.apply(&PlantEvent::ScaleParam { param: "k".into(), factor: 2.0 }).unwrap();
+            p.apply(&PlantEvent::ScaleParam {
+                param: "k".into(),
+                factor: 2.0,
+            })
+            .unwrap();
         }
         y.push(p.output());
         p.advance(1.0);
@@ -213,7 +244,11 @@ fn input_disturbance_and_param_change_act_at_the_right_sample() {
     let mut t = Vec::new();
     for k in 0..10 {
         if k == 5 {
-            c.apply(&PlantEvent::SetParam { param: "tc".into(), value: 352.0 }).unwrap();
+            c.apply(&PlantEvent::SetParam {
+                param: "tc".into(),
+                value: 352.0,
+            })
+            .unwrap();
         }
         t.push(c.state()[1]);
         c.advance(103.0);
@@ -226,29 +261,85 @@ fn input_disturbance_and_param_change_act_at_the_right_sample() {
 #[test]
 fn unknown_and_invalid_params_are_refused() {
     let mut p = plants::gf(1.0, 0.5, 0.1, 0.0).unwrap();
-    let err = p.apply(&PlantEvent::SetParam { param: "tau".into(), value: 1.0 }).unwrap_err();
+    let err = p
+        .apply(&PlantEvent::SetParam {
+            param: "tau".into(),
+            value: 1.0,
+        })
+        .unwrap_err();
     match &err {
-        PlantError::UnknownParam { model, param, known } => {
-            assert_eq!((*model, param.as_str(), known.as_str()), ("gf", "tau", "k, b"));
+        PlantError::UnknownParam {
+            model,
+            param,
+            known,
+        } => {
+            assert_eq!(
+                (*model, param.as_str(), known.as_str()),
+                ("gf", "tau", "k, b")
+            );
         }
         e => panic!("{e}"),
     }
     assert!(err.to_string().contains("tau") && err.to_string().contains("k, b"));
-    let err = p.apply(&PlantEvent::SetParam { param: "b".into(), value: -1.0 }).unwrap_err();
-    assert!(matches!(err, PlantError::InvalidParam { ref param, .. } if param == "b"), "{err}");
-    assert_eq!(p.param("b"), Some(0.5), "a refused change leaves the plant unchanged");
-    let err = p.apply(&PlantEvent::ScaleParam { param: "b".into(), factor: f64::NAN }).unwrap_err();
+    let err = p
+        .apply(&PlantEvent::SetParam {
+            param: "b".into(),
+            value: -1.0,
+        })
+        .unwrap_err();
+    assert!(
+        matches!(err, PlantError::InvalidParam { ref param, .. } if param == "b"),
+        "{err}"
+    );
+    assert_eq!(
+        p.param("b"),
+        Some(0.5),
+        "a refused change leaves the plant unchanged"
+    );
+    let err = p
+        .apply(&PlantEvent::ScaleParam {
+            param: "b".into(),
+            factor: f64::NAN,
+        })
+        .unwrap_err();
     assert!(matches!(err, PlantError::InvalidParam { .. }));
-    assert!(p.apply(&PlantEvent::InputDisturbance { value: f64::INFINITY }).is_err());
+    assert!(p
+        .apply(&PlantEvent::InputDisturbance {
+            value: f64::INFINITY
+        })
+        .is_err());
 
     let mut m = plants::dc_motor(2.5, 0.9, 0.05, 0.0).unwrap();
-    assert!(m.apply(&PlantEvent::SetParam { param: "t".into(), value: 0.0 }).is_err());
-    assert!(m.apply(&PlantEvent::SetParam { param: "t".into(), value: 1.08 }).is_ok());
+    assert!(m
+        .apply(&PlantEvent::SetParam {
+            param: "t".into(),
+            value: 0.0
+        })
+        .is_err());
+    assert!(m
+        .apply(&PlantEvent::SetParam {
+            param: "t".into(),
+            value: 1.08
+        })
+        .is_ok());
 
     let mut c = Cstr::new(CstrParams::default(), 0.083, 103.0).unwrap();
-    let err = c.apply(&PlantEvent::ScaleParam { param: "ca".into(), factor: 1.0 }).unwrap_err();
-    assert!(err.to_string().contains("`ca`") && err.to_string().contains("e_over_r"), "{err}");
-    assert!(c.apply(&PlantEvent::SetParam { param: "v".into(), value: -1.0 }).is_err());
+    let err = c
+        .apply(&PlantEvent::ScaleParam {
+            param: "ca".into(),
+            factor: 1.0,
+        })
+        .unwrap_err();
+    assert!(
+        err.to_string().contains("`ca`") && err.to_string().contains("e_over_r"),
+        "{err}"
+    );
+    assert!(c
+        .apply(&PlantEvent::SetParam {
+            param: "v".into(),
+            value: -1.0
+        })
+        .is_err());
     assert_eq!(c.param("v"), Some(100.0));
 }
 
@@ -272,7 +363,11 @@ fn cstr_steady_state_satisfies_the_ode() {
         let (fp, fm) = (p.rhs(&xp, 103.0), p.rhs(&xm, 103.0));
         for row in 0..2 {
             let fd = (fp[row] - fm[row]) / (2.0 * hs[col]);
-            assert!((fd - j[row][col]).abs() < 1e-5 * (1.0 + fd.abs()), "J[{row}][{col}] {} vs {fd}", j[row][col]);
+            assert!(
+                (fd - j[row][col]).abs() < 1e-5 * (1.0 + fd.abs()),
+                "J[{row}][{col}] {} vs {fd}",
+                j[row][col]
+            );
         }
     }
     let (fp, fm) = (p.rhs(&ss.x, 103.0 + 1e-4), p.rhs(&ss.x, 103.0 - 1e-4));
@@ -284,22 +379,37 @@ fn cstr_steady_state_satisfies_the_ode() {
     // The other two steady states exist as the spec says (near CA 0.48 and 0.96).
     let mid = plants::cstr::steady_state_from(&p, 103.0, [0.48, 400.0]).unwrap();
     let low = plants::cstr::steady_state_from(&p, 103.0, [0.96, 355.0]).unwrap();
-    assert!((mid.x[0] - 0.48).abs() < 0.03 && (low.x[0] - 0.96).abs() < 0.03, "{mid:?} {low:?}");
+    assert!(
+        (mid.x[0] - 0.48).abs() < 0.03 && (low.x[0] - 0.96).abs() < 0.03,
+        "{mid:?} {low:?}"
+    );
     assert!(!mid.stable, "the middle steady state is a saddle");
     // The plant starts there and stays there.
     let mut c = Cstr::new(p, 0.083, 103.0).unwrap();
     let y = run_constant(&mut c, 103.0, 50);
-    assert!(y.iter().all(|v| (v - ss.x[0]).abs() < 1e-10), "{:?}", &y[..5]);
+    assert!(
+        y.iter().all(|v| (v - ss.x[0]).abs() < 1e-10),
+        "{:?}",
+        &y[..5]
+    );
 }
 
 fn cstr_run(rtol: f64, atol: f64) -> Vec<[f64; 2]> {
-    let p = CstrParams { rtol, atol, ..CstrParams::default() };
+    let p = CstrParams {
+        rtol,
+        atol,
+        ..CstrParams::default()
+    };
     let mut c = Cstr::new(p, 0.083, 103.0).unwrap();
     let mut rng = Rng(42);
     let mut out = Vec::new();
     for k in 0..100 {
         if k == 40 {
-            c.apply(&PlantEvent::ScaleParam { param: "caf".into(), factor: 0.98 }).unwrap();
+            c.apply(&PlantEvent::ScaleParam {
+                param: "caf".into(),
+                factor: 0.98,
+            })
+            .unwrap();
         }
         out.push([c.state()[0], c.state()[1]]);
         c.advance(103.0 + 8.0 * rng.next());
@@ -317,7 +427,10 @@ fn cstr_results_do_not_depend_on_the_tolerance() {
         max[0] = max[0].max((x[0] - y[0]).abs());
         max[1] = max[1].max((x[1] - y[1]).abs());
     }
-    assert!(max[0] < 1e-8 && max[1] < 1e-8 * 440.0, "max difference {max:?}");
+    assert!(
+        max[0] < 1e-8 && max[1] < 1e-8 * 440.0,
+        "max difference {max:?}"
+    );
     // The trajectory moved (the test is not vacuous).
     assert!((a[100][0] - a[0][0]).abs() > 1e-4);
 }

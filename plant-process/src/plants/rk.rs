@@ -82,7 +82,7 @@ impl Dopri5 {
         x: &mut [f64; N],
         span: f64,
     ) {
-        if !(span > 0.0) {
+        if span.is_nan() || span <= 0.0 {
             return;
         }
         let h_min = span * 1e-12;
