@@ -448,3 +448,68 @@ fn cstr_gain_dca_dq_is_positive() {
     // The first move already has the right sign.
     assert!(y[1] > y[0]);
 }
+
+#[test]
+fn cstr_linearisation_matches_small_step_simulation() {
+    let p = CstrParams::default();
+    let ss = plants::cstr::steady_state(&p, 103.0).unwrap();
+    let (ad, bd) = plants::cstr::linearise_zoh(&p, &ss.x, 103.0, 0.083).unwrap();
+    println!("CSTR ZOH linearisation at q = 103, Ts = 0.083: Ad = {ad:?}, Bd = {bd:?}");
+    // One sample of the non-linear plant under a small input step, against Bd * dq.
+    let dq = 1e-3;
+    let mut c = Cstr::new(p, 0.083, 103.0).unwrap();
+    c.advance(103.0 + dq);
+    for i in 0..2 {
+        let dx = c.state()[i] - ss.x[i];
+        assert!(
+            (dx - bd[i] * dq).abs() < 1e-3 * (bd[i] * dq).abs(),
+            "Bd[{i}]: {dx} vs {}",
+            bd[i] * dq
+        );
+    }
+    // And a small state offset, against Ad.
+    for col in 0..2 {
+        let mut x = ss.x;
+        let h = [1e-5, 1e-2][col];
+        x[col] += h;
+        c.set_state(x);
+        c.advance(103.0);
+        for row in 0..2 {
+            let dx = c.state()[row] - ss.x[row];
+            assert!(
+                (dx - ad[row][col] * h).abs() < 1e-3 * (ad[row][col] * h).abs() + 1e-9 * h.max(1.0),
+                "Ad[{row}][{col}]"
+            );
+        }
+    }
+}
+
+#[test]
+fn every_builtin_scenario_runs_open_loop_with_its_events() {
+    use plant_process::Scenario;
+    for name in Scenario::builtin_names() {
+        let sc = Scenario::builtin(name).unwrap();
+        let mut plant = sc.plant().unwrap();
+        let y0 = plant.output();
+        let schedule = sc.event_schedule();
+        let mut next = 0;
+        let n = sc.n_samples();
+        for k in 0..n {
+            while next < schedule.len() && schedule[next].0 == k {
+                plant.apply(&schedule[next].1).unwrap();
+                next += 1;
+            }
+            assert!(plant.output().is_finite(), "{name} at sample {k}");
+            if k + 1 < n {
+                plant.advance(sc.u_ss);
+            }
+        }
+        assert_eq!(next, schedule.len(), "{name}: every event applied");
+        if sc.events.is_empty() {
+            assert!(
+                (plant.output() - y0).abs() < 1e-9,
+                "{name}: stays in steady state"
+            );
+        }
+    }
+}

@@ -233,6 +233,28 @@ pub fn steady_state(p: &CstrParams, q: f64) -> Result<CstrSteadyState, String> {
     steady_state_from(p, q, HIGH_TEMPERATURE_GUESS)
 }
 
+/// Exact-ZOH discretisation at sample time `ts` of the CSTR linearised at `(x, q)` (deviation
+/// variables, states `[CA, T]`, input `q`): returns `(Ad, Bd)` with `Ad` row-major. For comparison
+/// with the OF-MPC model printed in spec §7.
+pub fn linearise_zoh(
+    p: &CstrParams,
+    x: &[f64; 2],
+    q: f64,
+    ts: f64,
+) -> Result<([[f64; 2]; 2], [f64; 2]), String> {
+    use nalgebra::{DMatrix, DVector};
+    let (j, jq) = p.jacobian(x, q);
+    let a = DMatrix::from_row_slice(2, 2, &[j[0][0], j[0][1], j[1][0], j[1][1]]);
+    let b = DVector::from_column_slice(&jq);
+    let c = DVector::from_column_slice(&[1.0, 0.0]);
+    let ss = super::linear::StateSpace::new(a, b, c)?;
+    let (ad, bd) = ss.zoh(ts)?;
+    Ok((
+        [[ad[(0, 0)], ad[(0, 1)]], [ad[(1, 0)], ad[(1, 1)]]],
+        [bd[0], bd[1]],
+    ))
+}
+
 /// The CSTR plant (model `cstr`).
 #[derive(Debug, Clone)]
 pub struct Cstr {
