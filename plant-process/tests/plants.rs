@@ -450,6 +450,7 @@ fn cstr_gain_dca_dq_is_positive() {
 }
 
 #[test]
+#[allow(clippy::needless_range_loop)] // parallel indexing of state, Ad and Bd reads best
 fn cstr_linearisation_matches_small_step_simulation() {
     let p = CstrParams::default();
     let ss = plants::cstr::steady_state(&p, 103.0).unwrap();
