@@ -11,4 +11,6 @@ pub mod plants;
 pub mod scenario;
 
 pub use plant::{build_plant, Plant, PlantError, PlantEvent};
-pub use scenario::{Limits, Scenario, ScenarioError};
+pub use scenario::{
+    CstrParams, Limits, PlantSpec, Scenario, ScenarioError, ScheduledEvent, SetpointStep,
+};
