@@ -71,7 +71,7 @@ impl Dopri5 {
 
     /// Integrate `x' = f(x)` over `span > 0` in place.
     pub fn integrate<const N: usize, F: FnMut(&[f64; N]) -> [f64; N]>(&mut self, mut f: F, x: &mut [f64; N], span: f64) {
-        if !(span > 0.0) {
+        if span.is_nan() || span <= 0.0 {
             return;
         }
         let h_min = span * 1e-12;
