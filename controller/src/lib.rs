@@ -7,6 +7,9 @@
 //! - [`madrpc`]: both blocks behind one deterministic [`Controller::step`];
 //! - [`config`]: configuration and start-up validation, spec §2;
 //! - [`sim`], [`trace`], [`metrics`]: the in-process closed loop and what it reports (spec §8).
+// `!(a <= b)` is deliberate throughout: it is also true when a value is NaN, which must be refused.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod config;
 pub mod control;
 pub mod factory;

@@ -275,6 +275,7 @@ impl Controller for Madrpc {
 }
 
 #[cfg(test)]
+#[allow(clippy::needless_range_loop)]
 mod tests {
     use super::*;
     use crate::predictive::{ClarabelBackend, ClarabelSettings, QpBudget, QpStructure};
