@@ -1,0 +1,895 @@
+//! Dense Goldfarb–Idnani dual active-set QP backend.
+//!
+//! Solves
+//!
+//! ```text
+//! minimise   1/2 z' H z + q' z
+//! subject to A_ineq z <= b_ineq,   A_eq z = b_eq
+//! ```
+//!
+//! with the dual method of Goldfarb & Idnani (1983), the algorithm behind `quadprog` and
+//! `eiquadprog`. `H = L L'` is factorised once at construction and `J0 = L^{-T}` is kept. The
+//! solver maintains `J = L^{-T} Q` and the upper-triangular `R` of the QR factorisation
+//! `L^{-1} N = Q [R; 0]` of the active constraint normals `N`; constraints are added and dropped
+//! with Givens (Householder 2x2 reflection) updates of `J` and `R`.
+//!
+//! # Internal conventions
+//!
+//! Every row is normalised to unit Euclidean norm at construction and turned into the
+//! "`n'z >= r`" form used by the dual method: an inequality `a'z <= b` becomes
+//! `(-a/|a|)'z >= -b/|a|`, an equality `a'z = b` becomes `(a/|a|)'z = b/|a|`. Constraint
+//! index `k < m_ineq` is inequality `k`, `k >= m_ineq` is equality `k - m_ineq`. The
+//! normalisation makes the feasibility tolerance a distance in `z`-space and the
+//! linear-dependence test scale-free; multipliers are mapped back to the caller's rows.
+//!
+//! # Memory layout
+//!
+//! * constraint normals: row-major, one contiguous `n`-slice per constraint (the violation scan
+//!   and `d = J'n` are contiguous dot products),
+//! * `J`, `R`: column-major, so `z = J2 d2`, the Givens updates of `J` and the back-substitution
+//!   with `R` all run over contiguous columns.
+//!
+//! All buffers are allocated in [`DenseActiveSet::new`]; [`QpBackend::solve`] never allocates.
+//!
+//! # Warm start
+//!
+//! The dual method starts from the unconstrained minimiser, so the primal `warm` point of
+//! [`QpBackend::solve`] is **ignored**. Instead (when [`ActiveSetSettings::warm_start`] is on)
+//! the active set of the last `Optimal` solve is re-used: after the equalities, each of those
+//! inequalities is tentatively added in its old order as if it were an equality; it is kept only
+//! if it is linearly independent of the constraints already active, currently violated or
+//! tight, and the step keeps every inequality multiplier non-negative (the dual-feasibility
+//! invariant of the method). Otherwise it is skipped. The ordinary GI iterations then continue
+//! from that dual-feasible pair, so the result is the exact optimum either way. If the warm
+//! attempt ends in a numerical error, the solve is restarted cold once.
+
+use super::backend::{QpBackend, QpBudget, QpReport, QpSetupError, QpStatus, QpStructure};
+use std::time::Instant;
+
+const NAME: &str = "active_set";
+
+/// Settings of [`DenseActiveSet`]. Build with `ActiveSetSettings::default().with_…(…)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ActiveSetSettings {
+    /// Primal feasibility tolerance. Row `i` counts as satisfied when
+    /// `(a_i'z - b_i)/|a_i| <= feas_tol * (1 + |b_i|/|a_i|)` (inequalities; `|…|` for
+    /// equalities), i.e. a distance in `z`-space, relative to the row's offset.
+    /// Default `1e-9`.
+    pub feas_tol: f64,
+    /// Linear-dependence tolerance: a constraint is treated as linearly dependent on the
+    /// active ones when the part of `L^{-1} n` orthogonal to the active normals is shorter than
+    /// `lin_dep_tol * |L^{-1} n|` (the sine of the angle, in the metric of `H`). The effective
+    /// value is raised to `10 n eps sqrt(cond(H))` (estimate) when that is larger.
+    /// Default `1e-10`.
+    pub lin_dep_tol: f64,
+    /// Iteration cap (one iteration = one constraint added or dropped). `None` means
+    /// `10 * (n + m_ineq + m_eq)`. The cap actually used is the smaller of this and
+    /// [`QpBudget::max_iter`]. Default `None`.
+    pub max_iter: Option<u32>,
+    /// Re-use the active set of the last optimal solve. Default `true`.
+    pub warm_start: bool,
+    /// When a deadline is given, `Instant::now()` is read every this many iterations (and at
+    /// the start). Default `4`.
+    pub time_check_every: u32,
+}
+
+impl Default for ActiveSetSettings {
+    fn default() -> Self {
+        Self {
+            feas_tol: 1e-9,
+            lin_dep_tol: 1e-10,
+            max_iter: None,
+            warm_start: true,
+            time_check_every: 4,
+        }
+    }
+}
+
+impl ActiveSetSettings {
+    /// Set [`ActiveSetSettings::feas_tol`].
+    pub fn with_feas_tol(mut self, tol: f64) -> Self {
+        self.feas_tol = tol;
+        self
+    }
+    /// Set [`ActiveSetSettings::lin_dep_tol`].
+    pub fn with_lin_dep_tol(mut self, tol: f64) -> Self {
+        self.lin_dep_tol = tol;
+        self
+    }
+    /// Set [`ActiveSetSettings::max_iter`].
+    pub fn with_max_iter(mut self, max_iter: u32) -> Self {
+        self.max_iter = Some(max_iter);
+        self
+    }
+    /// Set [`ActiveSetSettings::warm_start`].
+    pub fn with_warm_start(mut self, on: bool) -> Self {
+        self.warm_start = on;
+        self
+    }
+    /// Set [`ActiveSetSettings::time_check_every`] (values below 1 are treated as 1).
+    pub fn with_time_check_every(mut self, every: u32) -> Self {
+        self.time_check_every = every.max(1);
+        self
+    }
+}
+
+/// Why the inner solve stopped early.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Stop {
+    Infeasible,
+    IterationLimit,
+    TimeLimit,
+    Numerical,
+}
+
+impl Stop {
+    fn status(self) -> QpStatus {
+        match self {
+            Stop::Infeasible => QpStatus::Infeasible,
+            Stop::IterationLimit => QpStatus::IterationLimit,
+            Stop::TimeLimit => QpStatus::TimeLimit,
+            Stop::Numerical => QpStatus::NumericalError,
+        }
+    }
+}
+
+/// Per-solve work counters and limits.
+struct Counter {
+    iters: u32,
+    limit: u32,
+    deadline: Option<Instant>,
+    every: u32,
+    since_check: u32,
+}
+
+impl Counter {
+    /// Called before every add/drop.
+    #[inline]
+    fn tick(&mut self) -> Result<(), Stop> {
+        if self.iters >= self.limit {
+            return Err(Stop::IterationLimit);
+        }
+        if let Some(deadline) = self.deadline {
+            self.since_check += 1;
+            if self.since_check >= self.every {
+                self.since_check = 0;
+                if Instant::now() >= deadline {
+                    return Err(Stop::TimeLimit);
+                }
+            }
+        }
+        self.iters += 1;
+        Ok(())
+    }
+}
+
+/// Dense Goldfarb–Idnani dual active-set solver (see the module docs).
+#[derive(Debug, Clone)]
+pub struct DenseActiveSet {
+    n: usize,
+    mi: usize,
+    me: usize,
+    settings: ActiveSetSettings,
+    lin_dep_tol: f64,
+    default_max_iter: u32,
+    /// `H`, row-major `n x n` (symmetrised).
+    h: Vec<f64>,
+    /// Normalised normals in `>=` form, row-major `(mi + me) x n`.
+    nrm: Vec<f64>,
+    /// `1 / |a_k|` of the original rows (`0` for all-zero rows).
+    inv_norm: Vec<f64>,
+    /// `L^{-T}`, column-major.
+    j0: Vec<f64>,
+
+    // ---- work buffers (reset every solve) ----
+    /// `J = L^{-T} Q`, column-major.
+    j: Vec<f64>,
+    /// Upper-triangular `R`, column-major `n x n`.
+    r: Vec<f64>,
+    x: Vec<f64>,
+    d: Vec<f64>,
+    zd: Vec<f64>,
+    rd: Vec<f64>,
+    /// Multipliers of the active constraints in `>=` form (position `iq` = pending one).
+    u: Vec<f64>,
+    /// Active constraint indices (position `iq` = pending one).
+    act: Vec<usize>,
+    iq: usize,
+    /// Normalised right-hand sides, `mi + me`.
+    rhs: Vec<f64>,
+    /// Per-row feasibility tolerance, `mi + me`.
+    tol: Vec<f64>,
+    is_active: Vec<bool>,
+
+    // ---- results of the last solve ----
+    out_active: Vec<usize>,
+    out_active_len: usize,
+    lam_ineq: Vec<f64>,
+    nu_eq: Vec<f64>,
+    /// Active inequalities of the last *optimal* solve, in the order they were added.
+    warm_set: Vec<usize>,
+    warm_len: usize,
+}
+
+fn setup_err(message: impl Into<String>) -> QpSetupError {
+    QpSetupError::Setup {
+        backend: NAME,
+        message: message.into(),
+    }
+}
+
+#[inline]
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0f64; 4];
+    let mut ca = a.chunks_exact(4);
+    let mut cb = b.chunks_exact(4);
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        acc[0] += x[0] * y[0];
+        acc[1] += x[1] * y[1];
+        acc[2] += x[2] * y[2];
+        acc[3] += x[3] * y[3];
+    }
+    let mut tail = 0.0;
+    for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
+        tail += x * y;
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+}
+
+#[inline]
+fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
+    for (yi, xi) in y.iter_mut().zip(x) {
+        *yi += alpha * xi;
+    }
+}
+
+/// Apply the 2x2 reflection `[c s; s -c]` to the pair of slices `(a, b)`.
+#[inline]
+fn reflect(c: f64, s: f64, a: &mut [f64], b: &mut [f64]) {
+    for (ai, bi) in a.iter_mut().zip(b.iter_mut()) {
+        let (t1, t2) = (*ai, *bi);
+        *ai = c * t1 + s * t2;
+        *bi = s * t1 - c * t2;
+    }
+}
+
+impl DenseActiveSet {
+    /// Build the solver: checks dimensions and finiteness, factorises `H` (must be symmetric
+    /// positive definite), normalises the rows and allocates every work buffer.
+    pub fn new(structure: &QpStructure, settings: ActiveSetSettings) -> Result<Self, QpSetupError> {
+        let n = structure.n();
+        let mi = structure.m_ineq();
+        let me = structure.m_eq();
+        if n == 0 {
+            return Err(setup_err("no decision variables"));
+        }
+        if structure.h.ncols() != n {
+            return Err(setup_err(format!(
+                "H is {}x{}, not square",
+                n,
+                structure.h.ncols()
+            )));
+        }
+        if structure.a_ineq.ncols() != n && mi > 0 {
+            return Err(setup_err(format!(
+                "A_ineq has {} columns, expected {n}",
+                structure.a_ineq.ncols()
+            )));
+        }
+        if structure.a_eq.ncols() != n && me > 0 {
+            return Err(setup_err(format!(
+                "A_eq has {} columns, expected {n}",
+                structure.a_eq.ncols()
+            )));
+        }
+        if structure.h.iter().any(|v| !v.is_finite())
+            || structure.a_ineq.iter().any(|v| !v.is_finite())
+            || structure.a_eq.iter().any(|v| !v.is_finite())
+        {
+            return Err(setup_err("non-finite entry in H, A_ineq or A_eq"));
+        }
+        if !(settings.feas_tol.is_finite() && settings.feas_tol > 0.0)
+            || !(settings.lin_dep_tol.is_finite() && settings.lin_dep_tol > 0.0)
+        {
+            return Err(setup_err("tolerances must be positive and finite"));
+        }
+        let hmax = structure.h.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let hs = (&structure.h + structure.h.transpose()) * 0.5;
+        let asym = (&structure.h - &hs)
+            .iter()
+            .fold(0.0f64, |m, v| m.max(v.abs()));
+        if asym > 1e-10 * hmax.max(f64::MIN_POSITIVE) {
+            return Err(setup_err("H is not symmetric"));
+        }
+        let chol = hs
+            .clone()
+            .cholesky()
+            .ok_or_else(|| setup_err("H is not positive definite"))?;
+        let l = chol.l();
+        let (mut dmin, mut dmax) = (f64::INFINITY, 0.0f64);
+        for i in 0..n {
+            dmin = dmin.min(l[(i, i)]);
+            dmax = dmax.max(l[(i, i)]);
+        }
+        if !(dmin > 0.0 && dmin.is_finite() && dmax.is_finite()) {
+            return Err(setup_err("H is not (numerically) positive definite"));
+        }
+        // L^{-T} = (L^{-1})': solve L X = I.
+        let linv = l
+            .solve_lower_triangular(&nalgebra::DMatrix::identity(n, n))
+            .ok_or_else(|| setup_err("Cholesky factor is singular"))?;
+        let mut j0 = vec![0.0; n * n];
+        for c in 0..n {
+            for rr in 0..n {
+                // J0[rr, c] = (L^{-1})[c, rr]
+                j0[c * n + rr] = linv[(c, rr)];
+            }
+        }
+        if j0.iter().any(|v| !v.is_finite()) {
+            return Err(setup_err("H is too ill-conditioned"));
+        }
+        let cond_sqrt = dmax / dmin; // lower bound of sqrt(cond(H))
+        let lin_dep_tol = settings
+            .lin_dep_tol
+            .max(10.0 * n as f64 * f64::EPSILON * cond_sqrt);
+
+        let mut h = vec![0.0; n * n];
+        for rr in 0..n {
+            for c in 0..n {
+                h[rr * n + c] = hs[(rr, c)];
+            }
+        }
+        let mt = mi + me;
+        let mut nrm = vec![0.0; mt * n];
+        let mut inv_norm = vec![0.0; mt];
+        for k in 0..mt {
+            let (row, sign) = if k < mi {
+                (structure.a_ineq.row(k).clone_owned(), -1.0)
+            } else {
+                (structure.a_eq.row(k - mi).clone_owned(), 1.0)
+            };
+            let norm = row.norm();
+            if norm > 0.0 && norm.is_finite() {
+                inv_norm[k] = 1.0 / norm;
+                for c in 0..n {
+                    nrm[k * n + c] = sign * row[c] / norm;
+                }
+            }
+        }
+        let total = (n + mt) as u64 * 10;
+        let default_max_iter = total.min(u32::MAX as u64) as u32;
+        Ok(Self {
+            n,
+            mi,
+            me,
+            settings,
+            lin_dep_tol,
+            default_max_iter,
+            h,
+            nrm,
+            inv_norm,
+            j: j0.clone(),
+            j0,
+            r: vec![0.0; n * n],
+            x: vec![0.0; n],
+            d: vec![0.0; n],
+            zd: vec![0.0; n],
+            rd: vec![0.0; n + 1],
+            u: vec![0.0; n + 1],
+            act: vec![0; n + 1],
+            iq: 0,
+            rhs: vec![0.0; mt],
+            tol: vec![0.0; mt],
+            is_active: vec![false; mi],
+            out_active: vec![0; n],
+            out_active_len: 0,
+            lam_ineq: vec![0.0; mi],
+            nu_eq: vec![0.0; me],
+            warm_set: vec![0; n],
+            warm_len: 0,
+        })
+    }
+
+    /// The settings this solver was built with.
+    pub fn settings(&self) -> &ActiveSetSettings {
+        &self.settings
+    }
+
+    /// Indices of the inequality rows active at the end of the last solve (in the order they
+    /// were added). Meaningful after an `Optimal` solve.
+    pub fn active_set(&self) -> &[usize] {
+        &self.out_active[..self.out_active_len]
+    }
+
+    /// Multipliers `λ >= 0` of the inequality rows of the last solve (length `m_ineq`, zero for
+    /// inactive rows), in the convention `H z + q + A_ineq' λ + A_eq' ν = 0`.
+    pub fn multipliers_ineq(&self) -> &[f64] {
+        &self.lam_ineq
+    }
+
+    /// Multipliers `ν` of the equality rows of the last solve (length `m_eq`), in the
+    /// convention `H z + q + A_ineq' λ + A_eq' ν = 0`.
+    pub fn multipliers_eq(&self) -> &[f64] {
+        &self.nu_eq
+    }
+
+    /// Forget the remembered active set (the next solve starts cold).
+    pub fn reset_warm_start(&mut self) {
+        self.warm_len = 0;
+    }
+
+    #[inline]
+    fn row(&self, k: usize) -> &[f64] {
+        &self.nrm[k * self.n..(k + 1) * self.n]
+    }
+
+    /// `d = J' n_k`, `zd = J2 d2`, `rd = R^{-1} d1`. Returns `(|d2|, |d|)`.
+    fn directions(&mut self, k: usize) -> (f64, f64) {
+        let n = self.n;
+        let iq = self.iq;
+        let np = &self.nrm[k * n..(k + 1) * n];
+        let mut dd = 0.0;
+        let mut d2 = 0.0;
+        for c in 0..n {
+            let v = dot(&self.j[c * n..(c + 1) * n], np);
+            self.d[c] = v;
+            dd += v * v;
+            if c >= iq {
+                d2 += v * v;
+            }
+        }
+        // zd = sum_{c >= iq} d[c] J[:, c]
+        self.zd.fill(0.0);
+        for c in iq..n {
+            axpy(self.d[c], &self.j[c * n..(c + 1) * n], &mut self.zd);
+        }
+        // R rd = d[0..iq], column-oriented back substitution.
+        self.rd[..iq].copy_from_slice(&self.d[..iq]);
+        for c in (0..iq).rev() {
+            let col = &self.r[c * n..c * n + c + 1];
+            let v = self.rd[c] / col[c];
+            self.rd[c] = v;
+            if v != 0.0 {
+                for (ri, &rc) in self.rd[..c].iter_mut().zip(&col[..c]) {
+                    *ri -= rc * v;
+                }
+            }
+        }
+        (d2.sqrt(), dd.sqrt())
+    }
+
+    /// Append the pending constraint (already in `act[iq]`) to the factorisation, using `d`
+    /// from the last [`Self::directions`] call.
+    fn add_constraint(&mut self) -> Result<(), Stop> {
+        let n = self.n;
+        let iq = self.iq;
+        for jj in (iq + 1..n).rev() {
+            let (a, b) = (self.d[jj - 1], self.d[jj]);
+            if b == 0.0 {
+                continue;
+            }
+            let hyp = a.hypot(b);
+            let (c, s) = (a / hyp, b / hyp);
+            self.d[jj - 1] = hyp;
+            self.d[jj] = 0.0;
+            let (left, right) = self.j.split_at_mut(jj * n);
+            reflect(c, s, &mut left[(jj - 1) * n..], &mut right[..n]);
+        }
+        let diag = self.d[iq];
+        if !(diag.abs() > 0.0) || !diag.is_finite() {
+            return Err(Stop::Numerical);
+        }
+        self.r[iq * n..iq * n + iq + 1].copy_from_slice(&self.d[..iq + 1]);
+        self.iq += 1;
+        if self.act[iq] < self.mi {
+            self.is_active[self.act[iq]] = true;
+        }
+        Ok(())
+    }
+
+    /// Remove the active constraint at position `pos` (< iq); the pending entry at `iq` moves
+    /// down with the others.
+    fn drop_constraint(&mut self, pos: usize) {
+        let n = self.n;
+        let iq = self.iq;
+        let k = self.act[pos];
+        if k < self.mi {
+            self.is_active[k] = false;
+        }
+        for i in pos..iq {
+            self.act[i] = self.act[i + 1];
+            self.u[i] = self.u[i + 1];
+        }
+        for c in pos..iq - 1 {
+            self.r.copy_within((c + 1) * n..(c + 2) * n, c * n);
+        }
+        self.r[(iq - 1) * n..iq * n].fill(0.0);
+        self.iq -= 1;
+        let iq = self.iq;
+        // Restore triangularity: column c in pos..iq has a sub-diagonal entry R[c+1, c].
+        for c in pos..iq {
+            let a = self.r[c * n + c];
+            let b = self.r[c * n + c + 1];
+            if b == 0.0 {
+                continue;
+            }
+            let hyp = a.hypot(b);
+            let (cc, ss) = (a / hyp, b / hyp);
+            self.r[c * n + c] = hyp;
+            self.r[c * n + c + 1] = 0.0;
+            for col in c + 1..iq {
+                let base = col * n;
+                let (t1, t2) = (self.r[base + c], self.r[base + c + 1]);
+                self.r[base + c] = cc * t1 + ss * t2;
+                self.r[base + c + 1] = ss * t1 - cc * t2;
+            }
+            let (left, right) = self.j.split_at_mut((c + 1) * n);
+            reflect(cc, ss, &mut left[c * n..], &mut right[..n]);
+        }
+    }
+
+    /// Primal/dual step of length `t` along the current directions for the pending constraint.
+    #[inline]
+    fn step(&mut self, t: f64, primal: bool) {
+        let iq = self.iq;
+        if primal {
+            axpy(t, &self.zd, &mut self.x);
+        }
+        for p in 0..iq {
+            let v = self.u[p] - t * self.rd[p];
+            self.u[p] = if self.act[p] < self.mi { v.max(0.0) } else { v };
+        }
+        self.u[iq] += t;
+    }
+
+    /// Smallest ratio `u_p / rd_p` over active inequalities with `rd_p > 0`.
+    fn partial_step(&self) -> (f64, usize) {
+        let mut t1 = f64::INFINITY;
+        let mut pos = usize::MAX;
+        for p in 0..self.iq {
+            if self.act[p] < self.mi && self.rd[p] > 0.0 {
+                let ratio = self.u[p] / self.rd[p];
+                if ratio < t1 {
+                    t1 = ratio;
+                    pos = p;
+                }
+            }
+        }
+        (t1, pos)
+    }
+
+    #[inline]
+    fn slack(&self, k: usize) -> f64 {
+        dot(self.row(k), &self.x) - self.rhs[k]
+    }
+
+    fn x_finite(&self) -> bool {
+        self.x.iter().all(|v| v.is_finite())
+    }
+
+    /// One complete GI run. On success the optimum is in `self.x` / `self.u` / `self.act`.
+    fn run(&mut self, q: &[f64], warm: bool, ctr: &mut Counter) -> Result<(), Stop> {
+        let n = self.n;
+        let mi = self.mi;
+        // Reset factorisation.
+        self.j.copy_from_slice(&self.j0);
+        self.r.fill(0.0);
+        self.is_active.fill(false);
+        self.iq = 0;
+        // Unconstrained minimiser x = -J0 J0' q.
+        for c in 0..n {
+            self.d[c] = dot(&self.j0[c * n..(c + 1) * n], q);
+        }
+        self.x.fill(0.0);
+        for c in 0..n {
+            axpy(-self.d[c], &self.j0[c * n..(c + 1) * n], &mut self.x);
+        }
+        if !self.x_finite() {
+            return Err(Stop::Numerical);
+        }
+
+        // Equalities first.
+        for k in mi..mi + self.me {
+            let s = self.slack(k);
+            if self.inv_norm[k] == 0.0 {
+                // 0 = b: checked up front.
+                continue;
+            }
+            let (nd2, nd) = self.directions(k);
+            if !(nd2 > self.lin_dep_tol * nd) {
+                if !nd2.is_finite() || !nd.is_finite() {
+                    return Err(Stop::Numerical);
+                }
+                // Dependent on the previous equalities: consistent or infeasible.
+                if s.abs() > self.tol[k] {
+                    return Err(Stop::Infeasible);
+                }
+                continue;
+            }
+            ctr.tick()?;
+            let t2 = -s / (nd2 * nd2);
+            if !t2.is_finite() {
+                return Err(Stop::Numerical);
+            }
+            self.act[self.iq] = k;
+            self.u[self.iq] = 0.0;
+            self.step(t2, true);
+            self.add_constraint()?;
+        }
+
+        // Warm start: re-add the previous optimal active set where dual feasibility allows.
+        if warm {
+            for w in 0..self.warm_len {
+                let k = self.warm_set[w];
+                if k >= mi || self.is_active[k] || self.inv_norm[k] == 0.0 || self.iq >= n {
+                    continue;
+                }
+                let s = self.slack(k);
+                if s > 0.0 {
+                    continue; // strictly satisfied: would need a negative multiplier
+                }
+                let (nd2, nd) = self.directions(k);
+                if !(nd2 > self.lin_dep_tol * nd) {
+                    continue;
+                }
+                let t2 = -s / (nd2 * nd2);
+                if !t2.is_finite() {
+                    return Err(Stop::Numerical);
+                }
+                let mut ok = true;
+                for p in 0..self.iq {
+                    if self.act[p] < mi && self.u[p] - t2 * self.rd[p] < 0.0 {
+                        ok = false;
+                        break;
+                    }
+                }
+                if !ok {
+                    continue;
+                }
+                ctr.tick()?;
+                self.act[self.iq] = k;
+                self.u[self.iq] = 0.0;
+                self.step(t2, true);
+                self.add_constraint()?;
+            }
+            if !self.x_finite() {
+                return Err(Stop::Numerical);
+            }
+        }
+
+        loop {
+            // Step 1: most violated inequality (normalised violation).
+            let mut best = 0.0;
+            let mut ip = usize::MAX;
+            for k in 0..mi {
+                if self.is_active[k] {
+                    continue;
+                }
+                let s = self.slack(k);
+                if s.is_nan() {
+                    return Err(Stop::Numerical);
+                }
+                if s < -self.tol[k] && s < best {
+                    best = s;
+                    ip = k;
+                }
+            }
+            if ip == usize::MAX {
+                return Ok(());
+            }
+            if self.inv_norm[ip] == 0.0 {
+                return Err(Stop::Infeasible); // 0 <= b with b < 0 (normally caught up front)
+            }
+            let mut s_ip = best;
+            self.act[self.iq] = ip;
+            self.u[self.iq] = 0.0;
+            // Step 2: add ip, dropping constraints as needed.
+            loop {
+                let (nd2, nd) = self.directions(ip);
+                if !nd.is_finite() || !nd2.is_finite() {
+                    return Err(Stop::Numerical);
+                }
+                let (t1, pos) = self.partial_step();
+                let dependent = !(nd2 > self.lin_dep_tol * nd) || self.iq >= n;
+                let t2 = if dependent {
+                    f64::INFINITY
+                } else {
+                    // Clamped: roundoff after partial steps may leave s_ip marginally >= 0;
+                    // then the constraint is added with a zero-length primal step.
+                    (-s_ip / (nd2 * nd2)).max(0.0)
+                };
+                if t2.is_nan() || t1.is_nan() {
+                    return Err(Stop::Numerical);
+                }
+                if t1 == f64::INFINITY && t2 == f64::INFINITY {
+                    return Err(Stop::Infeasible);
+                }
+                ctr.tick()?;
+                if t2 == f64::INFINITY {
+                    // Dual step only, then drop the blocking constraint.
+                    self.step(t1, false);
+                    self.drop_constraint(pos);
+                    continue;
+                }
+                if t2 <= t1 {
+                    self.step(t2, true);
+                    if !self.x_finite() {
+                        return Err(Stop::Numerical);
+                    }
+                    self.add_constraint()?;
+                    break;
+                }
+                self.step(t1, true);
+                if !self.x_finite() {
+                    return Err(Stop::Numerical);
+                }
+                self.drop_constraint(pos);
+                s_ip = self.slack(ip);
+                if s_ip.is_nan() {
+                    return Err(Stop::Numerical);
+                }
+            }
+        }
+    }
+
+    fn write_results(&mut self, z: &mut [f64]) {
+        self.lam_ineq.fill(0.0);
+        self.nu_eq.fill(0.0);
+        self.out_active_len = 0;
+        for p in 0..self.iq {
+            let k = self.act[p];
+            if k < self.mi {
+                self.lam_ineq[k] = self.u[p] * self.inv_norm[k];
+                self.out_active[self.out_active_len] = k;
+                self.out_active_len += 1;
+            } else {
+                self.nu_eq[k - self.mi] = -self.u[p] * self.inv_norm[k];
+            }
+        }
+        z.copy_from_slice(&self.x);
+    }
+
+    fn objective(&self, q: &[f64]) -> f64 {
+        let n = self.n;
+        let mut f = 0.0;
+        for i in 0..n {
+            f += self.x[i] * (0.5 * dot(&self.h[i * n..(i + 1) * n], &self.x) + q[i]);
+        }
+        f
+    }
+
+    fn clear_results(&mut self) {
+        self.lam_ineq.fill(0.0);
+        self.nu_eq.fill(0.0);
+        self.out_active_len = 0;
+    }
+}
+
+impl QpBackend for DenseActiveSet {
+    fn name(&self) -> &'static str {
+        NAME
+    }
+
+    /// Solve with new `q`, `b_ineq`, `b_eq`. `warm` (a primal point) is ignored — see the module
+    /// docs for how the previous active set is reused instead. On `IterationLimit` /
+    /// `TimeLimit` `z` receives the last (dual-feasible, generally primal-infeasible) iterate;
+    /// on `Infeasible` / `NumericalError` it is left unchanged.
+    fn solve(
+        &mut self,
+        q: &[f64],
+        b_ineq: &[f64],
+        b_eq: &[f64],
+        _warm: Option<&[f64]>,
+        budget: QpBudget,
+        z: &mut [f64],
+    ) -> QpReport {
+        let n = self.n;
+        let mi = self.mi;
+        let fail = |status| QpReport {
+            status,
+            iterations: 0,
+            objective: f64::NAN,
+        };
+        self.clear_results();
+        if q.len() != n || b_ineq.len() != mi || b_eq.len() != self.me || z.len() != n {
+            return fail(QpStatus::NumericalError);
+        }
+        if q.iter().chain(b_eq).any(|v| !v.is_finite()) || b_ineq.iter().any(|v| v.is_nan()) {
+            return fail(QpStatus::NumericalError);
+        }
+        // b_ineq = +inf rows are allowed (never active); -inf is infeasible.
+        let ft = self.settings.feas_tol;
+        for k in 0..mi {
+            let b = b_ineq[k];
+            if self.inv_norm[k] == 0.0 {
+                if b < -ft * (1.0 + b.abs()) {
+                    return fail(QpStatus::Infeasible);
+                }
+                self.rhs[k] = 0.0;
+                self.tol[k] = f64::INFINITY;
+                continue;
+            }
+            if b == f64::NEG_INFINITY {
+                return fail(QpStatus::Infeasible);
+            }
+            let r = -b * self.inv_norm[k];
+            self.rhs[k] = r;
+            self.tol[k] = ft * (1.0 + r.abs());
+        }
+        for e in 0..self.me {
+            let k = mi + e;
+            let b = b_eq[e];
+            if self.inv_norm[k] == 0.0 {
+                if b.abs() > ft * (1.0 + b.abs()) {
+                    return fail(QpStatus::Infeasible);
+                }
+                self.rhs[k] = 0.0;
+                self.tol[k] = f64::INFINITY;
+                continue;
+            }
+            let r = b * self.inv_norm[k];
+            self.rhs[k] = r;
+            self.tol[k] = ft * (1.0 + r.abs());
+        }
+
+        let limit = self
+            .settings
+            .max_iter
+            .unwrap_or(self.default_max_iter)
+            .min(budget.max_iter);
+        let mut ctr = Counter {
+            iters: 0,
+            limit,
+            deadline: budget.deadline,
+            every: self.settings.time_check_every.max(1),
+            since_check: 0,
+        };
+        if let Some(deadline) = budget.deadline {
+            if Instant::now() >= deadline {
+                return fail(QpStatus::TimeLimit);
+            }
+        }
+        let warm = self.settings.warm_start && self.warm_len > 0;
+        let mut res = self.run(q, warm, &mut ctr);
+        if warm && res == Err(Stop::Numerical) {
+            res = self.run(q, false, &mut ctr);
+        }
+        let iterations = ctr.iters;
+        match res {
+            Ok(()) => {
+                if !self.x_finite() || self.u[..self.iq].iter().any(|v| !v.is_finite()) {
+                    return QpReport {
+                        status: QpStatus::NumericalError,
+                        iterations,
+                        objective: f64::NAN,
+                    };
+                }
+                self.write_results(z);
+                self.warm_len = 0;
+                for p in 0..self.iq {
+                    if self.act[p] < mi {
+                        self.warm_set[self.warm_len] = self.act[p];
+                        self.warm_len += 1;
+                    }
+                }
+                QpReport {
+                    status: QpStatus::Optimal,
+                    iterations,
+                    objective: self.objective(q),
+                }
+            }
+            Err(stop) => {
+                if matches!(stop, Stop::IterationLimit | Stop::TimeLimit) && self.x_finite() {
+                    z.copy_from_slice(&self.x);
+                }
+                QpReport {
+                    status: stop.status(),
+                    iterations,
+                    objective: f64::NAN,
+                }
+            }
+        }
+    }
+}
