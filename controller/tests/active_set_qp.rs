@@ -2,6 +2,8 @@
 //! Clarabel (an interior-point solver, independent code), degenerate / infeasible cases,
 //! budgets, warm start.
 
+#![allow(clippy::needless_range_loop)] // index loops read like the maths here
+
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus, ZeroConeT,
@@ -75,7 +77,7 @@ fn random_spd(rng: &mut Rng, n: usize, spread: f64) -> DMatrix<f64> {
 /// equality rows are mixed in.
 fn random_problem(seed: u64, n: usize, mi: usize, me: usize, degenerate: bool) -> Problem {
     let mut rng = Rng(seed);
-    let h = random_spd(&mut rng, n, if seed % 3 == 0 { 1.5 } else { 0.0 });
+    let h = random_spd(&mut rng, n, if seed.is_multiple_of(3) { 1.5 } else { 0.0 });
     let z0: Vec<f64> = (0..n).map(|_| rng.sym()).collect();
     let z0v = DVector::from_vec(z0.clone());
     let mut a = DMatrix::from_fn(mi, n, |_, _| rng.sym());

@@ -290,9 +290,8 @@ impl DenseActiveSet {
         {
             return Err(setup_err("non-finite entry in H, A_ineq or A_eq"));
         }
-        if !(settings.feas_tol.is_finite() && settings.feas_tol > 0.0)
-            || !(settings.lin_dep_tol.is_finite() && settings.lin_dep_tol > 0.0)
-        {
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if !positive(settings.feas_tol) || !positive(settings.lin_dep_tol) {
             return Err(setup_err("tolerances must be positive and finite"));
         }
         let hmax = structure.h.iter().fold(0.0f64, |m, v| m.max(v.abs()));
@@ -478,7 +477,7 @@ impl DenseActiveSet {
             reflect(c, s, &mut left[(jj - 1) * n..], &mut right[..n]);
         }
         let diag = self.d[iq];
-        if !(diag.abs() > 0.0) || !diag.is_finite() {
+        if diag == 0.0 || !diag.is_finite() {
             return Err(Stop::Numerical);
         }
         self.r[iq * n..iq * n + iq + 1].copy_from_slice(&self.d[..iq + 1]);
@@ -560,6 +559,12 @@ impl DenseActiveSet {
         (t1, pos)
     }
 
+    /// Linear-independence test on the output of [`Self::directions`] (false for NaN).
+    #[inline]
+    fn independent(&self, nd2: f64, nd: f64) -> bool {
+        nd2 > self.lin_dep_tol * nd
+    }
+
     #[inline]
     fn slack(&self, k: usize) -> f64 {
         dot(self.row(k), &self.x) - self.rhs[k]
@@ -598,7 +603,7 @@ impl DenseActiveSet {
                 continue;
             }
             let (nd2, nd) = self.directions(k);
-            if !(nd2 > self.lin_dep_tol * nd) {
+            if !self.independent(nd2, nd) {
                 if !nd2.is_finite() || !nd.is_finite() {
                     return Err(Stop::Numerical);
                 }
@@ -631,7 +636,7 @@ impl DenseActiveSet {
                     continue; // strictly satisfied: would need a negative multiplier
                 }
                 let (nd2, nd) = self.directions(k);
-                if !(nd2 > self.lin_dep_tol * nd) {
+                if !self.independent(nd2, nd) {
                     continue;
                 }
                 let t2 = -s / (nd2 * nd2);
@@ -692,7 +697,7 @@ impl DenseActiveSet {
                     return Err(Stop::Numerical);
                 }
                 let (t1, pos) = self.partial_step();
-                let dependent = !(nd2 > self.lin_dep_tol * nd) || self.iq >= n;
+                let dependent = !self.independent(nd2, nd) || self.iq >= n;
                 let t2 = if dependent {
                     f64::INFINITY
                 } else {
@@ -754,8 +759,8 @@ impl DenseActiveSet {
     fn objective(&self, q: &[f64]) -> f64 {
         let n = self.n;
         let mut f = 0.0;
-        for i in 0..n {
-            f += self.x[i] * (0.5 * dot(&self.h[i * n..(i + 1) * n], &self.x) + q[i]);
+        for (i, (&xi, &qi)) in self.x.iter().zip(q).enumerate() {
+            f += xi * (0.5 * dot(&self.h[i * n..(i + 1) * n], &self.x) + qi);
         }
         f
     }
@@ -801,8 +806,7 @@ impl QpBackend for DenseActiveSet {
         }
         // b_ineq = +inf rows are allowed (never active); -inf is infeasible.
         let ft = self.settings.feas_tol;
-        for k in 0..mi {
-            let b = b_ineq[k];
+        for (k, &b) in b_ineq.iter().enumerate() {
             if self.inv_norm[k] == 0.0 {
                 if b < -ft * (1.0 + b.abs()) {
                     return fail(QpStatus::Infeasible);
@@ -818,9 +822,8 @@ impl QpBackend for DenseActiveSet {
             self.rhs[k] = r;
             self.tol[k] = ft * (1.0 + r.abs());
         }
-        for e in 0..self.me {
+        for (e, &b) in b_eq.iter().enumerate() {
             let k = mi + e;
-            let b = b_eq[e];
             if self.inv_norm[k] == 0.0 {
                 if b.abs() > ft * (1.0 + b.abs()) {
                     return fail(QpStatus::Infeasible);
