@@ -938,6 +938,36 @@ fn timing_report() {
             per * 1e6,
             iters as f64 / (reps * probs.len()) as f64
         );
+    } // Drifting closed-loop-like sequence, warm vs cold.
+    for c in [9usize, 20] {
+        let (s, gm) = mpc_structure(c, 1.0, 0.1, 2.0);
+        let seq: Vec<(Vec<f64>, Vec<f64>, Vec<f64>)> = (0..400)
+            .map(|k| {
+                let t = k as f64 * 0.05;
+                let f: Vec<f64> = (0..c)
+                    .map(|i| 1.2 * (0.7 * t).sin() + 0.08 * (0.5 * t).cos() * (i + 1) as f64)
+                    .collect();
+                let w = if (k / 100) % 2 == 0 { 1.0 } else { -1.0 };
+                let u_prev = 0.9 * (0.3 * t).sin();
+                mpc_vectors(c, &gm, 1.0, &f, w, u_prev, (-1.0, 1.0, 0.3), (-1.5, 1.5))
+            })
+            .collect();
+        for warm in [true, false] {
+            let mut solver =
+                DenseActiveSet::new(&s, ActiveSetSettings::default().with_warm_start(warm))
+                    .unwrap();
+            let mut z = vec![0.0; c + 2];
+            let mut iters = 0u64;
+            let t0 = Instant::now();
+            for (q, b, beq) in &seq {
+                iters += solver.solve(q, b, beq, None, big(), &mut z).iterations as u64;
+            }
+            eprintln!(
+                "drifting c = {c}, warm = {warm}: {:.2} us/solve, mean {:.1} iterations",
+                t0.elapsed().as_secs_f64() * 1e6 / seq.len() as f64,
+                iters as f64 / seq.len() as f64
+            );
+        }
     }
 }
 

@@ -176,6 +176,8 @@ pub struct DenseActiveSet {
     h: Vec<f64>,
     /// Normalised normals in `>=` form, row-major `(mi + me) x n`.
     nrm: Vec<f64>,
+    /// The inequality part of `nrm`, column-major `mi x n` (for the violation scan).
+    nrm_t: Vec<f64>,
     /// `1 / |a_k|` of the original rows (`0` for all-zero rows).
     inv_norm: Vec<f64>,
     /// `L^{-T}`, column-major.
@@ -200,6 +202,8 @@ pub struct DenseActiveSet {
     /// Per-row feasibility tolerance, `mi + me`.
     tol: Vec<f64>,
     is_active: Vec<bool>,
+    /// Slacks of the inequalities, `mi`.
+    s: Vec<f64>,
 
     // ---- results of the last solve ----
     out_active: Vec<usize>,
@@ -243,6 +247,13 @@ fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
     for (yi, xi) in y.iter_mut().zip(x) {
         *yi += alpha * xi;
     }
+}
+
+/// `sqrt(a^2 + b^2)`; the operands are entries of `d` / `R`, far from overflow, and `hypot`
+/// showed up in profiles.
+#[inline]
+fn pythag(a: f64, b: f64) -> f64 {
+    (a * a + b * b).sqrt()
 }
 
 /// Apply the 2x2 reflection `[c s; s -c]` to the pair of slices `(a, b)`.
@@ -357,6 +368,12 @@ impl DenseActiveSet {
                 }
             }
         }
+        let mut nrm_t = vec![0.0; mi * n];
+        for k in 0..mi {
+            for c in 0..n {
+                nrm_t[c * mi + k] = nrm[k * n + c];
+            }
+        }
         let total = (n + mt) as u64 * 10;
         let default_max_iter = total.min(u32::MAX as u64) as u32;
         Ok(Self {
@@ -368,6 +385,7 @@ impl DenseActiveSet {
             default_max_iter,
             h,
             nrm,
+            nrm_t,
             inv_norm,
             j: j0.clone(),
             j0,
@@ -382,6 +400,7 @@ impl DenseActiveSet {
             rhs: vec![0.0; mt],
             tol: vec![0.0; mt],
             is_active: vec![false; mi],
+            s: vec![0.0; mi],
             out_active: vec![0; n],
             out_active_len: 0,
             lam_ineq: vec![0.0; mi],
@@ -469,7 +488,7 @@ impl DenseActiveSet {
             if b == 0.0 {
                 continue;
             }
-            let hyp = a.hypot(b);
+            let hyp = pythag(a, b);
             let (c, s) = (a / hyp, b / hyp);
             self.d[jj - 1] = hyp;
             self.d[jj] = 0.0;
@@ -514,7 +533,7 @@ impl DenseActiveSet {
             if b == 0.0 {
                 continue;
             }
-            let hyp = a.hypot(b);
+            let hyp = pythag(a, b);
             let (cc, ss) = (a / hyp, b / hyp);
             self.r[c * n + c] = hyp;
             self.r[c * n + c + 1] = 0.0;
@@ -666,19 +685,27 @@ impl DenseActiveSet {
 
         loop {
             // Step 1: most violated inequality (normalised violation).
+            // s = N_ineq x - rhs as n axpys over contiguous columns (vectorises; no
+            // reduction chains), then one pass for the most violated inactive row.
+            self.s.copy_from_slice(&self.rhs[..mi]);
+            for v in self.s.iter_mut() {
+                *v = -*v;
+            }
+            for c in 0..n {
+                let xc = self.x[c];
+                if xc != 0.0 {
+                    axpy(xc, &self.nrm_t[c * mi..(c + 1) * mi], &mut self.s);
+                }
+            }
             let mut best = 0.0;
             let mut ip = usize::MAX;
-            for k in 0..mi {
-                if self.is_active[k] {
-                    continue;
-                }
-                let s = self.slack(k);
-                if s.is_nan() {
-                    return Err(Stop::Numerical);
-                }
-                if s < -self.tol[k] && s < best {
-                    best = s;
+            for (k, (&sk, &tk)) in self.s.iter().zip(&self.tol[..mi]).enumerate() {
+                if sk < -tk && sk < best && !self.is_active[k] {
+                    best = sk;
                     ip = k;
+                }
+                if sk.is_nan() {
+                    return Err(Stop::Numerical);
                 }
             }
             if ip == usize::MAX {
