@@ -42,6 +42,23 @@
 //! invariant of the method). Otherwise it is skipped. The ordinary GI iterations then continue
 //! from that dual-feasible pair, so the result is the exact optimum either way. If the warm
 //! attempt ends in a numerical error, the solve is restarted cold once.
+//! The iteration budget is shared by both attempts; `iterations` counts every add and drop
+//! (equalities and warm re-adds included).
+//!
+//! # Degenerate and infeasible problems
+//!
+//! * Linear dependence is decided on the step direction: with `d = J'n`, the constraint is
+//!   dependent on the active ones when `|d2| <= lin_dep_tol * |d|` (scale-free because rows are
+//!   normalised and the test is relative). A dependent violated inequality takes a pure dual step
+//!   and drops the blocking active inequality (standard GI); if no active inequality can be
+//!   dropped, the problem is `Infeasible`. Duplicate, scaled-duplicate and redundant rows, and
+//!   more than `n` rows through one point, are handled by this rule; rows that are satisfied to
+//!   the tolerance are never added.
+//! * A dependent equality is skipped when consistent and reported `Infeasible` otherwise.
+//! * All-zero rows are checked once (`0 <= b`, `0 = b`) and then ignored; `b_ineq = +inf` rows
+//!   are never active, `-inf` is `Infeasible`.
+//! * Non-finite `q`/`b_eq`, NaN in `b_ineq`, wrong slice lengths, or non-finite iterates give
+//!   `NumericalError`; nothing in `solve` panics on bad data.
 
 use super::backend::{QpBackend, QpBudget, QpReport, QpSetupError, QpStatus, QpStructure};
 use std::time::Instant;
