@@ -1,5 +1,6 @@
 //! The modified predictive controller (spec §5): prediction matrices, QP assembly, the
 //! constraint-only warm point, and solver backends behind [`backend::QpBackend`].
+pub mod active_set;
 pub mod backend;
 pub mod clarabel_backend;
 pub mod prediction;
