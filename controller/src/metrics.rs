@@ -192,3 +192,99 @@ pub fn audit(limits: &Limits, u_ss: f64, trace: &Trace) -> Audit {
     }
     a
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::StepOutput;
+    use crate::trace::TraceRow;
+
+    fn scenario(text: &str) -> Scenario {
+        Scenario::from_toml_str(text, "test").unwrap()
+    }
+
+    fn row(k: usize, ts: f64, r: f64, y: f64, u: f64) -> TraceRow {
+        let step = StepOutput {
+            u,
+            u0: f64::NAN,
+            xh: [f64::NAN; 3],
+            path: StepPath::Optimal,
+            qp_iterations: 0,
+            cost: f64::NAN,
+            terminal: [f64::NAN; 2],
+            du0_first: f64::NAN,
+            guard_clamped: false,
+        };
+        TraceRow { k, t: k as f64 * ts, r, y, step }
+    }
+
+    const BASE: &str = "name = \"t\"\nts = 1.0\nduration = 9.0\n[plant]\nmodel = \"gf\"\nk = 1.0\nb = 0.5\n";
+
+    /// A hand-made trace whose metrics are computed by hand from the definitions of spec §8.
+    #[test]
+    fn servo_metrics_follow_their_definitions() {
+        let s = scenario(&format!("{BASE}[[setpoints]]\nt = 0.0\nr = 0.0\n[[setpoints]]\nt = 2.0\nr = 10.0\n"));
+        // k:    0  1  2     3     4     5     6     7     8     9
+        let y = [0.0, 0.0, -0.5, 3.0, 10.5, 10.1, 9.9, 10.0, 10.1, 10.0];
+        let u = [0.0, 0.0, 1.0, 2.0, 1.5, 1.0, 1.0, 1.0, 1.0, 1.0];
+        let r = [0.0, 0.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0];
+        let trace = Trace { rows: (0..10).map(|k| row(k, 1.0, r[k], y[k], u[k])).collect() };
+        let m = compute(&s, "x", &trace);
+        assert_eq!(m.segments.len(), 1, "{:?}", m.segments);
+        match &m.segments[0] {
+            Segment::Servo { t_start, t_end, r_from, r_to, t98, os_pct, us, tv } => {
+                assert_eq!((*t_start, *t_end, *r_from, *r_to), (2.0, 10.0, 0.0, 10.0));
+                // Band 0.2: from k = 5 on every |y - 10| <= 0.2 (k = 4 is 0.5 off).
+                assert_eq!(*t98, Some(3.0));
+                assert!((os_pct - 5.0).abs() < 1e-12);
+                assert!((us - 0.5).abs() < 1e-12);
+                // |1-0| + |2-1| + |1.5-2| + |1-1.5| = 3
+                assert!((tv - 3.0).abs() < 1e-12);
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn regulatory_metrics_follow_their_definitions() {
+        let s =
+            scenario(&format!("{BASE}[[setpoints]]\nt = 0.0\nr = 2.0\n[[events]]\nt = 5.0\nkind = \"input_disturbance\"\nvalue = 1.0\n"));
+        let y = [2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.4, 2.2, 2.1, 2.0];
+        let u = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.5, 0.2, 0.1, 0.0];
+        let trace = Trace { rows: (0..10).map(|k| row(k, 1.0, 2.0, y[k], u[k])).collect() };
+        let m = compute(&s, "x", &trace);
+        let reg = m.segments.iter().find(|g| matches!(g, Segment::Regulatory { .. })).unwrap();
+        match reg {
+            Segment::Regulatory { t_start, t_end, md_pct, itae, tv } => {
+                assert_eq!((*t_start, *t_end), (5.0, 10.0));
+                assert!((md_pct - 20.0).abs() < 1e-9);
+                // sum (t - 5) |e| Ts = 1*0.4 + 2*0.2 + 3*0.1 = 1.1
+                assert!((itae - 1.1).abs() < 1e-9);
+                assert!((tv - 1.0).abs() < 1e-12);
+            }
+            _ => unreachable!(),
+        }
+        // The initial step from y0 = 2 to r = 2 is zero: not reported.
+        assert_eq!(m.segments.len(), 1);
+    }
+
+    #[test]
+    fn a_step_that_never_settles_has_no_t98_and_audit_measures_violations() {
+        let s = scenario(&format!(
+            "{BASE}[limits]\nu_min = -1.0\nu_max = 1.0\ndu_min = -0.5\ndu_max = 0.5\ny_max = 0.5\n[[setpoints]]\nt = 0.0\nr = 1.0\n"
+        ));
+        let u = [0.5, 1.25, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0];
+        let trace = Trace { rows: (0..10).map(|k| row(k, 1.0, 1.0, 0.6, u[k])).collect() };
+        let m = compute(&s, "x", &trace);
+        match &m.segments[0] {
+            Segment::Servo { t98, .. } => assert_eq!(*t98, None),
+            _ => unreachable!(),
+        }
+        assert!((m.audit.u_violation_max - 0.25).abs() < 1e-12);
+        assert!((m.audit.du_violation_max - 0.25).abs() < 1e-12);
+        assert!((m.audit.y_violation_max - 0.1).abs() < 1e-12);
+        let json = serde_json::to_value(&m).unwrap();
+        assert!(json["segments"][0]["t98"].is_null());
+        assert_eq!(json["segments"][0]["kind"], "servo");
+    }
+}

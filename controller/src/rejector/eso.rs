@@ -178,6 +178,29 @@ mod tests {
         }
     }
 
+    /// `Ao`, `Bo` are the ZOH of the extended continuous model `x1' = x2`,
+    /// `x2' = -x2/tau + b0 u + f`, `f' = 0`: the matrix exponential of the augmented 4x4 system.
+    #[test]
+    fn extended_model_equals_matrix_exponential() {
+        for &(ts, tau, b0) in &[(0.05, 0.9, 2.8), (0.1, 1.62, 4.5), (0.083, 1.0, 0.03)] {
+            let eso = CurrentEso::new(ModifiedPlant::new(ts, tau, b0), 5.0).unwrap();
+            #[rustfmt::skip]
+            let aug = nalgebra::Matrix4::new(
+                0.0, 1.0, 0.0, 0.0,
+                0.0, -1.0 / tau, 1.0, b0,
+                0.0, 0.0, 0.0, 0.0,
+                0.0, 0.0, 0.0, 0.0,
+            ) * ts;
+            let e = aug.exp();
+            for i in 0..3 {
+                for j in 0..3 {
+                    assert!((eso.ao()[(i, j)] - e[(i, j)]).abs() < 1e-12, "Ao[{i},{j}]");
+                }
+                assert!((eso.bo()[i] - e[(i, 3)]).abs() < 1e-12 * (1.0 + e[(i, 3)].abs()), "Bo[{i}]");
+            }
+        }
+    }
+
     #[test]
     fn observer_converges_to_a_constant_perturbation() {
         // Simulate the modified plant with an unknown constant f; the ESO must recover y, y', f.
