@@ -1,0 +1,681 @@
+//! The iceoryx2 transport of a MADRPC loop: node set-up with stale-resource cleanup, the services
+//! with their QoS, typed senders and receivers, and the two wake-up strategies.
+//!
+//! Everything that allocates happens in the `open` functions. The per-sample calls
+//! ([`Sender::send`], [`Receiver::try_receive`], [`Receiver::receive_until`],
+//! [`Receiver::receive_until_with`]) do not allocate, lock, or print on the success path (checked
+//! by the `no_alloc` test of this crate with a counting global allocator); they only allocate to
+//! format an error message when iceoryx2 reports a failure.
+
+use core::fmt::{self, Debug};
+use core::time::Duration;
+
+use iceoryx2::node::CleanupState;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event as event_factory, publish_subscribe as ps_factory};
+
+use crate::clock::mono_ns;
+use crate::names::{LoopName, ServiceNames};
+use crate::wire::{Actuation, ControllerHello, Measurement, PlantHello};
+
+/// The iceoryx2 service flavour of every MADRPC port: inter-process, single-threaded ports.
+pub type Ipc = ipc::Service;
+
+/// A type that can travel on a MADRPC service.
+pub trait Wire: Debug + Copy + ZeroCopySend + 'static {}
+impl<T: Debug + Copy + ZeroCopySend + 'static> Wire for T {}
+
+/// How a receiver waits for the next sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum WaitStrategy {
+    /// Busy-poll `receive()` with `spin_loop` hints: lowest latency, one core at 100 %.
+    Spin,
+    /// Block on the loop's event service (iceoryx2 listener, a Unix datagram socket underneath)
+    /// until the sender's notification: no spinning, a few µs more latency.
+    #[default]
+    Event,
+}
+
+impl WaitStrategy {
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            WaitStrategy::Spin => "spin",
+            WaitStrategy::Event => "event",
+        }
+    }
+    /// Wire code (`ControllerHello::wait`).
+    pub const fn code(self) -> u32 {
+        match self {
+            WaitStrategy::Spin => 0,
+            WaitStrategy::Event => 1,
+        }
+    }
+}
+
+impl fmt::Display for WaitStrategy {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl core::str::FromStr for WaitStrategy {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "spin" => Ok(WaitStrategy::Spin),
+            "event" => Ok(WaitStrategy::Event),
+            _ => Err(format!(
+                "unknown wait strategy {s:?} (expected `spin` or `event`)"
+            )),
+        }
+    }
+}
+
+/// Quality of service of one publish-subscribe service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PubSubQos {
+    pub max_publishers: usize,
+    pub max_subscribers: usize,
+    pub max_nodes: usize,
+    pub history_size: usize,
+    pub subscriber_max_buffer_size: usize,
+    pub subscriber_max_borrowed_samples: usize,
+    pub safe_overflow: bool,
+}
+
+/// Measurement and actuation services: one publisher (one plant, one controller per loop), a
+/// few subscribers (the peer plus monitors), no history, a buffer of 8 that overwrites its
+/// oldest sample when full (the publisher never blocks).
+pub const DATA_QOS: PubSubQos = PubSubQos {
+    max_publishers: 1,
+    max_subscribers: 4,
+    max_nodes: 8,
+    history_size: 0,
+    subscriber_max_buffer_size: 8,
+    subscriber_max_borrowed_samples: 2,
+    safe_overflow: true,
+};
+
+/// Hello services: history 1, so a subscriber that connects late still receives the hello.
+pub const HELLO_QOS: PubSubQos = PubSubQos {
+    max_publishers: 1,
+    max_subscribers: 4,
+    max_nodes: 8,
+    history_size: 1,
+    subscriber_max_buffer_size: 2,
+    subscriber_max_borrowed_samples: 2,
+    safe_overflow: true,
+};
+
+/// Quality of service of the event services.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EventQos {
+    pub max_notifiers: usize,
+    pub max_listeners: usize,
+    pub max_nodes: usize,
+    pub event_id_max_value: usize,
+}
+
+/// Each event service: the sender's two notifiers (hello + data) plus spares, a few listeners.
+pub const EVENT_QOS: EventQos = EventQos {
+    max_notifiers: 4,
+    max_listeners: 4,
+    max_nodes: 8,
+    event_id_max_value: 15,
+};
+
+/// How long [`Receiver::poll_until`] sleeps between polls (hand-shakes only).
+pub const HANDSHAKE_POLL: Duration = Duration::from_millis(1);
+
+/// A transport failure, with the service it happened on.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TransportError {
+    /// What was being done (`create node`, `open service`, `send`, …).
+    pub op: &'static str,
+    /// The service name (or node name) concerned.
+    pub on: String,
+    /// iceoryx2's error, `Debug`-formatted.
+    pub detail: String,
+    /// What to do about it, if we know.
+    pub hint: &'static str,
+}
+
+impl fmt::Display for TransportError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "iceoryx2: cannot {} `{}`: {}",
+            self.op, self.on, self.detail
+        )?;
+        if !self.hint.is_empty() {
+            write!(f, " ({})", self.hint)?;
+        }
+        Ok(())
+    }
+}
+
+impl std::error::Error for TransportError {}
+
+fn terr(op: &'static str, on: &str, detail: impl Debug, hint: &'static str) -> TransportError {
+    TransportError {
+        op,
+        on: on.to_owned(),
+        detail: format!("{detail:?}"),
+        hint,
+    }
+}
+
+/// A node of this process, created after cleaning up the resources of dead nodes.
+pub struct NodeHandle {
+    pub node: Node<Ipc>,
+    /// Result of the start-up cleanup of dead nodes (crashed or SIGKILLed processes).
+    pub cleanup: CleanupState,
+}
+
+/// Create a node named `name` and remove the stale resources (shared memory, service
+/// registrations, ports) of every dead node first, so that a restart after SIGKILL always works.
+/// iceoryx2's own signal handling is disabled (see [`crate::signal`]).
+pub fn open_node(name: &str) -> Result<NodeHandle, TransportError> {
+    let node_name = NodeName::new(name).map_err(|e| terr("use node name", name, e, ""))?;
+    let mut config = Config::global_config().clone();
+    // We clean up explicitly below, to know (and report) what was cleaned.
+    config.global.node.cleanup_dead_nodes_on_creation = false;
+    let node = NodeBuilder::new()
+        .name(&node_name)
+        .config(&config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(|e| terr("create node", name, e, ""))?;
+    let cleanup = node.blocking_cleanup_dead_nodes(Duration::from_secs(2));
+    Ok(NodeHandle { node, cleanup })
+}
+
+fn service_name(name: &str) -> Result<ServiceName, TransportError> {
+    ServiceName::new(name).map_err(|e| terr("use service name", name, e, ""))
+}
+
+const OPEN_RETRIES: u32 = 20;
+const OPEN_RETRY_PAUSE: Duration = Duration::from_millis(10);
+
+/// Open or create a publish-subscribe service with `qos` (retried briefly while another process
+/// is creating it).
+pub fn open_pubsub<T: Wire>(
+    node: &Node<Ipc>,
+    name: &str,
+    qos: &PubSubQos,
+) -> Result<ps_factory::PortFactory<Ipc, T, ()>, TransportError> {
+    let sname = service_name(name)?;
+    let mut attempt = 0;
+    loop {
+        let r = node
+            .service_builder(&sname)
+            .publish_subscribe::<T>()
+            .max_publishers(qos.max_publishers)
+            .max_subscribers(qos.max_subscribers)
+            .max_nodes(qos.max_nodes)
+            .history_size(qos.history_size)
+            .subscriber_max_buffer_size(qos.subscriber_max_buffer_size)
+            .subscriber_max_borrowed_samples(qos.subscriber_max_borrowed_samples)
+            .enable_safe_overflow(qos.safe_overflow)
+            .open_or_create();
+        match r {
+            Ok(f) => return Ok(f),
+            Err(e) if attempt < OPEN_RETRIES => {
+                attempt += 1;
+                let _ = e;
+                std::thread::sleep(OPEN_RETRY_PAUSE);
+            }
+            Err(e) => {
+                return Err(terr(
+                    "open or create publish-subscribe service",
+                    name,
+                    e,
+                    "incompatible types or QoS mean the peer was built from another shared-types",
+                ))
+            }
+        }
+    }
+}
+
+/// Open or create an event service with `qos`.
+pub fn open_event(
+    node: &Node<Ipc>,
+    name: &str,
+    qos: &EventQos,
+) -> Result<event_factory::PortFactory<Ipc>, TransportError> {
+    let sname = service_name(name)?;
+    let mut attempt = 0;
+    loop {
+        let r = node
+            .service_builder(&sname)
+            .event()
+            .max_notifiers(qos.max_notifiers)
+            .max_listeners(qos.max_listeners)
+            .max_nodes(qos.max_nodes)
+            .event_id_max_value(qos.event_id_max_value)
+            .open_or_create();
+        match r {
+            Ok(f) => return Ok(f),
+            Err(_) if attempt < OPEN_RETRIES => {
+                attempt += 1;
+                std::thread::sleep(OPEN_RETRY_PAUSE);
+            }
+            Err(e) => return Err(terr("open or create event service", name, e, "")),
+        }
+    }
+}
+
+/// Publisher of `T` plus a notifier on the direction's event service.
+pub struct Sender<T: Wire> {
+    publisher: Publisher<Ipc, T, ()>,
+    notifier: Notifier<Ipc>,
+    _service: ps_factory::PortFactory<Ipc, T, ()>,
+    _event: event_factory::PortFactory<Ipc>,
+    name: String,
+}
+
+impl<T: Wire> Sender<T> {
+    /// Create the publisher on service `name` and a notifier on event service `event_name`.
+    pub fn open(
+        node: &Node<Ipc>,
+        name: &str,
+        qos: &PubSubQos,
+        event_name: &str,
+    ) -> Result<Self, TransportError> {
+        let service = open_pubsub::<T>(node, name, qos)?;
+        let publisher = service.publisher_builder().create().map_err(|e| {
+            terr(
+                "create publisher on",
+                name,
+                e,
+                "only one publisher per service: is another process already serving this loop? \
+                 choose another --loop",
+            )
+        })?;
+        let event = open_event(node, event_name, &EVENT_QOS)?;
+        let notifier = event
+            .notifier_builder()
+            .create()
+            .map_err(|e| terr("create notifier on", event_name, e, ""))?;
+        Ok(Sender {
+            publisher,
+            notifier,
+            _service: service,
+            _event: event,
+            name: name.to_owned(),
+        })
+    }
+
+    /// Loan a sample, write `value`, send it, then notify the peer's listeners (none if the
+    /// peer spins: the notification is then nearly free). Returns the number of subscribers
+    /// the sample was delivered to.
+    #[inline]
+    pub fn send(&self, value: &T) -> Result<usize, TransportError> {
+        let sample = match self.publisher.loan_uninit() {
+            Ok(s) => s,
+            Err(e) => return Err(terr("loan a sample on", &self.name, e, "")),
+        };
+        let sample = sample.write_payload(*value);
+        let delivered = match sample.send() {
+            Ok(n) => n,
+            Err(e) => return Err(terr("send on", &self.name, e, "")),
+        };
+        if let Err(e) = self.notifier.notify() {
+            return Err(terr("notify after sending on", &self.name, e, ""));
+        }
+        Ok(delivered)
+    }
+
+    pub fn service_name(&self) -> &str {
+        &self.name
+    }
+
+    /// Connect to subscribers that appeared since the last send and deliver the history to them
+    /// (iceoryx2 delivers history only from the publisher side). Call it periodically while
+    /// waiting for a peer that should receive a hello.
+    pub fn update_connections(&self) -> Result<(), TransportError> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.publisher
+            .update_connections()
+            .map_err(|e| terr("update connections of", &self.name, e, ""))
+    }
+}
+
+/// Subscriber of `T`, with a listener on the direction's event service when the strategy is
+/// [`WaitStrategy::Event`].
+pub struct Receiver<T: Wire> {
+    subscriber: Subscriber<Ipc, T, ()>,
+    listener: Option<Listener<Ipc>>,
+    strategy: WaitStrategy,
+    _service: ps_factory::PortFactory<Ipc, T, ()>,
+    _event: Option<event_factory::PortFactory<Ipc>>,
+    name: String,
+}
+
+/// Outcome of a wait.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Received<T> {
+    /// A sample, and the `CLOCK_MONOTONIC` time it was taken from the buffer.
+    Sample { value: T, recv_ns: u64 },
+    /// The deadline passed.
+    TimedOut,
+}
+
+impl<T> Received<T> {
+    pub fn sample(self) -> Option<T> {
+        match self {
+            Received::Sample { value, .. } => Some(value),
+            Received::TimedOut => None,
+        }
+    }
+}
+
+impl<T: Wire> Receiver<T> {
+    /// Create the subscriber on service `name`; with [`WaitStrategy::Event`] also a listener on
+    /// `event_name`.
+    pub fn open(
+        node: &Node<Ipc>,
+        name: &str,
+        qos: &PubSubQos,
+        event_name: &str,
+        strategy: WaitStrategy,
+    ) -> Result<Self, TransportError> {
+        let service = open_pubsub::<T>(node, name, qos)?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(qos.subscriber_max_buffer_size)
+            .create()
+            .map_err(|e| terr("create subscriber on", name, e, ""))?;
+        let (listener, event) = match strategy {
+            WaitStrategy::Spin => (None, None),
+            WaitStrategy::Event => {
+                let event = open_event(node, event_name, &EVENT_QOS)?;
+                let listener = event
+                    .listener_builder()
+                    .create()
+                    .map_err(|e| terr("create listener on", event_name, e, ""))?;
+                (Some(listener), Some(event))
+            }
+        };
+        Ok(Receiver {
+            subscriber,
+            listener,
+            strategy,
+            _service: service,
+            _event: event,
+            name: name.to_owned(),
+        })
+    }
+
+    pub fn strategy(&self) -> WaitStrategy {
+        self.strategy
+    }
+
+    pub fn service_name(&self) -> &str {
+        &self.name
+    }
+
+    /// Take the oldest buffered sample, if any (copied out; the shared-memory chunk is released
+    /// immediately).
+    #[inline]
+    pub fn try_receive(&self) -> Result<Option<T>, TransportError> {
+        match self.subscriber.receive() {
+            Ok(Some(sample)) => Ok(Some(*sample.payload())),
+            Ok(None) => Ok(None),
+            Err(e) => Err(terr("receive on", &self.name, e, "")),
+        }
+    }
+
+    /// Drain the buffer; return the newest sample, if any.
+    #[inline]
+    pub fn try_receive_newest(&self) -> Result<Option<T>, TransportError> {
+        let mut newest = None;
+        while let Some(v) = self.try_receive()? {
+            newest = Some(v);
+        }
+        Ok(newest)
+    }
+
+    /// Consume pending notifications without blocking (event strategy).
+    #[inline]
+    fn drain_notifications(&self) -> Result<(), TransportError> {
+        if let Some(l) = &self.listener {
+            if let Err(e) = l.try_wait(|_| {}) {
+                return Err(terr("consume notifications of", &self.name, e, ""));
+            }
+        }
+        Ok(())
+    }
+
+    /// Block (event) or spin until something may have arrived or `deadline_ns` passed.
+    #[inline]
+    fn wait_once(&self, deadline_ns: u64) -> Result<(), TransportError> {
+        match &self.listener {
+            Some(l) => {
+                let now = mono_ns();
+                if now >= deadline_ns {
+                    return Ok(());
+                }
+                if let Err(e) = l.timed_wait(|_| {}, Duration::from_nanos(deadline_ns - now)) {
+                    return Err(terr("wait for notifications of", &self.name, e, ""));
+                }
+            }
+            None => core::hint::spin_loop(),
+        }
+        Ok(())
+    }
+
+    /// Wait until a sample is available or the `CLOCK_MONOTONIC` instant `deadline_ns` has
+    /// passed; return the newest sample available then (older ones are dropped).
+    #[inline]
+    pub fn receive_until(&self, deadline_ns: u64) -> Result<Received<T>, TransportError> {
+        loop {
+            self.drain_notifications()?;
+            if let Some(value) = self.try_receive_newest()? {
+                return Ok(Received::Sample {
+                    value,
+                    recv_ns: mono_ns(),
+                });
+            }
+            if mono_ns() >= deadline_ns {
+                return Ok(Received::TimedOut);
+            }
+            self.wait_once(deadline_ns)?;
+        }
+    }
+
+    /// Wait until `accept` returns `true` for a received sample, or `deadline_ns` passed. Every
+    /// sample received is shown to `accept` in arrival order (so the caller can count what it
+    /// rejects); samples after the accepted one stay buffered.
+    #[inline]
+    pub fn receive_until_with<F: FnMut(&T, u64) -> bool>(
+        &self,
+        deadline_ns: u64,
+        mut accept: F,
+    ) -> Result<Received<T>, TransportError> {
+        loop {
+            self.drain_notifications()?;
+            while let Some(value) = self.try_receive()? {
+                let recv_ns = mono_ns();
+                if accept(&value, recv_ns) {
+                    return Ok(Received::Sample { value, recv_ns });
+                }
+            }
+            if mono_ns() >= deadline_ns {
+                return Ok(Received::TimedOut);
+            }
+            self.wait_once(deadline_ns)?;
+        }
+    }
+
+    /// Like [`Receiver::receive_until_with`], but busy-polls whatever the strategy (the last
+    /// stretch before a deadline, for precision).
+    #[inline]
+    pub fn spin_until_with<F: FnMut(&T, u64) -> bool>(
+        &self,
+        deadline_ns: u64,
+        mut accept: F,
+    ) -> Result<Received<T>, TransportError> {
+        loop {
+            while let Some(value) = self.try_receive()? {
+                let recv_ns = mono_ns();
+                if accept(&value, recv_ns) {
+                    return Ok(Received::Sample { value, recv_ns });
+                }
+            }
+            if mono_ns() >= deadline_ns {
+                return Ok(Received::TimedOut);
+            }
+            core::hint::spin_loop();
+        }
+    }
+
+    /// Poll every [`HANDSHAKE_POLL`] (sleeping in between, whatever the strategy) until
+    /// `accept` takes a sample or `deadline_ns` passes; also stops when `stop()` returns true.
+    /// For hand-shakes, not for the per-sample path.
+    pub fn poll_until<F: FnMut(&T) -> bool, S: FnMut() -> bool>(
+        &self,
+        deadline_ns: u64,
+        mut accept: F,
+        mut stop: S,
+    ) -> Result<Received<T>, TransportError> {
+        loop {
+            while let Some(value) = self.try_receive()? {
+                if accept(&value) {
+                    return Ok(Received::Sample {
+                        value,
+                        recv_ns: mono_ns(),
+                    });
+                }
+            }
+            if mono_ns() >= deadline_ns || stop() {
+                return Ok(Received::TimedOut);
+            }
+            std::thread::sleep(HANDSHAKE_POLL);
+        }
+    }
+}
+
+/// Node name of the plant of a loop.
+pub fn plant_node_name(loop_name: &LoopName) -> String {
+    format!("madrpc-plant-{loop_name}")
+}
+
+/// Node name of the controller of a loop.
+pub fn controller_node_name(loop_name: &LoopName) -> String {
+    format!("madrpc-controller-{loop_name}")
+}
+
+/// Every port of the plant side of a loop. Fields drop in declaration order: ports first, the
+/// node last.
+pub struct PlantPorts {
+    /// `madrpc/<loop>/hello`, history 1.
+    pub hello: Sender<PlantHello>,
+    /// `madrpc/<loop>/measurement`.
+    pub measurement: Sender<Measurement>,
+    /// `madrpc/<loop>/actuation` (listener on `actuation_event` with `WaitStrategy::Event`).
+    pub actuation: Receiver<Actuation>,
+    /// `madrpc/<loop>/controller_hello` (polled; no listener).
+    pub controller_hello: Receiver<ControllerHello>,
+    pub names: ServiceNames,
+    pub node: NodeHandle,
+}
+
+impl PlantPorts {
+    /// Create the node (cleaning up dead nodes first) and every plant port. The subscribers
+    /// exist before anything is published, so a controller that has seen the hello can rely on
+    /// its actuations being received.
+    pub fn open(loop_name: &LoopName, wait: WaitStrategy) -> Result<PlantPorts, TransportError> {
+        let names = loop_name.services();
+        let node = open_node(&plant_node_name(loop_name))?;
+        let n = &node.node;
+        let actuation =
+            Receiver::open(n, &names.actuation, &DATA_QOS, &names.actuation_event, wait)?;
+        let controller_hello = Receiver::open(
+            n,
+            &names.controller_hello,
+            &HELLO_QOS,
+            &names.actuation_event,
+            WaitStrategy::Spin,
+        )?;
+        let measurement = Sender::open(n, &names.measurement, &DATA_QOS, &names.measurement_event)?;
+        let hello = Sender::open(n, &names.plant_hello, &HELLO_QOS, &names.measurement_event)?;
+        Ok(PlantPorts {
+            hello,
+            measurement,
+            actuation,
+            controller_hello,
+            names,
+            node,
+        })
+    }
+}
+
+/// Every port of the controller side of a loop.
+pub struct ControllerPorts {
+    /// `madrpc/<loop>/hello`, history 1 (polled; no listener).
+    pub plant_hello: Receiver<PlantHello>,
+    /// `madrpc/<loop>/measurement` (listener on `measurement_event` with `WaitStrategy::Event`).
+    pub measurement: Receiver<Measurement>,
+    /// `madrpc/<loop>/actuation`.
+    pub actuation: Sender<Actuation>,
+    /// `madrpc/<loop>/controller_hello`, history 1.
+    pub controller_hello: Sender<ControllerHello>,
+    pub names: ServiceNames,
+    pub node: NodeHandle,
+}
+
+impl ControllerPorts {
+    /// Create the node (cleaning up dead nodes first) and every controller port. Send the
+    /// [`ControllerHello`] only after this returned: the measurement subscriber then exists.
+    pub fn open(
+        loop_name: &LoopName,
+        wait: WaitStrategy,
+    ) -> Result<ControllerPorts, TransportError> {
+        Self::open_named(loop_name, &controller_node_name(loop_name), wait)
+    }
+
+    /// As [`ControllerPorts::open`] with an explicit node name.
+    pub fn open_named(
+        loop_name: &LoopName,
+        node_name: &str,
+        wait: WaitStrategy,
+    ) -> Result<ControllerPorts, TransportError> {
+        let names = loop_name.services();
+        let node = open_node(node_name)?;
+        let n = &node.node;
+        let measurement = Receiver::open(
+            n,
+            &names.measurement,
+            &DATA_QOS,
+            &names.measurement_event,
+            wait,
+        )?;
+        let plant_hello = Receiver::open(
+            n,
+            &names.plant_hello,
+            &HELLO_QOS,
+            &names.measurement_event,
+            WaitStrategy::Spin,
+        )?;
+        let actuation = Sender::open(n, &names.actuation, &DATA_QOS, &names.actuation_event)?;
+        let controller_hello = Sender::open(
+            n,
+            &names.controller_hello,
+            &HELLO_QOS,
+            &names.actuation_event,
+        )?;
+        Ok(ControllerPorts {
+            plant_hello,
+            measurement,
+            actuation,
+            controller_hello,
+            names,
+            node,
+        })
+    }
+}

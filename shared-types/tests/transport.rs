@@ -1,0 +1,267 @@
+//! Real iceoryx2 transport in one process (two nodes), both wake-up strategies, and the
+//! allocation check of the per-sample path with a counting global allocator.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
+
+use shared_types::clock::mono_ns;
+use shared_types::transport::{ControllerPorts, PlantPorts, Received, WaitStrategy};
+use shared_types::*;
+
+struct Counting;
+static ALLOCS: AtomicU64 = AtomicU64::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+// The allocation counter is global: run the tests of this file one at a time.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn unique_loop(tag: &str) -> LoopName {
+    LoopName::new(&format!(
+        "t-{tag}-{}-{}",
+        std::process::id(),
+        mono_ns() % 1_000_000
+    ))
+    .unwrap()
+}
+
+fn measurement(session: u64, k: u64) -> Measurement {
+    Measurement {
+        header: Header::new(MessageKind::Measurement, session, k, mono_ns()),
+        y: k as f64,
+        u_applied: 0.0,
+        deadline_ns: 0,
+        u_applied_source: InputSource::Controller as u32,
+        flags: 0,
+    }
+}
+
+fn actuation(session: u64, k: u64) -> Actuation {
+    Actuation {
+        header: Header::new(MessageKind::Actuation, session, k, mono_ns()),
+        answers_seq: k,
+        u: -(k as f64),
+        recv_ns: 0,
+        compute_ns: 0,
+        path: 0,
+        _reserved0: [0; 3],
+        flags: 0,
+    }
+}
+
+/// Allocations counted in a ping-pong of `n` round trips, split by operation.
+#[derive(Debug, Default)]
+struct Allocs {
+    send: u64,
+    receive: u64,
+    sends: u64,
+}
+
+fn ping_pong(strategy: WaitStrategy, n: u64) -> Allocs {
+    let name = unique_loop(strategy.as_str());
+    let plant = PlantPorts::open(&name, strategy).unwrap();
+    let ctrl = ControllerPorts::open(&name, strategy).unwrap();
+    let session = 42;
+    // warm-up: first sends establish the connections (allocations allowed there)
+    for k in 0..4 {
+        plant.measurement.send(&measurement(session, k)).unwrap();
+        let m = ctrl
+            .measurement
+            .receive_until(mono_ns() + 1_000_000_000)
+            .unwrap()
+            .sample()
+            .unwrap();
+        ctrl.actuation
+            .send(&actuation(session, m.header.seq))
+            .unwrap();
+        plant
+            .actuation
+            .receive_until(mono_ns() + 1_000_000_000)
+            .unwrap()
+            .sample()
+            .unwrap();
+    }
+    let mut a = Allocs::default();
+    let count = |acc: &mut u64, f: &mut dyn FnMut()| {
+        let before = ALLOCS.load(Ordering::SeqCst);
+        f();
+        *acc += ALLOCS.load(Ordering::SeqCst) - before;
+    };
+    for k in 4..4 + n {
+        let m_out = measurement(session, k);
+        count(&mut a.send, &mut || {
+            plant.measurement.send(&m_out).unwrap();
+        });
+        let mut got_m = None;
+        count(&mut a.receive, &mut || {
+            got_m = ctrl
+                .measurement
+                .receive_until(mono_ns() + 1_000_000_000)
+                .unwrap()
+                .sample();
+        });
+        let m = got_m.unwrap_or_else(|| panic!("measurement {k} not received"));
+        assert_eq!(m.header.seq, k);
+        assert_eq!(m.check(), Ok(()));
+        let a_out = actuation(session, k);
+        count(&mut a.send, &mut || {
+            ctrl.actuation.send(&a_out).unwrap();
+        });
+        let mut got = None;
+        count(&mut a.receive, &mut || {
+            got = plant
+                .actuation
+                .receive_until_with(mono_ns() + 1_000_000_000, |a, _| a.answers_seq == k)
+                .unwrap()
+                .sample();
+        });
+        assert_eq!(got.map(|a| a.u), Some(-(k as f64)));
+        a.sends += 2;
+    }
+    a
+}
+
+/// What we found in iceoryx2 0.10: `Publisher::loan_uninit` (and so every send path, `send_copy`
+/// included) heap-allocates one small block per sample: the `Rc` of the sample's shared state
+/// (`ChunkMutSharedState::new` → `SingleThreaded::new`, 48 bytes), freed again when the sample
+/// is sent. Receiving, notifying and waiting allocate nothing. This test pins that down so a
+/// change in iceoryx2 (better or worse) is noticed.
+fn check_allocs(strategy: WaitStrategy) {
+    let a = ping_pong(strategy, 500);
+    println!(
+        "{strategy}: {a:?} (allocations in {} sends / receives)",
+        a.sends
+    );
+    assert_eq!(a.receive, 0, "{strategy}: receive path allocated");
+    assert!(
+        a.send <= a.sends,
+        "{strategy}: more than one allocation per send: {a:?}"
+    );
+}
+
+#[test]
+fn spin_ping_pong_allocates_only_in_iceoryx2_loan() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    check_allocs(WaitStrategy::Spin);
+}
+
+#[test]
+fn event_ping_pong_allocates_only_in_iceoryx2_loan() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    check_allocs(WaitStrategy::Event);
+}
+
+#[test]
+fn receive_until_times_out_and_wakes_on_event() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    for strategy in [WaitStrategy::Event, WaitStrategy::Spin] {
+        let name = unique_loop("timeout");
+        let plant = PlantPorts::open(&name, strategy).unwrap();
+        let ctrl = ControllerPorts::open(&name, strategy).unwrap();
+        let t0 = mono_ns();
+        let r = ctrl.measurement.receive_until(t0 + 20_000_000).unwrap();
+        let waited = mono_ns() - t0;
+        assert_eq!(r, Received::TimedOut);
+        assert!(
+            waited >= 20_000_000,
+            "{strategy}: returned after {waited} ns"
+        );
+        assert!(
+            waited < 200_000_000,
+            "{strategy}: returned after {waited} ns"
+        );
+
+        // newest of several
+        for k in 0..3 {
+            plant.measurement.send(&measurement(1, k)).unwrap();
+        }
+        let m = ctrl
+            .measurement
+            .receive_until(mono_ns() + 1_000_000_000)
+            .unwrap()
+            .sample()
+            .unwrap();
+        assert_eq!(m.header.seq, 2);
+
+        ctrl.actuation.send(&actuation(1, 5)).unwrap();
+        let a = plant
+            .actuation
+            .receive_until(mono_ns() + 1_000_000_000)
+            .unwrap()
+            .sample()
+            .unwrap();
+        assert_eq!(a.answers_seq, 5);
+    }
+}
+
+#[test]
+fn hello_history_reaches_a_late_subscriber() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let name = unique_loop("hello");
+    let plant = PlantPorts::open(&name, WaitStrategy::Event).unwrap();
+    let hello = PlantHello {
+        header: Header::new(MessageKind::PlantHello, 9, 0, mono_ns()),
+        ts: 0.1,
+        ts_wall_ns: 0,
+        n_samples: 3,
+        u_min: f64::NEG_INFINITY,
+        u_max: f64::INFINITY,
+        du_min: f64::NEG_INFINITY,
+        du_max: f64::INFINITY,
+        u_ss: 0.0,
+        y0: 0.0,
+        safe_input: 0.0,
+        mode: Mode::Lockstep as u32,
+        watchdog_misses: 5,
+        model: encode_name("lag"),
+        scenario: encode_name("test"),
+    };
+    plant.hello.send(&hello).unwrap();
+    // the controller starts after the hello was published
+    let ctrl = ControllerPorts::open(&name, WaitStrategy::Event).unwrap();
+    // the history reaches the new subscriber when the publisher next updates its connections
+    // (the plant does that while it waits for the controller's hello)
+    let got = ctrl
+        .plant_hello
+        .poll_until(
+            mono_ns() + 1_000_000_000,
+            |_| true,
+            || {
+                plant.hello.update_connections().unwrap();
+                false
+            },
+        )
+        .unwrap()
+        .sample()
+        .expect("late subscriber gets the hello from the history");
+    assert_eq!(got, hello);
+    assert_eq!(got.check(), Ok(()));
+}
+
+#[test]
+fn a_second_plant_on_the_same_loop_is_refused() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let name = unique_loop("dup");
+    let _plant = PlantPorts::open(&name, WaitStrategy::Event).unwrap();
+    let e = PlantPorts::open(&name, WaitStrategy::Event)
+        .err()
+        .expect("second plant refused");
+    let msg = e.to_string();
+    assert!(msg.contains("publisher"), "{msg}");
+}
