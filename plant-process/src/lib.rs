@@ -11,3 +11,4 @@ pub mod scenario;
 
 pub use plant::{build_plant, Plant, PlantError, PlantEvent};
 pub use scenario::{Limits, Scenario, ScenarioError};
+pub mod server;

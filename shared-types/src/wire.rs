@@ -136,8 +136,11 @@ pub mod measurement_flags {
     pub const INTERRUPTED: u32 = 1 << 4;
     /// A scenario event (disturbance, parameter change) took effect at this sample.
     pub const EVENT_APPLIED: u32 = 1 << 5;
+    /// Realtime: the plant itself published this measurement more than `Ts_wall / 4` after its
+    /// schedule instant `t0 + k Ts_wall` (plant-side overrun).
+    pub const PLANT_LATE: u32 = 1 << 6;
     /// Every defined bit; the others are reserved and must be 0.
-    pub const ALL: u32 = (1 << 6) - 1;
+    pub const ALL: u32 = (1 << 7) - 1;
 }
 
 /// Bits of [`Actuation::flags`].
