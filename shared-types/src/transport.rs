@@ -180,6 +180,9 @@ pub struct NodeHandle {
 /// registrations, ports) of every dead node first, so that a restart after SIGKILL always works.
 /// iceoryx2's own signal handling is disabled (see [`crate::signal`]).
 pub fn open_node(name: &str) -> Result<NodeHandle, TransportError> {
+    // iceoryx2 logs a warning when no config file exists; keep only errors unless the user
+    // asks for more (`IOX2_LOG_LEVEL`).
+    set_log_level_from_env_or(LogLevel::Error);
     let node_name = NodeName::new(name).map_err(|e| terr("use node name", name, e, ""))?;
     let mut config = Config::global_config().clone();
     // We clean up explicitly below, to know (and report) what was cleaned.
@@ -350,6 +353,9 @@ impl<T: Wire> Sender<T> {
 pub struct Receiver<T: Wire> {
     subscriber: Subscriber<Ipc, T, ()>,
     listener: Option<Listener<Ipc>>,
+    /// The listener's socket, for `ppoll` (iceoryx2's `timed_wait` uses `SO_RCVTIMEO`, whose
+    /// timeout is rounded up to the kernel tick: several ms late on a 250 Hz kernel).
+    listener_fd: i32,
     strategy: WaitStrategy,
     _service: ps_factory::PortFactory<Ipc, T, ()>,
     _event: Option<event_factory::PortFactory<Ipc>>,
@@ -390,20 +396,24 @@ impl<T: Wire> Receiver<T> {
             .buffer_size(qos.subscriber_max_buffer_size)
             .create()
             .map_err(|e| terr("create subscriber on", name, e, ""))?;
-        let (listener, event) = match strategy {
-            WaitStrategy::Spin => (None, None),
+        let (listener, event, listener_fd) = match strategy {
+            WaitStrategy::Spin => (None, None, -1),
             WaitStrategy::Event => {
                 let event = open_event(node, event_name, &EVENT_QOS)?;
                 let listener = event
                     .listener_builder()
                     .create()
                     .map_err(|e| terr("create listener on", event_name, e, ""))?;
-                (Some(listener), Some(event))
+                // SAFETY: only polled for readiness, never closed or read by us; it lives as long
+                // as the listener, which lives as long as this receiver.
+                let fd = unsafe { listener.file_descriptor().native_handle() };
+                (Some(listener), Some(event), fd)
             }
         };
         Ok(Receiver {
             subscriber,
             listener,
+            listener_fd,
             strategy,
             _service: service,
             _event: event,
@@ -451,20 +461,35 @@ impl<T: Wire> Receiver<T> {
         Ok(())
     }
 
-    /// Block (event) or spin until something may have arrived or `deadline_ns` passed.
+    /// Block (event: `ppoll` on the listener's socket, hrtimer precision) or spin until
+    /// something may have arrived or `deadline_ns` passed.
     #[inline]
     fn wait_once(&self, deadline_ns: u64) -> Result<(), TransportError> {
-        match &self.listener {
-            Some(l) => {
-                let now = mono_ns();
-                if now >= deadline_ns {
-                    return Ok(());
-                }
-                if let Err(e) = l.timed_wait(|_| {}, Duration::from_nanos(deadline_ns - now)) {
-                    return Err(terr("wait for notifications of", &self.name, e, ""));
-                }
+        if self.listener.is_none() {
+            core::hint::spin_loop();
+            return Ok(());
+        }
+        let now = mono_ns();
+        if now >= deadline_ns {
+            return Ok(());
+        }
+        let rem = deadline_ns - now;
+        let ts = libc::timespec {
+            tv_sec: (rem / 1_000_000_000) as libc::time_t,
+            tv_nsec: (rem % 1_000_000_000) as libc::c_long,
+        };
+        let mut pfd = libc::pollfd {
+            fd: self.listener_fd,
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        // SAFETY: one valid pollfd, valid timespec, no signal mask change.
+        let rc = unsafe { libc::ppoll(&mut pfd, 1, &ts, core::ptr::null()) };
+        if rc < 0 {
+            let err = std::io::Error::last_os_error();
+            if err.kind() != std::io::ErrorKind::Interrupted {
+                return Err(terr("poll the listener of", &self.name, err, ""));
             }
-            None => core::hint::spin_loop(),
         }
         Ok(())
     }

@@ -265,3 +265,26 @@ fn a_second_plant_on_the_same_loop_is_refused() {
     let msg = e.to_string();
     assert!(msg.contains("publisher"), "{msg}");
 }
+
+#[test]
+fn event_wait_times_out_precisely() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let name = unique_loop("precise");
+    let plant = PlantPorts::open(&name, WaitStrategy::Event).unwrap();
+    let _ctrl = ControllerPorts::open(&name, WaitStrategy::Event).unwrap();
+    let mut late: Vec<u64> = (0..20)
+        .map(|i| {
+            let wait = 300_000 + i * 100_000;
+            let t0 = mono_ns();
+            assert_eq!(
+                plant.actuation.receive_until(t0 + wait).unwrap(),
+                Received::TimedOut
+            );
+            mono_ns() - t0 - wait
+        })
+        .collect();
+    late.sort();
+    println!("event wait overshoot (ns), sorted: {late:?}");
+    // iceoryx2's own `timed_wait` (SO_RCVTIMEO) is several ms late; ppoll is not
+    assert!(late[10] < 1_000_000, "median overshoot {} ns", late[10]);
+}

@@ -66,7 +66,7 @@ struct Args {
     #[arg(long, value_parser = parse_duration, default_value = "60s")]
     start_timeout: Duration,
     /// Realtime with --wait event: spin this long before each deadline for precision.
-    #[arg(long, value_parser = parse_duration, default_value = "50us")]
+    #[arg(long, value_parser = parse_duration, default_value = "200us")]
     spin_margin: Duration,
     /// Write the JSON summary here and the round-trip distribution as FILE with extension .hgrm.
     #[arg(long)]
@@ -111,6 +111,7 @@ fn main() -> ExitCode {
         eprintln!("plant-process: cannot install signal handlers: {e}");
         return ExitCode::from(1);
     }
+    shared_types::clock::minimise_timer_slack();
     let scenario = match load_scenario(&args.scenario) {
         Ok(s) => s,
         Err(e) => {

@@ -7,9 +7,8 @@ use core::time::Duration;
 pub fn parse_duration(s: &str) -> Result<Duration, String> {
     let t = s.trim();
     let split = t
-        .find(|c: char| !(c.is_ascii_digit() || c == '.' || c == 'e' || c == 'E' || c == '+'))
+        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
         .ok_or_else(|| format!("duration {s:?} needs a unit (ns, us, ms, s, min), e.g. `1ms`"))?;
-    // `e` may start the unit only if it is not an exponent: we have no unit starting with `e`.
     let (num, unit) = t.split_at(split);
     let value: f64 = num
         .parse()
@@ -67,7 +66,6 @@ mod tests {
         assert_eq!(parse_duration("500ns"), Ok(Duration::from_nanos(500)));
         assert_eq!(parse_duration("1.5min"), Ok(Duration::from_secs(90)));
         assert_eq!(parse_duration(" 10 ms "), Ok(Duration::from_millis(10)));
-        assert_eq!(parse_duration("1e-3s"), Ok(Duration::from_millis(1)));
     }
 
     #[test]

@@ -16,3 +16,6 @@ pub use actuator::{Actuator, HardLimits};
 pub use duration::parse_duration;
 pub use report::{RunReport, StopReason};
 pub use run::{serve, RunOutcome, RunSpec, ServerConfig, ServerError};
+
+#[cfg(test)]
+mod tests;

@@ -125,7 +125,7 @@ impl ServerConfig {
             session: default_session(),
             give_up: Duration::from_secs(10),
             start_timeout: Duration::from_secs(60),
-            spin_margin: Duration::from_micros(50),
+            spin_margin: Duration::from_micros(200),
         }
     }
 }
