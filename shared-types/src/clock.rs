@@ -53,6 +53,13 @@ pub fn wait_until_ns(t_ns: u64, spin_margin_ns: u64) -> bool {
     true
 }
 
+/// Set this thread's timer slack to 1 ns (default 50 µs), so that sleeps and `ppoll` time-outs
+/// wake closer to their deadline. Returns whether the kernel accepted it.
+pub fn minimise_timer_slack() -> bool {
+    // SAFETY: PR_SET_TIMERSLACK takes one integer argument.
+    unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0) == 0 }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -66,11 +73,4 @@ mod tests {
         assert!(t1 >= t, "woke {} ns early", t - t1);
         assert!(t1 - t < 5_000_000, "woke {} ns late", t1 - t);
     }
-}
-
-/// Set this thread's timer slack to 1 ns (default 50 µs), so that sleeps and `ppoll` time-outs
-/// wake closer to their deadline. Returns whether the kernel accepted it.
-pub fn minimise_timer_slack() -> bool {
-    // SAFETY: PR_SET_TIMERSLACK takes one integer argument.
-    unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0) == 0 }
 }

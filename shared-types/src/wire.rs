@@ -529,7 +529,7 @@ const fn check_layout(l: &StructLayout) -> bool {
         next += l.fields[i].size;
         i += 1;
     }
-    next == l.size && l.align == 8 && l.size % 8 == 0
+    next == l.size && l.align == 8 && l.size.is_multiple_of(8)
 }
 
 const _: () = {

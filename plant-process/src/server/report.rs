@@ -339,15 +339,10 @@ mod tests {
             s.starts_with("       Value     Percentile TotalCount 1/(1-Percentile)\n\n"),
             "{s}"
         );
-        assert!(
-            s.contains("#[Max     =     1000.447, Total count    =         1000]")
-                || s.contains("Total count    =         1000]"),
-            "{s}"
-        );
+        assert!(s.contains("Total count    =         1000]"), "{s}");
         let last_data = s
             .lines()
-            .filter(|l| !l.starts_with('#') && !l.is_empty())
-            .last()
+            .rfind(|l| !l.starts_with('#') && !l.is_empty())
             .unwrap();
         assert!(last_data.contains("1.000000000000"), "{last_data}");
     }
