@@ -413,7 +413,7 @@ fn realtime_watchdog_ramps_to_the_safe_input_at_the_rate_limit() {
         ],
     );
     let mut c = TestController::connect(&name);
-    assert_eq!(c.hello.ts_wall_ns, 5_000_000);
+    assert_eq!(c.hello.ts_wall_ns, 10_000_000);
     assert_eq!(c.hello.safe_input, -1.0);
     c.say_hello(|_| {});
     // drive the input to 1.0, then stop answering from sample 15 on

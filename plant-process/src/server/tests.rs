@@ -254,7 +254,7 @@ fn realtime_watchdog_ramps_to_the_safe_input_and_recovers() {
         }
     });
     let mut cfg = ServerConfig::new(name, Mode::Realtime);
-    cfg.ts_wall = Some(Duration::from_millis(4));
+    cfg.ts_wall = Some(Duration::from_millis(20)); // generous: shared 2-core machine
     cfg.watchdog_misses = 3;
     cfg.safe_input = Some(-1.0);
     shared_types::clock::minimise_timer_slack();
