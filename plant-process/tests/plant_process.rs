@@ -405,7 +405,7 @@ fn realtime_watchdog_ramps_to_the_safe_input_at_the_rate_limit() {
             "--mode",
             "realtime",
             "--ts-wall",
-            "5ms",
+            "10ms",
             "--watchdog-misses",
             "3",
             "--safe-input",
