@@ -12,3 +12,4 @@ pub mod scenario;
 
 pub use plant::{build_plant, Plant, PlantError, PlantEvent};
 pub use scenario::{CstrParams, Limits, PlantSpec, Scenario, ScenarioError, ScheduledEvent, SetpointStep};
+pub mod server;
