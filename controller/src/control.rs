@@ -96,6 +96,15 @@ pub struct StepOutput {
     pub guard_clamped: bool,
 }
 
+/// Where the time of the last step went (ns), for the latency histograms of `madrpc run`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StepTiming {
+    /// Observer update and compensation.
+    pub observer_ns: u64,
+    /// QP solve(s), the slack fallback included.
+    pub qp_ns: u64,
+}
+
 /// A sampled controller.
 pub trait Controller: Send {
     /// Short name (`madrpc`, `ladrc`, `ofmpc`, `pid`).
@@ -105,5 +114,9 @@ pub trait Controller: Send {
     /// The planned moves of the last step (`du0_0 .. du0_{c-1}` for MPCs; empty otherwise).
     fn planned_moves(&self) -> &[f64] {
         &[]
+    }
+    /// Timing of the last step (zero where a controller does not measure it).
+    fn last_timing(&self) -> StepTiming {
+        StepTiming::default()
     }
 }

@@ -21,7 +21,7 @@ pub mod sim;
 pub mod trace;
 
 pub use config::{ConfigError, LoopSetup, MadrpcConfig};
-pub use control::{Controller, StepInput, StepOutput, StepPath};
+pub use control::{Controller, StepInput, StepOutput, StepPath, StepTiming};
 pub use factory::{build_controller, ControllerKind};
 pub use madrpc::Madrpc;
 pub mod report;

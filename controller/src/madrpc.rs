@@ -2,7 +2,7 @@
 //! (spec §5) + the bounded-step rules of spec §5a, behind [`Controller::step`].
 
 use crate::config::{ConfigError, LoopSetup, MadrpcConfig};
-use crate::control::{Controller, StepInput, StepOutput, StepPath};
+use crate::control::{Controller, StepInput, StepOutput, StepPath, StepTiming};
 use crate::predictive::prediction::TERMINAL_SAMPLES;
 use crate::predictive::warm_point::{admissible_interval, clamp_forward, shift};
 use crate::predictive::{build_backend, MpcQp, PredictionMatrices, QpBackend, QpStatus, StepVectors, TerminalSlack, Weights};
@@ -53,6 +53,7 @@ pub struct Madrpc {
     u0_prev: f64,
     u_prev: f64,
     warnings: Vec<String>,
+    timing: StepTiming,
 }
 
 impl Madrpc {
@@ -84,6 +85,7 @@ impl Madrpc {
             u0_prev: 0.0,
             u_prev: setup.u_ss,
             warnings,
+            timing: StepTiming::default(),
             cfg,
         })
     }
@@ -170,8 +172,13 @@ impl Controller for Madrpc {
         &self.du0
     }
 
+    fn last_timing(&self) -> StepTiming {
+        self.timing
+    }
+
     fn step(&mut self, input: &StepInput) -> StepOutput {
         let c = self.cfg.c;
+        let t_start = std::time::Instant::now();
         // The applied input echo must be usable; otherwise trust our own last output.
         let u_prev = if input.u_applied_prev.is_finite() { input.u_applied_prev } else { self.u_prev };
         let y = input.y.filter(|v| v.is_finite());
@@ -180,6 +187,8 @@ impl Controller for Madrpc {
         // 1. Rejector: observer fed the applied input (spec §4), compensation ur_k.
         let xh = self.rejector.observe(y, u_prev);
         let ur = self.rejector.compensation();
+        let t_observed = std::time::Instant::now();
+        let mut t_solved = t_observed;
         let x = [xh[0], xh[1]];
         crate::predictive::qp::free_response(&self.pred.p_mat, &self.pred.v, x, self.u0_prev, &mut self.y_free);
         let mut yt_free = [0.0; TERMINAL_SAMPLES];
@@ -235,7 +244,12 @@ impl Controller for Madrpc {
             if self.du0.iter().any(|v| !v.is_finite()) {
                 self.hold_plan(u_prev, ur);
             }
+            t_solved = std::time::Instant::now();
         }
+        self.timing = StepTiming {
+            observer_ns: t_observed.duration_since(t_start).as_nanos() as u64,
+            qp_ns: t_solved.duration_since(t_observed).as_nanos() as u64,
+        };
 
         // 5. Applied input, final guard (counted), re-base u0 so that u = u0 - ur holds.
         let mut u0 = self.u0_prev + self.du0[0];

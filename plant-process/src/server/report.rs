@@ -134,6 +134,7 @@ fn hist_json(h: &Histogram<u64>, ts_wall_ns: u64) -> Value {
         "p90": q(0.9),
         "p99": q(0.99),
         "p999": q(0.999),
+        "p9999": q(0.9999),
         "max": h.max(),
     });
     if ts_wall_ns > 0 {
