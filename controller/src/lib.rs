@@ -17,6 +17,7 @@ pub mod madrpc;
 pub mod metrics;
 pub mod predictive;
 pub mod rejector;
+pub mod runtime;
 pub mod sim;
 pub mod trace;
 

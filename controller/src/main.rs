@@ -29,8 +29,68 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Controller and plant as separate processes over iceoryx2 shared memory: spawns
+    /// `plant-process` (or waits for an external plant), runs the deadline-aware loop, and writes
+    /// trace.csv, metrics.json, latency.json and .hgrm histograms.
+    Run(RunArgs),
     /// List the built-in scenarios.
     Scenarios,
+}
+
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Built-in scenario name or path to a scenario TOML file.
+    #[arg(long, default_value = "dcmotor")]
+    scenario: String,
+    /// Controller to run.
+    #[arg(long, value_enum, default_value = "madrpc")]
+    controller: ControllerKind,
+    /// `lockstep` (deterministic: the plant waits for each answer) or `realtime` (the plant runs
+    /// on its own clock every Ts_wall and holds the input when an answer is late).
+    #[arg(long, default_value = "realtime", value_parser = parse_mode)]
+    mode: shared_types::Mode,
+    /// Real-time sample period, e.g. `1ms`, `100us`, `0.05s` (default: the scenario's Ts).
+    #[arg(long, value_parser = plant_process::server::duration::parse_duration)]
+    ts_wall: Option<std::time::Duration>,
+    /// Wake-up strategy: `spin` (busy-poll, lowest latency, burns a core) or `event`.
+    #[arg(long, default_value = "event")]
+    wait: shared_types::WaitStrategy,
+    /// Output folder (default: a fresh folder under ./runs/).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Do not spawn `plant-process`: wait for a plant (any language) speaking the protocol of
+    /// docs/protocol.md on the same loop.
+    #[arg(long)]
+    external_plant: bool,
+    /// Loop name: namespaces the iceoryx2 services so several loops can coexist.
+    #[arg(long = "loop", default_value = shared_types::DEFAULT_LOOP_NAME)]
+    loop_name: String,
+    /// Share of Ts_wall the QP may use in real-time mode.
+    #[arg(long, default_value_t = 0.5)]
+    qp_budget: f64,
+    /// Consecutive rejected or missing samples after which the plant is declared lost.
+    #[arg(long, default_value_t = 3)]
+    lost_after: u32,
+    /// Measurements with |y| above this are rejected as implausible.
+    #[arg(long, default_value_t = 1e9)]
+    y_plausible: f64,
+    /// How long to wait for the plant's hello.
+    #[arg(long, default_value = "60s", value_parser = plant_process::server::duration::parse_duration)]
+    connect_timeout: std::time::Duration,
+    /// How many times a crashed plant child is restarted.
+    #[arg(long, default_value_t = 3)]
+    restart_plant: u32,
+    /// Consecutive missing actuations after which the plant's watchdog moves to the safe input.
+    #[arg(long)]
+    watchdog_misses: Option<u32>,
+}
+
+fn parse_mode(s: &str) -> Result<shared_types::Mode, String> {
+    match s {
+        "lockstep" => Ok(shared_types::Mode::Lockstep),
+        "realtime" => Ok(shared_types::Mode::Realtime),
+        _ => Err(format!("unknown mode {s:?} (expected `lockstep` or `realtime`)")),
+    }
 }
 
 fn main() -> ExitCode {
@@ -53,6 +113,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             }
             Ok(())
         }
+        Command::Run(a) => madrpc::runtime::cli::run(a.into_options()?),
         Command::Sim { scenario, controller, out } => {
             let scenario = Scenario::load(&scenario)?;
             let (trace, warnings) = sim::run(&scenario, controller)?;
@@ -69,5 +130,46 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             println!("wrote {}", dir.display());
             Ok(())
         }
+    }
+}
+
+impl RunArgs {
+    fn into_options(self) -> Result<madrpc::runtime::RunOptions, Box<dyn std::error::Error>> {
+        let loop_name = shared_types::LoopName::new(&self.loop_name).map_err(|e| format!("--loop: {e}"))?;
+        if !(self.qp_budget > 0.0 && self.qp_budget <= 1.0) {
+            return Err(format!("--qp-budget = {}: must be in (0, 1] (a share of Ts_wall)", self.qp_budget).into());
+        }
+        if self.lost_after == 0 {
+            return Err("--lost-after = 0: must be >= 1".into());
+        }
+        let out = match self.out {
+            Some(d) => d,
+            None => report::fresh_run_dir(&format!("run-{}-{}", self.scenario.replace(['/', '.'], "_"), self.controller.as_str()))?,
+        };
+        let mut plant_args = Vec::new();
+        if let Some(n) = self.watchdog_misses {
+            plant_args.push("--watchdog-misses".into());
+            plant_args.push(n.to_string().into());
+        }
+        let settings = madrpc::runtime::session::LoopSettings {
+            qp_budget_share: self.qp_budget,
+            lost_after: self.lost_after,
+            y_plausible: self.y_plausible,
+            ..Default::default()
+        };
+        Ok(madrpc::runtime::RunOptions {
+            scenario_arg: self.scenario,
+            controller: self.controller,
+            mode: self.mode,
+            ts_wall: self.ts_wall,
+            wait: self.wait,
+            out,
+            external_plant: self.external_plant,
+            loop_name,
+            settings,
+            connect_timeout: self.connect_timeout,
+            max_restarts: self.restart_plant,
+            plant_args,
+        })
     }
 }
