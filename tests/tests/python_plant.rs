@@ -1,0 +1,362 @@
+//! The external Python plant (`plant-process/python/madrpc_plant.py`, iceoryx2's PyPI bindings,
+//! ctypes structs) speaks the protocol of `docs/protocol.md`: a minimal Rust controller
+//! (`shared_types::transport::ControllerPorts`) drives it in lockstep, and its outputs equal the
+//! Rust plant's (`Scenario::plant()`) under the same inputs and events.
+//!
+//! The virtual environment comes from `plant-process/python/setup_venv.sh` (default
+//! `<repo>/.venv-plant`, or `$MADRPC_PLANT_VENV`). The tests are skipped, with a message, only when
+//! `python3 -m venv` is unavailable. They take the same file lock as
+//! `plant-process/tests/plant_process.rs` (two busy processes per test on a 2-core machine), so
+//! they run one at a time, also across test binaries.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use plant_process::Scenario;
+use shared_types::clock::mono_ns;
+use shared_types::transport::{ControllerPorts, Received, WaitStrategy};
+use shared_types::{
+    encode_name, measurement_flags as mf, Actuation, ControllerHello, Header, InputSource, LoopName, Measurement, MessageKind, PlantHello,
+    LAYOUT_FINGERPRINT,
+};
+
+/// Exclusive lock on the file shared by every real-process test (as `plant_process.rs`'s
+/// `serial()`: `flock(LOCK_EX)`, released when the file is closed).
+struct Serial {
+    _lock: std::fs::File,
+}
+
+fn serial() -> Serial {
+    let f = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(std::env::temp_dir().join("madrpc-real-process-tests.lock"))
+        .unwrap();
+    f.lock().unwrap();
+    Serial { _lock: f }
+}
+
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+fn python_dir() -> PathBuf {
+    repo_root().join("plant-process/python")
+}
+
+/// The venv's interpreter, created by `setup_venv.sh` once per test binary; `None` (skip) when
+/// `python3 -m venv` is not available on this machine.
+fn venv_python() -> Option<PathBuf> {
+    static PY: OnceLock<Option<PathBuf>> = OnceLock::new();
+    PY.get_or_init(|| {
+        let venv_ok = Command::new("python3").args(["-m", "venv", "--help"]).stdout(Stdio::null()).stderr(Stdio::null()).status();
+        if !matches!(venv_ok, Ok(s) if s.success()) {
+            eprintln!("SKIPPED: `python3 -m venv` is unavailable on this machine; the Python plant tests need Python >= 3.11 with venv");
+            return None;
+        }
+        let out = Command::new("bash").arg(python_dir().join("setup_venv.sh")).stderr(Stdio::inherit()).output().expect("run setup_venv.sh");
+        assert!(out.status.success(), "setup_venv.sh failed ({}); stdout:\n{}", out.status, String::from_utf8_lossy(&out.stdout));
+        let stdout = String::from_utf8(out.stdout).unwrap();
+        let py = PathBuf::from(stdout.lines().last().expect("setup_venv.sh prints the interpreter").trim());
+        assert!(py.exists(), "{} does not exist", py.display());
+        Some(py)
+    })
+    .clone()
+}
+
+fn unique_loop(tag: &str) -> LoopName {
+    LoopName::new(&format!("py-{tag}-{}-{}", std::process::id(), mono_ns() % 1_000_000_000)).unwrap()
+}
+
+fn spawn_python_plant(py: &Path, scenario: &str, loop_name: &LoopName, extra: &[&str]) -> Child {
+    Command::new(py)
+        .arg(python_dir().join("madrpc_plant.py"))
+        .args(["--scenario", scenario, "--loop", loop_name.as_str(), "--start-timeout", "20s"])
+        .args(extra)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start the Python plant")
+}
+
+fn wait_exit(child: &mut Child, within: Duration) -> (i32, String) {
+    let t0 = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            let mut err = String::new();
+            child.stderr.take().unwrap().read_to_string(&mut err).unwrap();
+            return (status.code().unwrap_or(-1), err);
+        }
+        if t0.elapsed() > within {
+            child.kill().unwrap();
+            let _ = child.wait();
+            let mut err = String::new();
+            child.stderr.take().unwrap().read_to_string(&mut err).unwrap();
+            panic!("the Python plant did not exit within {within:?}; stderr:\n{err}");
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// A minimal controller in this process (as in `plant-process/tests/plant_process.rs`).
+struct TestController {
+    ports: ControllerPorts,
+    hello: PlantHello,
+    seq: u64,
+}
+
+impl TestController {
+    fn connect(loop_name: &LoopName, wait: WaitStrategy) -> TestController {
+        let ports = ControllerPorts::open_named(loop_name, &format!("py-ctrl-{}", std::process::id()), wait).unwrap();
+        let hello = ports
+            .plant_hello
+            .poll_until(mono_ns() + 20_000_000_000, |_| true, || false)
+            .unwrap()
+            .sample()
+            .expect("no PlantHello from the Python plant within 20 s");
+        hello.check().unwrap();
+        TestController { ports, hello, seq: 0 }
+    }
+
+    fn say_hello(&self, tamper: impl FnOnce(&mut ControllerHello)) {
+        let mut ch = ControllerHello {
+            header: Header::new(MessageKind::ControllerHello, self.hello.header.session, 0, mono_ns()),
+            pid: std::process::id(),
+            wait: self.ports.measurement.strategy().code(),
+            controller: encode_name("rust-test"),
+        };
+        tamper(&mut ch);
+        self.ports.controller_hello.send(&ch).unwrap();
+    }
+
+    fn next(&self) -> Measurement {
+        match self.ports.measurement.receive_until_with(mono_ns() + 20_000_000_000, |_, _| true).unwrap() {
+            Received::Sample { value, .. } => {
+                value.check().unwrap();
+                value
+            }
+            Received::TimedOut => panic!("no measurement within 20 s"),
+        }
+    }
+
+    fn answer(&mut self, m: &Measurement, u: f64) {
+        let a = Actuation {
+            header: Header::new(MessageKind::Actuation, self.hello.header.session, self.seq, mono_ns()),
+            answers_seq: m.header.seq,
+            u,
+            recv_ns: mono_ns(),
+            compute_ns: 0,
+            path: 4,
+            _reserved0: [0; 3],
+            flags: 0,
+        };
+        self.seq += 1;
+        self.ports.actuation.send(&a).unwrap();
+    }
+}
+
+/// The deterministic input of sample `k`: a sine beyond the magnitude limit plus a square wave
+/// whose steps exceed the rate limit, scaled to the scenario's input range.
+fn input(k: u64, u_max: f64) -> f64 {
+    let k = k as f64;
+    let square = if (k / 37.0).floor() as i64 % 2 == 0 { 0.5 } else { -0.5 };
+    u_max * (1.15 * (0.05 * k).sin() + square)
+}
+
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-9 * a.abs().max(b.abs()).max(1e-3)
+}
+
+/// Drive the Python plant of `scenario` in lockstep and compare with the Rust plant.
+fn lockstep_matches_rust(scenario: &str, wait: &str) {
+    let Some(py) = venv_python() else { return };
+    let _s = serial();
+    let sc = Scenario::builtin(scenario).unwrap();
+    let n = sc.n_samples() as u64;
+    let mut rust = sc.plant().unwrap();
+    let events = sc.event_schedule();
+    let l = sc.limits;
+    let (u_min, u_max) = (l.u_min.unwrap_or(f64::NEG_INFINITY), l.u_max.unwrap_or(f64::INFINITY));
+    let (du_min, du_max) = (l.du_min.unwrap_or(f64::NEG_INFINITY), l.du_max.unwrap_or(f64::INFINITY));
+    let amplitude = if u_max.is_finite() { u_max } else { 1.0 };
+
+    let name = unique_loop(scenario);
+    let report = std::env::temp_dir().join(format!("madrpc-py-{scenario}-{}.json", std::process::id()));
+    let mut plant = spawn_python_plant(
+        &py,
+        scenario,
+        &name,
+        &["--mode", "lockstep", "--wait", wait, "--session", "0xc0ffee", "--report", report.to_str().unwrap()],
+    );
+    let mut c = TestController::connect(&name, WaitStrategy::Event);
+    let h = c.hello;
+    assert_eq!(h.header.session, 0xc0ffee);
+    assert_eq!(h.n_samples, n);
+    assert_eq!(h.ts, sc.ts);
+    assert_eq!(h.ts_wall_ns, 0);
+    assert_eq!(h.mode, 0);
+    assert_eq!(h.model_name(), rust.model());
+    assert_eq!(h.scenario_name(), sc.name);
+    assert_eq!((h.u_min, h.u_max, h.du_min, h.du_max), (u_min, u_max, du_min, du_max));
+    assert_eq!(h.u_ss, sc.u_ss);
+    assert_eq!(h.safe_input, sc.u_ss);
+    assert_eq!(h.watchdog_misses, 5);
+    assert!(close(h.y0, rust.output()), "y0 {} vs {}", h.y0, rust.output());
+    c.say_hello(|_| {});
+
+    let mut u_prev = sc.u_ss;
+    let mut clamped_prev = false;
+    let mut clamps = 0u64;
+    let mut next_event = 0;
+    let mut max_rel = 0.0f64;
+    for k in 0..n {
+        let mut event_applied = false;
+        while next_event < events.len() && events[next_event].0 as u64 == k {
+            rust.apply(&events[next_event].1).unwrap();
+            event_applied = true;
+            next_event += 1;
+        }
+        let m = c.next();
+        assert!(!m.is_end_of_run(), "{scenario}: END_OF_RUN at {k} of {n}");
+        assert_eq!(m.header.seq, k);
+        assert_eq!(m.header.session, 0xc0ffee);
+        assert_eq!(m.deadline_ns, 0);
+        let y = rust.output();
+        assert!(close(m.y, y), "{scenario}: y_{k} = {} (Python) vs {y} (Rust)", m.y);
+        max_rel = max_rel.max((m.y - y).abs() / y.abs().max(1e-3));
+        // the echo: exactly what the plant applied over [k-1, k) (the clamped command)
+        assert_eq!(m.u_applied, u_prev, "{scenario}: u_applied at {k}");
+        let want_source = if k == 0 { InputSource::Initial } else { InputSource::Controller };
+        assert_eq!(m.u_applied_source, want_source as u32, "{scenario}: source at {k}");
+        assert_eq!(m.flags & mf::EVENT_APPLIED != 0, event_applied, "{scenario}: event flag at {k}");
+        assert_eq!(m.flags & mf::CLAMPED != 0, clamped_prev, "{scenario}: CLAMPED flag at {k}");
+        assert_eq!(m.flags & (mf::DEADLINE_MISS | mf::WATCHDOG_ACTIVE | mf::PLANT_LATE | mf::INTERRUPTED), 0, "flags at {k}");
+
+        let cmd = input(k, amplitude);
+        let applied = cmd.max(u_min.max(u_prev + du_min)).min(u_max.min(u_prev + du_max));
+        c.answer(&m, cmd);
+        clamped_prev = (applied - cmd).abs() > 1e-9;
+        clamps += clamped_prev as u64;
+        rust.advance(applied);
+        u_prev = applied;
+    }
+    let end = c.next();
+    assert!(end.is_end_of_run(), "{scenario}: no END_OF_RUN after {n} samples");
+    assert_eq!(end.flags & mf::INTERRUPTED, 0);
+    assert_eq!(end.header.seq, n);
+    assert_eq!(end.u_applied, u_prev);
+    assert!(close(end.y, rust.output()), "{scenario}: final y {} vs {}", end.y, rust.output());
+    let (code, err) = wait_exit(&mut plant, Duration::from_secs(20));
+    assert_eq!(code, 0, "stderr:\n{err}");
+    assert!(clamps > 0, "{scenario}: the input sequence should exercise the clamp");
+    assert!(err.contains(&format!("{n} / {n} samples, completed")), "{err}");
+    let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let _ = std::fs::remove_file(&report);
+    assert_eq!(j["completed"], true);
+    assert_eq!(j["actuations"]["accepted"], n);
+    assert_eq!(j["actuator"]["clamps"], clamps);
+    let rt = &j["round_trip"];
+    println!(
+        "{scenario} ({wait}): {n} samples, max relative y difference {max_rel:.2e}, {clamps} clamps; plant-side round trip \
+         p50 {} us, p99 {} us, max {} us",
+        rt["p50_us"], rt["p99_us"], rt["max_us"]
+    );
+}
+
+#[test]
+fn python_gf_plant_matches_the_rust_plant_in_lockstep() {
+    lockstep_matches_rust("gf", "event");
+}
+
+#[test]
+fn python_dcmotor_plant_matches_the_rust_plant_in_lockstep_spinning() {
+    lockstep_matches_rust("dcmotor", "spin");
+}
+
+#[test]
+fn python_gr_plant_matches_the_rust_plant_in_lockstep() {
+    lockstep_matches_rust("gr", "event");
+}
+
+#[test]
+fn python_plant_refuses_a_controller_hello_with_a_wrong_fingerprint() {
+    let Some(py) = venv_python() else { return };
+    let _s = serial();
+    let name = unique_loop("fp");
+    let mut plant = spawn_python_plant(&py, "gf", &name, &[]);
+    let c = TestController::connect(&name, WaitStrategy::Event);
+    c.say_hello(|h| h.header.fingerprint = 0xdead_beef);
+    let (code, err) = wait_exit(&mut plant, Duration::from_secs(20));
+    assert_eq!(code, 3, "stderr:\n{err}");
+    assert!(err.contains("madrpc::ControllerHello::v1: layout fingerprint mismatch"), "{err}");
+    assert!(err.contains(&format!("expected {LAYOUT_FINGERPRINT:#018x}")), "{err}");
+    assert!(err.contains("got 0x00000000deadbeef"), "{err}");
+}
+
+#[test]
+fn python_plant_stops_cleanly_on_sigterm_with_an_interrupted_end_of_run() {
+    let Some(py) = venv_python() else { return };
+    let _s = serial();
+    let name = unique_loop("term");
+    let mut plant = spawn_python_plant(&py, "gf", &name, &[]);
+    let mut c = TestController::connect(&name, WaitStrategy::Event);
+    c.say_hello(|_| {});
+    let m0 = c.next();
+    c.answer(&m0, 0.1);
+    let m1 = c.next();
+    assert_eq!((m1.header.seq, m1.u_applied), (1, 0.1));
+    // SIGTERM while the plant waits for the answer to sample 1
+    let st = Command::new("kill").args(["-TERM", &plant.id().to_string()]).status().unwrap();
+    assert!(st.success());
+    let end = c.next();
+    assert!(end.is_end_of_run());
+    assert!(end.flags & mf::INTERRUPTED != 0);
+    assert_eq!(end.header.seq, 2);
+    assert_eq!((end.y, end.u_applied), (m1.y, m1.u_applied), "an interrupted END_OF_RUN repeats the last measurement");
+    let (code, err) = wait_exit(&mut plant, Duration::from_secs(20));
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("signal"), "{err}");
+}
+
+/// Round-trip measurement (not part of the normal run): `cargo test -p madrpc-tests --test
+/// python_plant -- --ignored --nocapture`. A long G_F run (5001 samples) per wait strategy of the
+/// Python plant, against a spinning Rust controller that answers at once.
+#[test]
+#[ignore = "measurement; run explicitly"]
+fn python_plant_round_trip() {
+    let Some(py) = venv_python() else { return };
+    let _s = serial();
+    let dir = std::env::temp_dir().join(format!("madrpc-py-rtt-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let sc = dir.join("long_gf.toml");
+    std::fs::write(
+        &sc,
+        "name = \"long_gf\"\nts = 0.1\nduration = 500.0\nu_ss = 0.0\n[plant]\nmodel = \"gf\"\nk = 1.0\nb = 0.5\n\
+         [limits]\nu_min = -1.2\nu_max = 1.2\ndu_min = -0.5\ndu_max = 0.5\n",
+    )
+    .unwrap();
+    for wait in ["spin", "event"] {
+        let name = unique_loop(&format!("rtt-{wait}"));
+        let report = dir.join(format!("{wait}.json"));
+        let mut plant =
+            spawn_python_plant(&py, sc.to_str().unwrap(), &name, &["--wait", wait, "--report", report.to_str().unwrap()]);
+        let mut c = TestController::connect(&name, WaitStrategy::Spin);
+        c.say_hello(|_| {});
+        loop {
+            let m = c.next();
+            if m.is_end_of_run() {
+                break;
+            }
+            c.answer(&m, 0.3 * (m.header.seq as f64 * 0.01).sin());
+        }
+        let (code, err) = wait_exit(&mut plant, Duration::from_secs(60));
+        assert_eq!(code, 0, "{err}");
+        let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+        println!("python plant --wait {wait}: round trip {}", j["round_trip"]);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
