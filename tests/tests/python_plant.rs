@@ -58,7 +58,8 @@ fn venv_python() -> Option<PathBuf> {
             eprintln!("SKIPPED: `python3 -m venv` is unavailable on this machine; the Python plant tests need Python >= 3.11 with venv");
             return None;
         }
-        let out = Command::new("bash").arg(python_dir().join("setup_venv.sh")).stderr(Stdio::inherit()).output().expect("run setup_venv.sh");
+        let out =
+            Command::new("bash").arg(python_dir().join("setup_venv.sh")).stderr(Stdio::inherit()).output().expect("run setup_venv.sh");
         assert!(out.status.success(), "setup_venv.sh failed ({}); stdout:\n{}", out.status, String::from_utf8_lossy(&out.stdout));
         let stdout = String::from_utf8(out.stdout).unwrap();
         let py = PathBuf::from(stdout.lines().last().expect("setup_venv.sh prints the interpreter").trim());
@@ -342,8 +343,7 @@ fn python_plant_round_trip() {
     for wait in ["spin", "event"] {
         let name = unique_loop(&format!("rtt-{wait}"));
         let report = dir.join(format!("{wait}.json"));
-        let mut plant =
-            spawn_python_plant(&py, sc.to_str().unwrap(), &name, &["--wait", wait, "--report", report.to_str().unwrap()]);
+        let mut plant = spawn_python_plant(&py, sc.to_str().unwrap(), &name, &["--wait", wait, "--report", report.to_str().unwrap()]);
         let mut c = TestController::connect(&name, WaitStrategy::Spin);
         c.say_hello(|_| {});
         loop {
