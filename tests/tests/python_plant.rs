@@ -323,6 +323,67 @@ fn python_plant_stops_cleanly_on_sigterm_with_an_interrupted_end_of_run() {
     assert!(err.contains("signal"), "{err}");
 }
 
+#[test]
+fn python_plant_realtime_watchdog_ramps_to_the_safe_input_at_the_rate_limit() {
+    let Some(py) = venv_python() else { return };
+    let _s = serial();
+    let dir = std::env::temp_dir().join(format!("madrpc-py-wd-{}-{}", std::process::id(), mono_ns()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let sc = dir.join("tiny.toml");
+    // G_F, Ts = 0.1, 4 s -> 41 samples, |du| <= 0.25
+    std::fs::write(
+        &sc,
+        "name = \"tiny_gf\"\nts = 0.1\nduration = 4.0\nu_ss = 0.0\n[plant]\nmodel = \"gf\"\nk = 1.0\nb = 0.5\n\
+         [limits]\nu_min = -1.2\nu_max = 1.2\ndu_min = -0.25\ndu_max = 0.25\n",
+    )
+    .unwrap();
+    let name = unique_loop("wd");
+    let mut plant = spawn_python_plant(
+        &py,
+        sc.to_str().unwrap(),
+        &name,
+        &["--mode", "realtime", "--ts-wall", "20ms", "--watchdog-misses", "3", "--safe-input", "-1.0"],
+    );
+    let mut c = TestController::connect(&name, WaitStrategy::Event);
+    assert_eq!(c.hello.ts_wall_ns, 20_000_000);
+    assert_eq!(c.hello.mode, 1);
+    assert_eq!(c.hello.safe_input, -1.0);
+    c.say_hello(|_| {});
+    // drive the input to 1.0, then stop answering from sample 15 on
+    let mut ms = Vec::new();
+    loop {
+        let m = c.next();
+        ms.push(m);
+        if m.is_end_of_run() {
+            break;
+        }
+        assert!(m.deadline_ns > m.header.stamp_ns, "deadline after publication at {}", m.header.seq);
+        if m.header.seq < 15 {
+            c.answer(&m, 1.0);
+        }
+    }
+    let (code, err) = wait_exit(&mut plant, Duration::from_secs(20));
+    let _ = std::fs::remove_dir_all(&dir);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(ms.len(), 42);
+    let u = |k: usize| ms[k].u_applied;
+    assert_eq!(u(15), 1.0, "reached 1.0 by the rate limit");
+    // intervals 15, 16 held (misses 1, 2), from 17 on the watchdog: -0.25 per sample to -1.0
+    assert_eq!(ms[16].u_applied_source, InputSource::Held as u32);
+    assert!(ms[16].flags & mf::DEADLINE_MISS != 0);
+    assert_eq!(ms[17].u_applied_source, InputSource::Held as u32);
+    for j in 0..8usize {
+        let k = 18 + j;
+        assert_eq!(ms[k].u_applied_source, InputSource::Watchdog as u32, "at {k}");
+        assert!(ms[k].flags & mf::WATCHDOG_ACTIVE != 0);
+        assert!((u(k) - (0.75 - 0.25 * j as f64)).abs() < 1e-12, "u at {k} = {}", u(k));
+    }
+    for k in 26..=41 {
+        assert_eq!(u(k), -1.0, "at the safe input at {k}");
+    }
+    assert!(err.contains("WATCHDOG engaged 1 time(s), first at sample 17"), "{err}");
+}
+
 /// Round-trip measurement (not part of the normal run): `cargo test -p madrpc-tests --test
 /// python_plant -- --ignored --nocapture`. A long G_F run (5001 samples) per wait strategy of the
 /// Python plant, against a spinning Rust controller that answers at once.
