@@ -8,7 +8,7 @@ process, speaking the protocol of docs/protocol.md exactly like the Rust `plant-
                            [--mode lockstep|realtime] [--ts-wall DUR] [--wait spin|event]
                            [--watchdog-misses N] [--safe-input U] [--session ID]
                            [--give-up DUR] [--start-timeout DUR] [--spin-margin DUR]
-                           [--report FILE] [--trace FILE]
+                           [--report FILE]
 
 Exit codes (as plant-process): 0 completed or stopped by SIGINT/SIGTERM (after publishing
 END_OF_RUN | INTERRUPTED), 1 set-up error, 2 usage, 3 incompatible controller, 4 no controller
