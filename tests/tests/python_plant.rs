@@ -53,7 +53,8 @@ fn python_dir() -> PathBuf {
 fn venv_python() -> Option<PathBuf> {
     static PY: OnceLock<Option<PathBuf>> = OnceLock::new();
     PY.get_or_init(|| {
-        let venv_ok = Command::new("python3").args(["-m", "venv", "--help"]).stdout(Stdio::null()).stderr(Stdio::null()).status();
+        // `venv` with `ensurepip` (Debian splits the latter into python3-venv)
+        let venv_ok = Command::new("python3").args(["-c", "import venv, ensurepip"]).stdout(Stdio::null()).stderr(Stdio::null()).status();
         if !matches!(venv_ok, Ok(s) if s.success()) {
             eprintln!("SKIPPED: `python3 -m venv` is unavailable on this machine; the Python plant tests need Python >= 3.11 with venv");
             return None;
