@@ -120,3 +120,19 @@ pub trait Controller: Send {
         StepTiming::default()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The wire carries `StepPath as u8`; the protocol crate names the codes.
+    #[test]
+    fn wire_path_names_match_the_step_paths() {
+        assert_eq!(shared_types::STEP_PATH_NAMES.len(), StepPath::ALL.len());
+        for p in StepPath::ALL {
+            assert_eq!(shared_types::STEP_PATH_NAMES[p as usize], p.as_str());
+            assert_eq!(StepPath::from_u8(p as u8), Some(p));
+        }
+        assert_eq!(StepPath::from_u8(StepPath::ALL.len() as u8), None);
+    }
+}

@@ -400,3 +400,35 @@ fn bad_samples_are_rejected_counted_and_answered_with_the_input_held() {
     assert_eq!(c["plant_lost_events"], 1, "{c}");
     assert_eq!(c["plant_recoveries"], 1, "{c}");
 }
+
+#[test]
+fn ctrl_c_stops_controller_and_plant_cleanly_and_writes_the_report() {
+    let _s = serial();
+    let dir = tmpdir("sigint");
+    let l = loop_name("sigint");
+    let mut run = madrpc(&["--scenario", "gf", "--mode", "realtime", "--ts-wall", "20ms", "--loop", &l], &dir).spawn().unwrap();
+    let t0 = Instant::now();
+    let child = loop {
+        if let Some(&c) = children_of(run.id()).first() {
+            break c;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(30), "no plant child");
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    std::thread::sleep(Duration::from_millis(800));
+    // SAFETY: kill(2) of the process this test started.
+    assert_eq!(unsafe { libc::kill(run.id() as libc::pid_t, libc::SIGINT) }, 0);
+    let (code, out, err) = wait_exit(&mut run, Duration::from_secs(30));
+    assert_eq!(code, 0, "{out}\n{err}");
+    assert!(
+        !std::path::Path::new(&format!("/proc/{child}")).exists()
+            || std::fs::read_to_string(format!("/proc/{child}/stat")).map_or(true, |s| s.contains(") Z ")),
+        "the plant child must be gone"
+    );
+    let lat = json(&dir.join("latency.json"));
+    assert_eq!(lat["faults"]["end"], "signal");
+    let plant = json(&dir.join("plant.json"));
+    assert_eq!(plant["stop"], "signal", "{plant}");
+    let (_, rows) = csv(&dir.join("trace.csv"));
+    assert!(!rows.is_empty() && rows.len() < 301, "an interrupted run has a partial trace ({} rows)", rows.len());
+}

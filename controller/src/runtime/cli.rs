@@ -7,7 +7,7 @@ pub fn run(opts: RunOptions) -> Result<(), Box<dyn std::error::Error>> {
     for e in &s.events {
         eprintln!("event: {e}");
     }
-    print!("{}", crate::report::metrics_table(&s.metrics, "s"));
+    print!("{}", crate::report::metrics_table(&s.metrics, &s.time_unit));
     print!("{}", s.latency.table());
     println!("sessions: {} · end: {} · wrote {}", s.sessions, s.end, s.out.display());
     Ok(())

@@ -69,6 +69,7 @@ pub enum RunError {
 /// What a finished run reports.
 pub struct RunSummary {
     pub out: PathBuf,
+    pub time_unit: String,
     pub trace: Trace,
     pub metrics: crate::metrics::Metrics,
     pub latency: LatencyReport,
@@ -274,6 +275,11 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
         }
     }
 
+    if end == "signal" {
+        if let Some(c) = child.as_mut() {
+            c.terminate();
+        }
+    }
     let plant_exit = child.as_mut().map(|c| c.finish(Duration::from_secs(5)));
     let plant_json: Option<Value> =
         if child.is_some() { std::fs::read_to_string(&plant_report).ok().and_then(|t| serde_json::from_str(&t).ok()) } else { None };
@@ -329,5 +335,15 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
     };
     std::fs::write(opts.out.join("latency.json"), serde_json::to_string_pretty(&report.to_json()).map_err(std::io::Error::other)? + "\n")?;
     latency::write_hgrms(&opts.out, &latency)?;
-    Ok(RunSummary { out: opts.out.clone(), trace: last, metrics, latency: report, faults, sessions, end, events: event_lines })
+    Ok(RunSummary {
+        out: opts.out.clone(),
+        time_unit: scenario.time_unit.clone(),
+        trace: last,
+        metrics,
+        latency: report,
+        faults,
+        sessions,
+        end,
+        events: event_lines,
+    })
 }

@@ -73,6 +73,14 @@ impl PlantChild {
         Ok(true)
     }
 
+    /// Ask the plant to stop now (SIGTERM: it publishes END_OF_RUN | INTERRUPTED and exits).
+    pub fn terminate(&mut self) {
+        if self.alive() {
+            // SAFETY: plain kill(2) on our own child's pid.
+            unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
+        }
+    }
+
     /// Wait for the plant to exit by itself (it ends after END_OF_RUN); after `grace`, ask it to
     /// stop (SIGTERM), then kill it.
     pub fn finish(&mut self, grace: Duration) -> Option<ExitStatus> {
