@@ -106,4 +106,13 @@ pub trait Controller: Send {
     fn planned_moves(&self) -> &[f64] {
         &[]
     }
+    /// Whether the controller reads the plant's state (OF-MPC with `full_state`, spec §6). The
+    /// in-process loop then calls [`Controller::set_plant_state`] before every `step`.
+    fn wants_plant_state(&self) -> bool {
+        false
+    }
+    /// The plant's state at this sample (only called when `wants_plant_state`).
+    fn set_plant_state(&mut self, x: &[f64]) {
+        let _ = x;
+    }
 }

@@ -1,5 +1,6 @@
 //! Building a controller of a given kind from a scenario's `[controller.<name>]` table.
 
+use crate::comparison::{Ladrc, LadrcConfig, OfMpc, OfmpcConfig, Pid, PidConfig};
 use crate::config::{ConfigError, LoopSetup, MadrpcConfig};
 use crate::control::Controller;
 use crate::madrpc::Madrpc;
@@ -10,12 +11,24 @@ use plant_process::Scenario;
 pub enum ControllerKind {
     /// Modified Active Disturbance Rejection Predictive Control (the method of this project).
     Madrpc,
+    /// Linear ADRC (comparison, spec §6).
+    Ladrc,
+    /// Offset-free state-space MPC on the plant's own linear model (comparison, spec §6).
+    Ofmpc,
+    /// SIMC-tuned PID (comparison, DC motor only, spec §6).
+    Pid,
 }
 
 impl ControllerKind {
+    /// Every kind, in display order.
+    pub const ALL: [ControllerKind; 4] = [ControllerKind::Madrpc, ControllerKind::Ofmpc, ControllerKind::Ladrc, ControllerKind::Pid];
+
     pub fn as_str(self) -> &'static str {
         match self {
             ControllerKind::Madrpc => "madrpc",
+            ControllerKind::Ladrc => "ladrc",
+            ControllerKind::Ofmpc => "ofmpc",
+            ControllerKind::Pid => "pid",
         }
     }
 }
@@ -46,5 +59,16 @@ pub fn build_controller(kind: ControllerKind, scenario: &Scenario, y0: f64) -> R
             let w = c.warnings().to_vec();
             Ok((Box::new(c), w))
         }
+        ControllerKind::Ladrc => {
+            let c = Ladrc::new(LadrcConfig::from_table(tuning(scenario, "ladrc")?)?, setup)?;
+            let w = c.warnings().to_vec();
+            Ok((Box::new(c), w))
+        }
+        ControllerKind::Ofmpc => {
+            let c = OfMpc::new(OfmpcConfig::from_table(tuning(scenario, "ofmpc")?)?, &scenario.plant, setup)?;
+            let w = c.warnings().to_vec();
+            Ok((Box::new(c), w))
+        }
+        ControllerKind::Pid => Ok((Box::new(Pid::new(PidConfig::from_table(tuning(scenario, "pid")?)?, setup)?), Vec::new())),
     }
 }

@@ -1,57 +1,21 @@
 //! The MADRPC controller: disturbance rejector (spec §4) + modified predictive controller
 //! (spec §5) + the bounded-step rules of spec §5a, behind [`Controller::step`].
+//!
+//! The MPC step itself (warm point, solve, slack fallback, hold, guard, re-basing) is the
+//! [`MpcCore`] shared with the OF-MPC comparison controller.
 
 use crate::config::{ConfigError, LoopSetup, MadrpcConfig};
-use crate::control::{Controller, StepInput, StepOutput, StepPath};
-use crate::predictive::prediction::TERMINAL_SAMPLES;
-use crate::predictive::warm_point::{admissible_interval, clamp_forward, shift};
-use crate::predictive::{build_backend, MpcQp, PredictionMatrices, QpBackend, QpStatus, StepVectors, TerminalSlack, Weights};
+use crate::control::{Controller, StepInput, StepOutput};
+pub use crate::predictive::mpc_core::GUARD_TOLERANCE;
+use crate::predictive::mpc_core::{MpcCore, SolverSettings};
+use crate::predictive::{MpcQp, PredictionMatrices, Weights};
 use crate::rejector::{DisturbanceRejector, ModifiedPlant};
-use plant_process::Limits;
-
-/// A clamp of the final guard larger than this is counted as a defect (spec §5).
-pub const GUARD_TOLERANCE: f64 = 1e-9;
-
-/// Per-variant solver state: the constant QP, its backend and its vector buffers.
-struct Variant {
-    qp: MpcQp,
-    backend: Box<dyn QpBackend>,
-    q: Vec<f64>,
-    b_ineq: Vec<f64>,
-    b_eq: Vec<f64>,
-    z: Vec<f64>,
-    warm: Vec<f64>,
-}
-
-impl Variant {
-    fn new(pred: &PredictionMatrices, w: &Weights, limits: &Limits, slack: TerminalSlack, cfg: &MadrpcConfig) -> Result<Self, ConfigError> {
-        let qp = MpcQp::new(pred, w, limits, slack);
-        let backend = build_backend(cfg.backend, &qp.structure, cfg.max_iter)
-            .map_err(|e| ConfigError::new("controller.madrpc.backend", cfg.backend.as_str(), e.to_string()))?;
-        let (n, mi, me) = (qp.n(), qp.structure.m_ineq(), qp.structure.m_eq());
-        Ok(Variant { qp, backend, q: vec![0.0; n], b_ineq: vec![0.0; mi], b_eq: vec![0.0; me], z: vec![0.0; n], warm: vec![0.0; n] })
-    }
-}
 
 /// The MADRPC controller.
 pub struct Madrpc {
     cfg: MadrpcConfig,
-    setup: LoopSetup,
     rejector: DisturbanceRejector,
-    pred: PredictionMatrices,
-    nominal: Variant,
-    fallback: Variant,
-    /// Free response over the horizon (length p).
-    y_free: Vec<f64>,
-    /// Moves of the plan actually used this step (length c).
-    du0: Vec<f64>,
-    /// Planned applied inputs `v_0 .. v_{c-1}` of the last step (for the warm point).
-    plan_applied: Vec<f64>,
-    has_plan: bool,
-    /// Warm-point scratch (applied inputs).
-    warm_applied: Vec<f64>,
-    u0_prev: f64,
-    u_prev: f64,
+    core: MpcCore,
     warnings: Vec<String>,
 }
 
@@ -66,26 +30,10 @@ impl Madrpc {
         rejector.reset(setup.y0, setup.u_ss);
         let pred = PredictionMatrices::new(&model, cfg.p, cfg.c);
         let w = Weights { gamma: cfg.gamma, lambda: cfg.lambda, eps1: cfg.eps1, eps2: cfg.eps2 };
-        let nominal = Variant::new(&pred, &w, &setup.limits, TerminalSlack::Shared, &cfg)?;
-        let fallback = Variant::new(&pred, &w, &setup.limits, TerminalSlack::PerRow, &cfg)?;
-        let (p, c) = (cfg.p, cfg.c);
-        Ok(Madrpc {
-            setup,
-            rejector,
-            pred,
-            nominal,
-            fallback,
-            y_free: vec![0.0; p],
-            du0: vec![0.0; c],
-            plan_applied: vec![setup.u_ss; c],
-            has_plan: false,
-            warm_applied: vec![0.0; c],
-            // Spec §7 conventions: u0_{-1} = 0, u_{-1} = u_ss, and ur_{-1} = -u_ss.
-            u0_prev: 0.0,
-            u_prev: setup.u_ss,
-            warnings,
-            cfg,
-        })
+        let solver = SolverSettings { backend: cfg.backend, max_iter: cfg.max_iter, table: "controller.madrpc" };
+        // Spec §7 conventions: u0_{-1} = 0, u_{-1} = u_ss, and ur_{-1} = -u_ss.
+        let core = MpcCore::new(pred, &w, setup.limits, solver, setup.u_ss, 0.0)?;
+        Ok(Madrpc { rejector, core, warnings, cfg })
     }
 
     pub fn config(&self) -> &MadrpcConfig {
@@ -99,65 +47,32 @@ impl Madrpc {
         &self.rejector
     }
     pub fn prediction(&self) -> &PredictionMatrices {
-        &self.pred
+        &self.core.pred
     }
     /// The nominal QP (shared terminal slack).
     pub fn nominal_qp(&self) -> &MpcQp {
-        &self.nominal.qp
+        &self.core.nominal.qp
     }
     /// The slack-variable fallback QP (one terminal slack per row).
     pub fn fallback_qp(&self) -> &MpcQp {
-        &self.fallback.qp
+        &self.core.fallback.qp
     }
     /// Vectors `(q, b_ineq, b_eq)` of the last step's nominal QP (for tests and replay).
     pub fn last_nominal_vectors(&self) -> (&[f64], &[f64], &[f64]) {
-        (&self.nominal.q, &self.nominal.b_ineq, &self.nominal.b_eq)
+        let v = &self.core.nominal;
+        (&v.q, &v.b_ineq, &v.b_eq)
     }
     /// Vectors of the last step's fallback QP (filled only when the fallback ran).
     pub fn last_fallback_vectors(&self) -> (&[f64], &[f64], &[f64]) {
-        (&self.fallback.q, &self.fallback.b_ineq, &self.fallback.b_eq)
+        let v = &self.core.fallback;
+        (&v.q, &v.b_ineq, &v.b_eq)
     }
     /// Free response of the last step (length p).
     pub fn last_free_response(&self) -> &[f64] {
-        &self.y_free
+        &self.core.y_free
     }
     pub fn backend_name(&self) -> &'static str {
-        self.nominal.backend.name()
-    }
-
-    /// Fill the constraint-only warm point (spec §5a step 3) into `self.du0` and
-    /// `self.warm_applied`; returns false when there is no previous plan (it is then the hold
-    /// plan).
-    fn warm_point(&mut self, u_prev: f64, ur: f64) -> bool {
-        let c = self.cfg.c;
-        self.warm_applied.copy_from_slice(&self.plan_applied);
-        if self.has_plan {
-            shift(&mut self.warm_applied);
-        } else {
-            self.warm_applied.fill(u_prev);
-        }
-        clamp_forward(&mut self.warm_applied, u_prev, &self.setup.limits);
-        // Back to MPC moves with the new compensation: u0_i = v_i + ur_k.
-        self.du0[0] = self.warm_applied[0] + ur - self.u0_prev;
-        for i in 1..c {
-            self.du0[i] = self.warm_applied[i] - self.warm_applied[i - 1];
-        }
-        self.has_plan
-    }
-
-    fn hold_plan(&mut self, u_prev: f64, ur: f64) {
-        self.du0.fill(0.0);
-        self.du0[0] = u_prev + ur - self.u0_prev;
-    }
-
-    fn terminal_prediction(&self, yt_free: [f64; TERMINAL_SAMPLES]) -> [f64; TERMINAL_SAMPLES] {
-        let mut yt = yt_free;
-        for (i, y) in yt.iter_mut().enumerate() {
-            for j in 0..self.cfg.c {
-                *y += self.pred.gt[(i, j)] * self.du0[j];
-            }
-        }
-        yt
+        self.core.nominal.backend.name()
     }
 }
 
@@ -167,109 +82,29 @@ impl Controller for Madrpc {
     }
 
     fn planned_moves(&self) -> &[f64] {
-        &self.du0
+        &self.core.du0
     }
 
     fn step(&mut self, input: &StepInput) -> StepOutput {
-        let c = self.cfg.c;
         // The applied input echo must be usable; otherwise trust our own last output.
-        let u_prev = if input.u_applied_prev.is_finite() { input.u_applied_prev } else { self.u_prev };
+        let u_prev = self.core.applied_prev(input.u_applied_prev);
         let y = input.y.filter(|v| v.is_finite());
         let r = if input.r.is_finite() { input.r } else { self.rejector.eso().state()[0] };
 
         // 1. Rejector: observer fed the applied input (spec §4), compensation ur_k.
         let xh = self.rejector.observe(y, u_prev);
         let ur = self.rejector.compensation();
-        let x = [xh[0], xh[1]];
-        crate::predictive::qp::free_response(&self.pred.p_mat, &self.pred.v, x, self.u0_prev, &mut self.y_free);
-        let mut yt_free = [0.0; TERMINAL_SAMPLES];
-        for (i, yt) in yt_free.iter_mut().enumerate() {
-            *yt = self.pred.pt[(i, 0)] * x[0] + self.pred.pt[(i, 1)] * x[1] + self.pred.vt[i] * self.u0_prev;
-        }
-
-        let mut iterations = 0;
-        let mut cost = f64::NAN;
-        let path;
-        if y.is_none() {
-            // Rejected or missing sample: the observer only predicted; hold the input.
-            self.hold_plan(u_prev, ur);
-            path = StepPath::RejectedSample;
-        } else {
-            // 3. Constraint-only warm point (also the answer of last resort).
-            let had_plan = self.warm_point(u_prev, ur);
-            // 2. Vectors of the nominal QP.
-            let sv = StepVectors { y_free: &self.y_free, yt_free, r, u0_prev: self.u0_prev, u_applied_prev: u_prev, ur };
-            let nom = &mut self.nominal;
-            nom.qp.fill_vectors(&sv, &mut nom.q, &mut nom.b_ineq, &mut nom.b_eq);
-            let offset = nom.qp.cost_offset(&sv);
-            nom.qp.complete_slacks(&self.du0, &nom.b_ineq, &nom.b_eq, &mut nom.warm);
-            // 4. Solve within the budget.
-            let rep = nom.backend.solve(&nom.q, &nom.b_ineq, &nom.b_eq, Some(&nom.warm), input.budget, &mut nom.z);
-            iterations += rep.iterations;
-            path = match rep.status {
-                QpStatus::Optimal => {
-                    self.du0.copy_from_slice(&nom.z[..c]);
-                    cost = rep.objective + offset;
-                    StepPath::Optimal
-                }
-                QpStatus::Infeasible => {
-                    // Slack-variable fallback: one terminal slack per row, always feasible.
-                    let fb = &mut self.fallback;
-                    fb.qp.fill_vectors(&sv, &mut fb.q, &mut fb.b_ineq, &mut fb.b_eq);
-                    fb.qp.complete_slacks(&self.du0, &fb.b_ineq, &fb.b_eq, &mut fb.warm);
-                    let rep = fb.backend.solve(&fb.q, &fb.b_ineq, &fb.b_eq, Some(&fb.warm), input.budget, &mut fb.z);
-                    iterations += rep.iterations;
-                    if rep.status == QpStatus::Optimal {
-                        self.du0.copy_from_slice(&fb.z[..c]);
-                        cost = rep.objective + offset;
-                        StepPath::SlackFallback
-                    } else if had_plan {
-                        StepPath::WarmPoint
-                    } else {
-                        StepPath::Hold
-                    }
-                }
-                _ if had_plan => StepPath::WarmPoint,
-                _ => StepPath::Hold,
-            };
-            if self.du0.iter().any(|v| !v.is_finite()) {
-                self.hold_plan(u_prev, ur);
-            }
-        }
-
-        // 5. Applied input, final guard (counted), re-base u0 so that u = u0 - ur holds.
-        let mut u0 = self.u0_prev + self.du0[0];
-        let u_planned = u0 - ur;
-        let (lo, hi) = admissible_interval(u_prev, &self.setup.limits);
-        let mut u = if u_planned.is_finite() { u_planned.clamp(lo, hi) } else { u_prev.clamp(lo, hi) };
-        let guard_clamped = !((u - u_planned).abs() <= GUARD_TOLERANCE);
-        if !u.is_finite() {
-            u = self.u_prev;
-        }
-        u0 = u + ur;
-        let terminal =
-            if matches!(path, StepPath::Optimal | StepPath::SlackFallback) { self.terminal_prediction(yt_free) } else { [f64::NAN; 2] };
-        // Store the planned applied inputs for the next warm point (first entry = applied u).
-        let mut acc = self.u0_prev;
-        for i in 0..c {
-            acc += self.du0[i];
-            self.plan_applied[i] = acc - ur;
-        }
-        self.plan_applied[0] = u;
-        self.du0[0] = u0 - self.u0_prev;
-        self.has_plan = true;
-        self.u0_prev = u0;
-        self.u_prev = u;
+        let out = self.core.step(&[xh[0], xh[1]], 0.0, r, u_prev, ur, y.is_some(), input.budget);
         StepOutput {
-            u,
-            u0,
+            u: out.u,
+            u0: out.u0,
             xh: [xh[0], xh[1], xh[2]],
-            path,
-            qp_iterations: iterations,
-            cost,
-            terminal,
-            du0_first: self.du0[0],
-            guard_clamped,
+            path: out.path,
+            qp_iterations: out.iterations,
+            cost: out.cost,
+            terminal: out.terminal,
+            du0_first: self.core.du0[0],
+            guard_clamped: out.guard_clamped,
         }
     }
 }
@@ -278,8 +113,10 @@ impl Controller for Madrpc {
 #[allow(clippy::needless_range_loop)]
 mod tests {
     use super::*;
-    use crate::predictive::{ClarabelBackend, ClarabelSettings, QpBudget, QpStructure};
+    use crate::control::StepPath;
+    use crate::predictive::{ClarabelBackend, ClarabelSettings, QpBackend, QpBudget, QpStatus, QpStructure, StepVectors};
     use nalgebra::{DMatrix, DVector};
+    use plant_process::Limits;
     use proptest::prelude::*;
 
     pub(crate) fn dc_motor_config() -> (MadrpcConfig, LoopSetup) {
@@ -415,14 +252,15 @@ mod tests {
         let _ = c.step(&StepInput { y: Some(0.0), r: 15.0, u_applied_prev: 0.0, budget: FREE });
         let ur = c.rejector().compensation();
         let u_prev = 3.0;
-        c.hold_plan(u_prev, ur);
+        c.core.hold_plan(u_prev, ur);
         let s = c.nominal_qp().structure.clone();
-        let sv = StepVectors { y_free: &c.y_free.clone(), yt_free: [0.0; 2], r: 15.0, u0_prev: c.u0_prev, u_applied_prev: u_prev, ur };
+        let y_free = c.core.y_free.clone();
+        let sv = StepVectors { y_free: &y_free, yt_free: &[0.0; 2], r: 15.0, u0_prev: c.core.u0_prev, u_applied_prev: u_prev, ur };
         let (mut q, mut bi, mut be) = (vec![0.0; s.n()], vec![0.0; s.m_ineq()], vec![0.0; 2]);
-        c.nominal.qp.fill_vectors(&sv, &mut q, &mut bi, &mut be);
+        c.core.nominal.qp.fill_vectors(&sv, &mut q, &mut bi, &mut be);
         // Hard rows are the first 4c rows (magnitude and rate blocks, all present here).
         for i in 0..4 * c.cfg.c {
-            let lhs: f64 = (0..c.cfg.c).map(|j| s.a_ineq[(i, j)] * c.du0[j]).sum();
+            let lhs: f64 = (0..c.cfg.c).map(|j| s.a_ineq[(i, j)] * c.core.du0[j]).sum();
             assert!(lhs <= bi[i] + 1e-12, "hard row {i}: {lhs} > {}", bi[i]);
         }
     }
@@ -437,7 +275,7 @@ mod tests {
         assert_eq!(out.u, 0.0);
         let out = c.step(&StepInput { y: Some(0.0), r: 15.0, u_applied_prev: 0.0, budget: FREE });
         assert_eq!(out.path, StepPath::Optimal);
-        let plan: Vec<f64> = c.plan_applied.clone();
+        let plan: Vec<f64> = c.core.plan_applied.clone();
         let out = c.step(&StepInput { y: Some(0.01), r: 15.0, u_applied_prev: out.u, budget: tight });
         assert_eq!(out.path, StepPath::WarmPoint);
         // The warm point follows the shifted previous plan (clamped).

@@ -43,6 +43,9 @@ pub fn run_with(scenario: &Scenario, mut plant: Box<dyn plant_process::Plant>, c
         }
         let y = plant.output();
         let r = scenario.reference_at(k, y0);
+        if controller.wants_plant_state() {
+            controller.set_plant_state(plant.state());
+        }
         let out = controller.step(&StepInput { y: Some(y), r, u_applied_prev: u_prev, budget: DETERMINISTIC_BUDGET });
         trace.rows.push(TraceRow { k, t: k as f64 * scenario.ts, r, y, step: out });
         plant.advance(out.u);

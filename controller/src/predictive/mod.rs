@@ -2,6 +2,7 @@
 //! constraint-only warm point, and solver backends behind [`backend::QpBackend`].
 pub mod backend;
 pub mod clarabel_backend;
+pub mod mpc_core;
 pub mod prediction;
 pub mod qp;
 pub mod warm_point;

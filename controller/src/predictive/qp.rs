@@ -17,10 +17,14 @@
 //! | `y_min` | p | `-G du0 - xi1` | `-y_min + y_free` |
 //! | `xi1 >= 0` | 1 | `-xi1` | `0` |
 //!
-//! Equality rows (2): `Gt du0 - xi2 = yr - yt_free`.
+//! Equality rows (`n_t`, the number of terminal samples: 2 for MADRPC, the model order for
+//! OF-MPC): `Gt du0 - xi2 = yr - yt_free`.
+//!
+//! The comparison OF-MPC (spec §6) uses the same rows "without compensation": `ur = 0` and
+//! `u0_{k-1} = u_{k-1}`.
 
 use super::backend::QpStructure;
-use super::prediction::{PredictionMatrices, TERMINAL_SAMPLES};
+use super::prediction::PredictionMatrices;
 use nalgebra::{DMatrix, DVector};
 use plant_process::Limits;
 
@@ -59,8 +63,8 @@ struct RowLayout {
 pub struct StepVectors<'a> {
     /// Free response over the horizon, `P x_k + V u0_{k-1}` (length p).
     pub y_free: &'a [f64],
-    /// Free terminal response `Pt x_k + Vt u0_{k-1}`.
-    pub yt_free: [f64; TERMINAL_SAMPLES],
+    /// Free terminal response `Pt x_k + Vt u0_{k-1}` (length `n_t`).
+    pub yt_free: &'a [f64],
     /// Reference over the horizon (constant: no preview).
     pub r: f64,
     /// Last MPC output `u0_{k-1}`.
@@ -90,7 +94,7 @@ impl MpcQp {
         let (p, c) = (pred.p, pred.c);
         let n_slack2 = match slack {
             TerminalSlack::Shared => 1,
-            TerminalSlack::PerRow => TERMINAL_SAMPLES,
+            TerminalSlack::PerRow => pred.n_terminal,
         };
         let n = c + 1 + n_slack2;
         let xi1 = c;
@@ -107,12 +111,14 @@ impl MpcQp {
         }
         h[(xi1, xi1)] = 2.0 * p as f64 * w.eps1;
         match slack {
-            // 2 eps2 xi2^2 = 1/2 (4 eps2) xi2^2
-            TerminalSlack::Shared => h[(xi2, xi2)] = 4.0 * w.eps2,
-            // eps2 (xi2_1^2 + xi2_2^2)
+            // n_t eps2 xi2^2 = 1/2 (2 n_t eps2) xi2^2 (the paper's 2 eps2 xi2^2 for n_t = 2; equal to
+            // the per-row cost when all rows share the slack's value).
+            TerminalSlack::Shared => h[(xi2, xi2)] = 2.0 * pred.n_terminal as f64 * w.eps2,
+            // eps2 (xi2_1^2 + .. + xi2_nt^2)
             TerminalSlack::PerRow => {
-                h[(xi2, xi2)] = 2.0 * w.eps2;
-                h[(xi2 + 1, xi2 + 1)] = 2.0 * w.eps2;
+                for i in 0..pred.n_terminal {
+                    h[(xi2 + i, xi2 + i)] = 2.0 * w.eps2;
+                }
             }
         }
 
@@ -154,7 +160,7 @@ impl MpcQp {
         rows.push((0..n).map(|j| if j == xi1 { -1.0 } else { 0.0 }).collect());
 
         let a_ineq = DMatrix::from_fn(rows.len(), n, |i, j| rows[i][j]);
-        let a_eq = DMatrix::from_fn(TERMINAL_SAMPLES, n, |i, j| {
+        let a_eq = DMatrix::from_fn(pred.n_terminal, n, |i, j| {
             if j < c {
                 pred.gt[(i, j)]
             } else {
@@ -250,24 +256,32 @@ impl MpcQp {
         }
         z[c] = xi1;
         let ae = &self.structure.a_eq;
-        let mut resid = [0.0; TERMINAL_SAMPLES];
-        for (i, r) in resid.iter_mut().enumerate() {
+        let nt = b_eq.len();
+        if self.slack == TerminalSlack::Shared {
+            z[c + 1] = 0.0;
+        }
+        for (i, b) in b_eq.iter().enumerate() {
             let mut lhs = 0.0;
             for j in 0..c {
                 lhs += ae[(i, j)] * du0[j];
             }
-            *r = lhs - b_eq[i];
-        }
-        match self.slack {
-            TerminalSlack::Shared => z[c + 1] = 0.5 * (resid[0] + resid[1]),
-            TerminalSlack::PerRow => z[c + 1..c + 3].copy_from_slice(&resid),
+            let r = lhs - b;
+            match self.slack {
+                // The mean residual (least squares for one shared slack).
+                TerminalSlack::Shared => z[c + 1] += r / nt as f64,
+                TerminalSlack::PerRow => z[c + 1 + i] = r,
+            }
         }
     }
 }
 
-/// `y = M x` into a preallocated slice, for the free responses (no temporaries).
-pub fn free_response(p_mat: &DMatrix<f64>, v: &DVector<f64>, x: [f64; 2], u0_prev: f64, out: &mut [f64]) {
+/// `y = P x + V u0_prev` into a preallocated slice, for the free responses (no temporaries).
+pub fn free_response(p_mat: &DMatrix<f64>, v: &DVector<f64>, x: &[f64], u0_prev: f64, out: &mut [f64]) {
     for (i, o) in out.iter_mut().enumerate() {
-        *o = p_mat[(i, 0)] * x[0] + p_mat[(i, 1)] * x[1] + v[i] * u0_prev;
+        let mut acc = 0.0;
+        for (j, xj) in x.iter().enumerate() {
+            acc += p_mat[(i, j)] * xj;
+        }
+        *o = acc + v[i] * u0_prev;
     }
 }

@@ -1,0 +1,389 @@
+//! Offset-free state-space MPC, the "full model" reference of spec §6.
+//!
+//! The controller's model is the plant's own linear model, discretised with an exact zero-order
+//! hold at `Ts` (linear plants), or the CSTR linearised at its operating point (our own exact-ZOH
+//! linearisation by default, the paper's printed matrices with `linearisation = "paper"`). It is
+//! the *nominal* model: a scenario with an uncertain plant names the nominal plant in
+//! `[controller.ofmpc.nominal_plant]` (same keys as `[plant]`); without that table the
+//! scenario's own plant is the model.
+//!
+//! Everything is in deviation variables around the operating point `(x_op, u_op = u_ss,
+//! y_op = C x_op)`. Offset-free through the augmented model
+//!
+//! ```text
+//! x_{k+1} = A x_k + B (u_k + d_k),   d_{k+1} = d_k,   y = C x
+//! ```
+//!
+//! estimated by a current Luenberger observer on `[x; d]` with its `n + 1` poles the stable
+//! roots of `(s/wo)^(2m) = (-1)^(m+1)`, `m = n + 1` ([54]), mapped by `z = exp(s Ts)` ([55]);
+//! gains by Ackermann's formula, verified at start-up on the characteristic polynomial.
+//! With `full_state = true` (the DC motor: "full access to the states") the model state is the
+//! plant's state, and `d` is estimated from the one-step state residual
+//! `d_k = d_{k-1} + l_d B'(x_k - A x_{k-1} - B (u_{k-1} + d_{k-1}))/(B'B)`, `l_d = 1 - exp(-wo Ts)`
+//! (the real root `-wo` of the same pattern). When no plant state is supplied in a step (e.g.
+//! over IPC) the Luenberger estimate is used instead.
+//!
+//! The QP is MADRPC's (cost, soft output rows with `xi1`, soft terminal equality, now on `n`
+//! extra samples) with the rate/magnitude rows "without compensation": `ur = 0`,
+//! `u0_{k-1} = u_{k-1}`; the free response holds the estimated `d` constant over the horizon.
+//! The step logic (warm point, slack fallback, hold, guard) is the shared
+//! [`MpcCore`](crate::predictive::mpc_core::MpcCore).
+
+use super::linalg::{
+    ackermann_current, butterworth_poles, characteristic_polynomial, discretise_poles, polynomial_distance, polynomial_from_roots,
+};
+use super::{observer_bandwidth, parse_table, positive};
+use crate::config::{validate_loop, BackendKind, ConfigError, LoopSetup};
+use crate::control::{Controller, StepInput, StepOutput};
+use crate::predictive::mpc_core::{MpcCore, SolverSettings};
+use crate::predictive::{PredictionMatrices, Weights};
+use nalgebra::{DMatrix, DVector};
+use plant_process::plants::{cstr, models};
+use plant_process::{Limits, PlantSpec};
+use serde::{Deserialize, Serialize};
+
+/// Which linear model of the CSTR the OF-MPC uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Linearisation {
+    /// Our exact-ZOH linearisation at the operating point (default).
+    #[default]
+    Own,
+    /// The matrices printed in the paper (spec §7).
+    Paper,
+}
+
+/// The CSTR model printed in the paper (spec §7), deviation variables `[CA, T]`, input `q`.
+pub const PAPER_CSTR_A: [[f64; 2]; 2] = [[0.2248, -0.00342], [133.3, 1.501]];
+pub const PAPER_CSTR_B: [f64; 2] = [1.3071e-4, -0.0926];
+
+/// The `[controller.ofmpc]` table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OfmpcConfig {
+    pub p: usize,
+    pub c: usize,
+    pub gamma: f64,
+    pub lambda: f64,
+    /// Observer bandwidth of the pole pattern [54].
+    pub wo: f64,
+    pub eps1: f64,
+    pub eps2: f64,
+    /// Take the model state from the plant (DC motor experiment).
+    #[serde(default)]
+    pub full_state: bool,
+    /// CSTR only: `own` (default) or `paper`.
+    #[serde(default)]
+    pub linearisation: Linearisation,
+    /// The nominal plant the model is built from (default: the scenario's plant).
+    #[serde(default)]
+    pub nominal_plant: Option<PlantSpec>,
+    #[serde(default = "default_max_iter")]
+    pub max_iter: u32,
+    #[serde(default)]
+    pub backend: BackendKind,
+}
+
+fn default_max_iter() -> u32 {
+    200
+}
+
+impl OfmpcConfig {
+    pub fn from_table(t: &toml::Table) -> Result<Self, ConfigError> {
+        parse_table("ofmpc", t)
+    }
+}
+
+/// The controller's discrete linear model with its operating point.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LinearModel {
+    pub a: DMatrix<f64>,
+    pub b: DVector<f64>,
+    pub c: DVector<f64>,
+    pub x_op: DVector<f64>,
+    pub u_op: f64,
+    pub y_op: f64,
+    /// Where the model came from (for reports).
+    pub source: String,
+}
+
+fn model_err(e: impl std::fmt::Display) -> ConfigError {
+    ConfigError::new("controller.ofmpc.nominal_plant", "(model)", e.to_string())
+}
+
+/// Build the OF-MPC's model of `plant` at sample time `ts`, around the steady state under `u_ss`.
+pub fn linear_model(plant: &PlantSpec, linearisation: Linearisation, ts: f64, u_ss: f64) -> Result<LinearModel, ConfigError> {
+    let ss = match plant {
+        PlantSpec::DcMotor { k, t } => models::dc_motor_ss(&[*k, *t]).map_err(model_err)?,
+        PlantSpec::Gf { k, b } => models::gf_ss(&[*k, *b]).map_err(model_err)?,
+        PlantSpec::Gr { b, t, order } => {
+            let o = models::check_gr_order(*order).map_err(model_err)?;
+            models::gr_ss(&[*b, *t], o).map_err(model_err)?
+        }
+        PlantSpec::Cstr(p) => {
+            let st = cstr::steady_state(p, u_ss).map_err(model_err)?;
+            let (a, b, source) = match linearisation {
+                Linearisation::Own => {
+                    let (a, b) = cstr::linearise_zoh(p, &st.x, u_ss, ts).map_err(model_err)?;
+                    (a, b, format!("CSTR, own exact-ZOH linearisation at q = {u_ss}, CA = {:.6}, T = {:.4}", st.x[0], st.x[1]))
+                }
+                Linearisation::Paper => (PAPER_CSTR_A, PAPER_CSTR_B, "CSTR, the paper's printed linear model".to_owned()),
+            };
+            return Ok(LinearModel {
+                a: DMatrix::from_row_slice(2, 2, &[a[0][0], a[0][1], a[1][0], a[1][1]]),
+                b: DVector::from_column_slice(&b),
+                c: DVector::from_column_slice(&[1.0, 0.0]),
+                x_op: DVector::from_column_slice(&st.x),
+                u_op: u_ss,
+                y_op: st.x[0],
+                source,
+            });
+        }
+    };
+    let (a, b) = ss.zoh(ts).map_err(model_err)?;
+    let x_op = ss.steady_state(u_ss).map_err(model_err)?;
+    let y_op = ss.c.dot(&x_op);
+    let source = format!("{plant:?}, exact ZOH at Ts = {ts}");
+    Ok(LinearModel { a, b, c: ss.c.clone(), x_op, u_op: u_ss, y_op, source })
+}
+
+/// The augmented model `[x; d]` and its current-observer gain for bandwidth `wo`.
+pub struct AugmentedObserver {
+    pub aa: DMatrix<f64>,
+    pub ba: DVector<f64>,
+    pub ca: DVector<f64>,
+    pub l: DVector<f64>,
+    /// Designed characteristic polynomial of the error matrix (descending, monic).
+    pub desired: Vec<f64>,
+}
+
+impl AugmentedObserver {
+    pub fn new(m: &LinearModel, wo: f64, ts: f64) -> Result<Self, ConfigError> {
+        let n = m.a.nrows();
+        let mut aa = DMatrix::zeros(n + 1, n + 1);
+        aa.view_mut((0, 0), (n, n)).copy_from(&m.a);
+        aa.view_mut((0, n), (n, 1)).copy_from(&m.b);
+        aa[(n, n)] = 1.0;
+        let mut ba = DVector::zeros(n + 1);
+        ba.rows_mut(0, n).copy_from(&m.b);
+        let mut ca = DVector::zeros(n + 1);
+        ca.rows_mut(0, n).copy_from(&m.c);
+        let desired = polynomial_from_roots(&discretise_poles(&butterworth_poles(n + 1, wo), ts));
+        let l = ackermann_current(&aa, &ca, &desired).ok_or_else(|| {
+            ConfigError::new("controller.ofmpc.wo", wo, "the model augmented with an input disturbance is not observable from y")
+        })?;
+        let obs = AugmentedObserver { aa, ba, ca, l, desired };
+        let got = characteristic_polynomial(&obs.error_matrix());
+        let dev = polynomial_distance(&got, &obs.desired);
+        if !(dev <= 1e-6) {
+            return Err(ConfigError::new(
+                "controller.ofmpc.wo",
+                wo,
+                format!("observer gains numerically unreliable: error polynomial off the design by {dev:e}"),
+            ));
+        }
+        Ok(obs)
+    }
+
+    /// `Aa - L Ca Aa`.
+    pub fn error_matrix(&self) -> DMatrix<f64> {
+        let caa = self.ca.transpose() * &self.aa;
+        &self.aa - &self.l * caa
+    }
+}
+
+/// The OF-MPC controller.
+pub struct OfMpc {
+    cfg: OfmpcConfig,
+    model: LinearModel,
+    obs: AugmentedObserver,
+    /// Estimate `[x; d]` (deviation variables).
+    xa: DVector<f64>,
+    scratch: DVector<f64>,
+    /// Full-state mode: the plant state of this step, the previous one, the `d` estimate.
+    plant_x: DVector<f64>,
+    has_plant_x: bool,
+    x_prev: DVector<f64>,
+    has_x_prev: bool,
+    scratch_n: DVector<f64>,
+    d_full: f64,
+    ld: f64,
+    x_buf: Vec<f64>,
+    core: MpcCore,
+    warnings: Vec<String>,
+}
+
+fn shift_limits(l: &Limits, u_op: f64, y_op: f64) -> Limits {
+    Limits {
+        u_min: l.u_min.map(|v| v - u_op),
+        u_max: l.u_max.map(|v| v - u_op),
+        du_min: l.du_min,
+        du_max: l.du_max,
+        y_min: l.y_min.map(|v| v - y_op),
+        y_max: l.y_max.map(|v| v - y_op),
+    }
+}
+
+impl OfMpc {
+    /// Validate the table and build model, observer and QP. `plant` is the scenario's plant
+    /// (used when the table names no nominal plant).
+    pub fn new(cfg: OfmpcConfig, plant: &PlantSpec, setup: LoopSetup) -> Result<Self, ConfigError> {
+        validate_loop(&setup)?;
+        let mut warnings = Vec::new();
+        let spec = cfg.nominal_plant.as_ref().unwrap_or(plant);
+        let model = linear_model(spec, cfg.linearisation, setup.ts, setup.u_ss)?;
+        let n = model.a.nrows();
+        if cfg.c < n {
+            return Err(ConfigError::new("controller.ofmpc.c", cfg.c, format!("must be >= the model order n = {n}")));
+        }
+        if cfg.p < cfg.c {
+            return Err(ConfigError::new("controller.ofmpc.p", cfg.p, format!("must be >= c = {}", cfg.c)));
+        }
+        for (f, v) in [("gamma", cfg.gamma), ("lambda", cfg.lambda)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(ConfigError::new(format!("controller.ofmpc.{f}"), v, "must be a finite number >= 0"));
+            }
+        }
+        if cfg.gamma == 0.0 && cfg.lambda == 0.0 {
+            return Err(ConfigError::new("controller.ofmpc.gamma", cfg.gamma, "gamma or lambda must be > 0"));
+        }
+        positive("ofmpc", "eps1", cfg.eps1)?;
+        positive("ofmpc", "eps2", cfg.eps2)?;
+        if cfg.max_iter == 0 {
+            return Err(ConfigError::new("controller.ofmpc.max_iter", cfg.max_iter, "must be >= 1"));
+        }
+        observer_bandwidth("ofmpc", cfg.wo, setup.ts, &mut warnings)?;
+        let obs = AugmentedObserver::new(&model, cfg.wo, setup.ts)?;
+        let pred = PredictionMatrices::from_state_space(&model.a, &model.b, &model.c, cfg.p, cfg.c, n);
+        let w = Weights { gamma: cfg.gamma, lambda: cfg.lambda, eps1: cfg.eps1, eps2: cfg.eps2 };
+        let solver = SolverSettings { backend: cfg.backend, max_iter: cfg.max_iter, table: "controller.ofmpc" };
+        let limits = shift_limits(&setup.limits, model.u_op, model.y_op);
+        let u0 = setup.u_ss - model.u_op;
+        let core = MpcCore::new(pred, &w, limits, solver, u0, u0)?;
+        let ld = 1.0 - (-cfg.wo * setup.ts).exp();
+        Ok(OfMpc {
+            xa: DVector::zeros(n + 1),
+            scratch: DVector::zeros(n + 1),
+            plant_x: DVector::zeros(n),
+            has_plant_x: false,
+            x_prev: DVector::zeros(n),
+            has_x_prev: false,
+            scratch_n: DVector::zeros(n),
+            d_full: 0.0,
+            ld,
+            x_buf: vec![0.0; n],
+            core,
+            warnings,
+            obs,
+            model,
+            cfg,
+        })
+    }
+
+    pub fn model(&self) -> &LinearModel {
+        &self.model
+    }
+    pub fn observer(&self) -> &AugmentedObserver {
+        &self.obs
+    }
+    pub fn warnings(&self) -> &[String] {
+        &self.warnings
+    }
+    pub fn config(&self) -> &OfmpcConfig {
+        &self.cfg
+    }
+    /// The estimate `[x; d]` (deviation variables).
+    pub fn estimate(&self) -> &DVector<f64> {
+        &self.xa
+    }
+    /// The disturbance estimate used by the last step.
+    pub fn disturbance_estimate(&self) -> f64 {
+        if self.cfg.full_state && self.has_x_prev {
+            self.d_full
+        } else {
+            self.xa[self.x_buf.len()]
+        }
+    }
+
+    /// Full-state mode: update `d` from the one-step residual of the measured state.
+    fn update_full_state_disturbance(&mut self, u_prev: f64) {
+        let m = &self.model;
+        if self.has_x_prev {
+            self.scratch_n.gemv(1.0, &m.a, &self.x_prev, 0.0);
+            self.scratch_n.axpy(u_prev + self.d_full, &m.b, 1.0);
+            // residual = x_k - (A x_{k-1} + B (u + d))
+            let bb = m.b.dot(&m.b);
+            let mut br = 0.0;
+            for i in 0..self.x_buf.len() {
+                br += m.b[i] * (self.plant_x[i] - self.scratch_n[i]);
+            }
+            if bb > 0.0 {
+                self.d_full += self.ld * br / bb;
+            }
+        }
+        self.x_prev.copy_from(&self.plant_x);
+        self.has_x_prev = true;
+    }
+}
+
+impl Controller for OfMpc {
+    fn name(&self) -> &'static str {
+        "ofmpc"
+    }
+
+    fn planned_moves(&self) -> &[f64] {
+        &self.core.du0
+    }
+
+    fn wants_plant_state(&self) -> bool {
+        self.cfg.full_state
+    }
+
+    fn set_plant_state(&mut self, x: &[f64]) {
+        if x.len() == self.plant_x.len() && x.iter().all(|v| v.is_finite()) {
+            for (i, v) in x.iter().enumerate() {
+                self.plant_x[i] = v - self.model.x_op[i];
+            }
+            self.has_plant_x = true;
+        }
+    }
+
+    fn step(&mut self, input: &StepInput) -> StepOutput {
+        let (u_op, y_op) = (self.model.u_op, self.model.y_op);
+        let n = self.x_buf.len();
+        let u_prev = if input.u_applied_prev.is_finite() { input.u_applied_prev - u_op } else { self.core.u_prev };
+        let y = input.y.filter(|v| v.is_finite()).map(|y| y - y_op);
+        // Current observer on [x; d]: predict with the applied input, correct with y.
+        self.scratch.gemv(1.0, &self.obs.aa, &self.xa, 0.0);
+        self.scratch.axpy(u_prev, &self.obs.ba, 1.0);
+        self.xa.copy_from(&self.scratch);
+        if let Some(y) = y {
+            let innov = y - self.obs.ca.dot(&self.scratch);
+            self.xa.axpy(innov, &self.obs.l, 1.0);
+        }
+        let use_plant = self.cfg.full_state && self.has_plant_x;
+        let d = if use_plant {
+            self.update_full_state_disturbance(u_prev);
+            self.x_buf.copy_from_slice(self.plant_x.as_slice());
+            self.d_full
+        } else {
+            self.x_buf.copy_from_slice(&self.xa.as_slice()[..n]);
+            self.xa[n]
+        };
+        self.has_plant_x = false;
+        let r = if input.r.is_finite() { input.r - y_op } else { self.model.c.dot(&self.scratch.rows(0, n)) };
+        let out = self.core.step(&self.x_buf, d, r, u_prev, 0.0, y.is_some(), input.budget);
+        let yhat = self.model.c.dot(&self.xa.rows(0, n)) + y_op;
+        StepOutput {
+            u: out.u + u_op,
+            u0: f64::NAN,
+            xh: [yhat, f64::NAN, d],
+            path: out.path,
+            qp_iterations: out.iterations,
+            cost: out.cost,
+            terminal: [out.terminal[0] + y_op, out.terminal[1] + y_op],
+            du0_first: self.core.du0[0],
+            guard_clamped: out.guard_clamped,
+        }
+    }
+}

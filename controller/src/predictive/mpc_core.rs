@@ -1,0 +1,252 @@
+//! The step logic every constrained MPC of this crate shares (MADRPC, spec §5/§5a, and the
+//! OF-MPC comparison controller, spec §6): free responses, QP vectors, the constraint-only warm
+//! point, the solve within the budget, the slack-variable fallback, the hold plan, the final
+//! guard and the re-basing `u0 := u + ur`.
+//!
+//! A controller gives the model state `x_k`, the compensation `ur_k` (MADRPC: `xh3/b0`; OF-MPC:
+//! 0, its rows are "without compensation") and an offset added to `u0_{k-1}` in the free response
+//! only (OF-MPC: the estimated input disturbance `dh`, held constant over the horizon; MADRPC: 0).
+
+use super::prediction::PredictionMatrices;
+use super::qp::free_response;
+use super::warm_point::{admissible_interval, clamp_forward, shift};
+use super::{build_backend, MpcQp, QpBackend, QpBudget, QpStatus, StepVectors, TerminalSlack, Weights};
+use crate::config::{BackendKind, ConfigError};
+use crate::control::StepPath;
+use plant_process::Limits;
+
+/// A clamp of the final guard larger than this is counted as a defect (spec §5).
+pub const GUARD_TOLERANCE: f64 = 1e-9;
+
+/// Per-variant solver state: the constant QP, its backend and its vector buffers.
+pub struct Variant {
+    pub qp: MpcQp,
+    pub backend: Box<dyn QpBackend>,
+    pub q: Vec<f64>,
+    pub b_ineq: Vec<f64>,
+    pub b_eq: Vec<f64>,
+    pub z: Vec<f64>,
+    pub warm: Vec<f64>,
+}
+
+impl Variant {
+    fn new(pred: &PredictionMatrices, w: &Weights, limits: &Limits, slack: TerminalSlack, s: &SolverSettings) -> Result<Self, ConfigError> {
+        let qp = MpcQp::new(pred, w, limits, slack);
+        let backend = build_backend(s.backend, &qp.structure, s.max_iter)
+            .map_err(|e| ConfigError::new(format!("{}.backend", s.table), s.backend.as_str(), e.to_string()))?;
+        let (n, mi, me) = (qp.n(), qp.structure.m_ineq(), qp.structure.m_eq());
+        Ok(Variant { qp, backend, q: vec![0.0; n], b_ineq: vec![0.0; mi], b_eq: vec![0.0; me], z: vec![0.0; n], warm: vec![0.0; n] })
+    }
+}
+
+/// Which solver, with which iteration limit, and the scenario table that configured it (for
+/// error messages, e.g. `controller.ofmpc`).
+#[derive(Debug, Clone, Copy)]
+pub struct SolverSettings {
+    pub backend: BackendKind,
+    pub max_iter: u32,
+    pub table: &'static str,
+}
+
+/// What one MPC step produced.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CoreOutput {
+    pub u: f64,
+    pub u0: f64,
+    pub path: StepPath,
+    pub iterations: u32,
+    pub cost: f64,
+    pub terminal: [f64; 2],
+    pub guard_clamped: bool,
+}
+
+/// Shared MPC machinery; see the module documentation.
+pub struct MpcCore {
+    pub pred: PredictionMatrices,
+    pub nominal: Variant,
+    pub fallback: Variant,
+    limits: Limits,
+    /// Free response over the horizon (length p).
+    pub y_free: Vec<f64>,
+    /// Free terminal response (length n_t).
+    pub yt_free: Vec<f64>,
+    /// Moves of the plan actually used this step (length c).
+    pub du0: Vec<f64>,
+    /// Planned applied inputs `v_0 .. v_{c-1}` of the last step (for the warm point).
+    pub plan_applied: Vec<f64>,
+    has_plan: bool,
+    /// Warm-point scratch (applied inputs).
+    warm_applied: Vec<f64>,
+    pub u0_prev: f64,
+    pub u_prev: f64,
+}
+
+impl MpcCore {
+    /// Build both QP variants (shared and per-row terminal slack) and their backends, once.
+    /// `u_prev` is the input applied before the first sample, `u0_prev` the initial MPC output.
+    pub fn new(
+        pred: PredictionMatrices,
+        w: &Weights,
+        limits: Limits,
+        s: SolverSettings,
+        u_prev: f64,
+        u0_prev: f64,
+    ) -> Result<Self, ConfigError> {
+        let nominal = Variant::new(&pred, w, &limits, TerminalSlack::Shared, &s)?;
+        let fallback = Variant::new(&pred, w, &limits, TerminalSlack::PerRow, &s)?;
+        let (p, c, nt) = (pred.p, pred.c, pred.n_terminal);
+        Ok(MpcCore {
+            pred,
+            nominal,
+            fallback,
+            limits,
+            y_free: vec![0.0; p],
+            yt_free: vec![0.0; nt],
+            du0: vec![0.0; c],
+            plan_applied: vec![u_prev; c],
+            has_plan: false,
+            warm_applied: vec![0.0; c],
+            u0_prev,
+            u_prev,
+        })
+    }
+
+    /// The echo of the applied input if usable, otherwise our own last output.
+    pub fn applied_prev(&self, echo: f64) -> f64 {
+        if echo.is_finite() {
+            echo
+        } else {
+            self.u_prev
+        }
+    }
+
+    /// Fill the constraint-only warm point (spec §5a step 3) into `self.du0` and
+    /// `self.warm_applied`; returns false when there is no previous plan (it is then the hold
+    /// plan).
+    fn warm_point(&mut self, u_prev: f64, ur: f64) -> bool {
+        let c = self.pred.c;
+        self.warm_applied.copy_from_slice(&self.plan_applied);
+        if self.has_plan {
+            shift(&mut self.warm_applied);
+        } else {
+            self.warm_applied.fill(u_prev);
+        }
+        clamp_forward(&mut self.warm_applied, u_prev, &self.limits);
+        // Back to MPC moves with the new compensation: u0_i = v_i + ur_k.
+        self.du0[0] = self.warm_applied[0] + ur - self.u0_prev;
+        for i in 1..c {
+            self.du0[i] = self.warm_applied[i] - self.warm_applied[i - 1];
+        }
+        self.has_plan
+    }
+
+    /// The hold plan: `u_k = u_{k-1}`, no further moves.
+    pub fn hold_plan(&mut self, u_prev: f64, ur: f64) {
+        self.du0.fill(0.0);
+        self.du0[0] = u_prev + ur - self.u0_prev;
+    }
+
+    fn terminal_prediction(&self) -> [f64; 2] {
+        let mut yt = [f64::NAN; 2];
+        for (i, y) in yt.iter_mut().enumerate().take(self.pred.n_terminal) {
+            *y = self.yt_free[i];
+            for j in 0..self.pred.c {
+                *y += self.pred.gt[(i, j)] * self.du0[j];
+            }
+        }
+        yt
+    }
+
+    /// One MPC step (spec §5a steps 2–5). `measured = false` is a rejected or missing sample:
+    /// the input is held. Allocation-free.
+    #[allow(clippy::too_many_arguments)]
+    pub fn step(
+        &mut self,
+        x: &[f64],
+        free_input_offset: f64,
+        r: f64,
+        u_prev: f64,
+        ur: f64,
+        measured: bool,
+        budget: QpBudget,
+    ) -> CoreOutput {
+        let c = self.pred.c;
+        let u_in = self.u0_prev + free_input_offset;
+        free_response(&self.pred.p_mat, &self.pred.v, x, u_in, &mut self.y_free);
+        free_response(&self.pred.pt, &self.pred.vt, x, u_in, &mut self.yt_free);
+
+        let mut iterations = 0;
+        let mut cost = f64::NAN;
+        let path;
+        if !measured {
+            // Rejected or missing sample: the observer only predicted; hold the input.
+            self.hold_plan(u_prev, ur);
+            path = StepPath::RejectedSample;
+        } else {
+            // 3. Constraint-only warm point (also the answer of last resort).
+            let had_plan = self.warm_point(u_prev, ur);
+            // 2. Vectors of the nominal QP.
+            let sv = StepVectors { y_free: &self.y_free, yt_free: &self.yt_free, r, u0_prev: self.u0_prev, u_applied_prev: u_prev, ur };
+            let nom = &mut self.nominal;
+            nom.qp.fill_vectors(&sv, &mut nom.q, &mut nom.b_ineq, &mut nom.b_eq);
+            let offset = nom.qp.cost_offset(&sv);
+            nom.qp.complete_slacks(&self.du0, &nom.b_ineq, &nom.b_eq, &mut nom.warm);
+            // 4. Solve within the budget.
+            let rep = nom.backend.solve(&nom.q, &nom.b_ineq, &nom.b_eq, Some(&nom.warm), budget, &mut nom.z);
+            iterations += rep.iterations;
+            path = match rep.status {
+                QpStatus::Optimal => {
+                    self.du0.copy_from_slice(&nom.z[..c]);
+                    cost = rep.objective + offset;
+                    StepPath::Optimal
+                }
+                QpStatus::Infeasible => {
+                    // Slack-variable fallback: one terminal slack per row, always feasible.
+                    let fb = &mut self.fallback;
+                    fb.qp.fill_vectors(&sv, &mut fb.q, &mut fb.b_ineq, &mut fb.b_eq);
+                    fb.qp.complete_slacks(&self.du0, &fb.b_ineq, &fb.b_eq, &mut fb.warm);
+                    let rep = fb.backend.solve(&fb.q, &fb.b_ineq, &fb.b_eq, Some(&fb.warm), budget, &mut fb.z);
+                    iterations += rep.iterations;
+                    if rep.status == QpStatus::Optimal {
+                        self.du0.copy_from_slice(&fb.z[..c]);
+                        cost = rep.objective + offset;
+                        StepPath::SlackFallback
+                    } else if had_plan {
+                        StepPath::WarmPoint
+                    } else {
+                        StepPath::Hold
+                    }
+                }
+                _ if had_plan => StepPath::WarmPoint,
+                _ => StepPath::Hold,
+            };
+            if self.du0.iter().any(|v| !v.is_finite()) {
+                self.hold_plan(u_prev, ur);
+            }
+        }
+
+        // 5. Applied input, final guard (counted), re-base u0 so that u = u0 - ur holds.
+        let mut u0 = self.u0_prev + self.du0[0];
+        let u_planned = u0 - ur;
+        let (lo, hi) = admissible_interval(u_prev, &self.limits);
+        let mut u = if u_planned.is_finite() { u_planned.clamp(lo, hi) } else { u_prev.clamp(lo, hi) };
+        let guard_clamped = !((u - u_planned).abs() <= GUARD_TOLERANCE);
+        if !u.is_finite() {
+            u = self.u_prev;
+        }
+        u0 = u + ur;
+        let terminal = if matches!(path, StepPath::Optimal | StepPath::SlackFallback) { self.terminal_prediction() } else { [f64::NAN; 2] };
+        // Store the planned applied inputs for the next warm point (first entry = applied u).
+        let mut acc = self.u0_prev;
+        for i in 0..c {
+            acc += self.du0[i];
+            self.plan_applied[i] = acc - ur;
+        }
+        self.plan_applied[0] = u;
+        self.du0[0] = u0 - self.u0_prev;
+        self.has_plan = true;
+        self.u0_prev = u0;
+        self.u_prev = u;
+        CoreOutput { u, u0, path, iterations, cost, terminal, guard_clamped }
+    }
+}
