@@ -18,6 +18,7 @@ pub mod madrpc;
 pub mod metrics;
 pub mod predictive;
 pub mod rejector;
+pub mod reproduce;
 pub mod sim;
 pub mod trace;
 

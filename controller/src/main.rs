@@ -29,6 +29,16 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// The paper's comparison: every scenario with every controller the paper compares on it;
+    /// writes metrics.json, report.md, per-run traces and PNG figures.
+    Reproduce {
+        /// Output folder.
+        #[arg(long, default_value = "reproduce")]
+        out: PathBuf,
+        /// Quick variant (CI): shorter CSTR experiment and checks, every row still reported.
+        #[arg(long)]
+        quick: bool,
+    },
     /// List the built-in scenarios.
     Scenarios,
 }
@@ -53,6 +63,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             }
             Ok(())
         }
+        Command::Reproduce { out, quick } => madrpc::reproduce::main(out, quick),
         Command::Sim { scenario, controller, out } => {
             let scenario = Scenario::load(&scenario)?;
             let (trace, warnings) = sim::run(&scenario, controller)?;
