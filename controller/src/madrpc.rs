@@ -8,7 +8,7 @@ use crate::config::{ConfigError, LoopSetup, MadrpcConfig};
 use crate::control::{Controller, StepInput, StepOutput};
 pub use crate::predictive::mpc_core::GUARD_TOLERANCE;
 use crate::predictive::mpc_core::{MpcCore, SolverSettings};
-use crate::predictive::{MpcQp, PredictionMatrices, Weights};
+use crate::predictive::{MpcQp, PredictionMatrices, TerminalSlack, Weights};
 use crate::rejector::{DisturbanceRejector, ModifiedPlant};
 
 /// The MADRPC controller.
@@ -30,7 +30,13 @@ impl Madrpc {
         rejector.reset(setup.y0, setup.u_ss);
         let pred = PredictionMatrices::new(&model, cfg.p, cfg.c);
         let w = Weights { gamma: cfg.gamma, lambda: cfg.lambda, eps1: cfg.eps1, eps2: cfg.eps2 };
-        let solver = SolverSettings { backend: cfg.backend, max_iter: cfg.max_iter, table: "controller.madrpc" };
+        let solver = SolverSettings {
+            backend: cfg.backend,
+            max_iter: cfg.max_iter,
+            table: "controller.madrpc",
+            nominal_slack: TerminalSlack::Shared,
+            fallback_on_numerical_error: false,
+        };
         // Spec §7 conventions: u0_{-1} = 0, u_{-1} = u_ss, and ur_{-1} = -u_ss.
         let core = MpcCore::new(pred, &w, setup.limits, solver, setup.u_ss, 0.0)?;
         Ok(Madrpc { rejector, core, warnings, cfg })

@@ -24,7 +24,7 @@
 //! over IPC) the Luenberger estimate is used instead.
 //!
 //! The QP is MADRPC's (cost, soft output rows with `xi1`, soft terminal equality, now on `n`
-//! extra samples) with the rate/magnitude rows "without compensation": `ur = 0`,
+//! extra samples, by default with one slack per terminal row: see [`OfmpcConfig::terminal_slack`]) with the rate/magnitude rows "without compensation": `ur = 0`,
 //! `u0_{k-1} = u_{k-1}`; the free response holds the estimated `d` constant over the horizon.
 //! The step logic (warm point, slack fallback, hold, guard) is the shared
 //! [`MpcCore`](crate::predictive::mpc_core::MpcCore).
@@ -36,7 +36,7 @@ use super::{observer_bandwidth, parse_table, positive};
 use crate::config::{validate_loop, BackendKind, ConfigError, LoopSetup};
 use crate::control::{Controller, StepInput, StepOutput};
 use crate::predictive::mpc_core::{MpcCore, SolverSettings};
-use crate::predictive::{PredictionMatrices, Weights};
+use crate::predictive::{PredictionMatrices, TerminalSlack, Weights};
 use nalgebra::{DMatrix, DVector};
 use plant_process::plants::{cstr, models};
 use plant_process::{Limits, PlantSpec};
@@ -51,6 +51,15 @@ pub enum Linearisation {
     Own,
     /// The matrices printed in the paper (spec §7).
     Paper,
+}
+
+/// How the OF-MPC's terminal equality is softened (see [`OfmpcConfig::terminal_slack`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TerminalSlackChoice {
+    Shared,
+    #[default]
+    PerRow,
 }
 
 /// The CSTR model printed in the paper (spec §7), deviation variables `[CA, T]`, input `q`.
@@ -78,6 +87,13 @@ pub struct OfmpcConfig {
     /// The nominal plant the model is built from (default: the scenario's plant).
     #[serde(default)]
     pub nominal_plant: Option<PlantSpec>,
+    /// Terminal slack of the nominal QP: `per_row` (default: one slack per terminal row, the
+    /// always-feasible form of spec §5) or `shared` (the paper's single `xi2`). With `n >= 3`
+    /// terminal rows of a stable model far out on the horizon, a shared slack turns the `n - 1`
+    /// row differences into hard, nearly degenerate equalities: the QP becomes ill-conditioned
+    /// and, with model mismatch, the controller bang-bangs (see the README).
+    #[serde(default)]
+    pub terminal_slack: TerminalSlackChoice,
     #[serde(default = "default_max_iter")]
     pub max_iter: u32,
     #[serde(default)]
@@ -256,7 +272,16 @@ impl OfMpc {
         let obs = AugmentedObserver::new(&model, cfg.wo, setup.ts)?;
         let pred = PredictionMatrices::from_state_space(&model.a, &model.b, &model.c, cfg.p, cfg.c, n);
         let w = Weights { gamma: cfg.gamma, lambda: cfg.lambda, eps1: cfg.eps1, eps2: cfg.eps2 };
-        let solver = SolverSettings { backend: cfg.backend, max_iter: cfg.max_iter, table: "controller.ofmpc" };
+        let solver = SolverSettings {
+            backend: cfg.backend,
+            max_iter: cfg.max_iter,
+            table: "controller.ofmpc",
+            nominal_slack: match cfg.terminal_slack {
+                TerminalSlackChoice::Shared => TerminalSlack::Shared,
+                TerminalSlackChoice::PerRow => TerminalSlack::PerRow,
+            },
+            fallback_on_numerical_error: true,
+        };
         let limits = shift_limits(&setup.limits, model.u_op, model.y_op);
         let u0 = setup.u_ss - model.u_op;
         let core = MpcCore::new(pred, &w, limits, solver, u0, u0)?;

@@ -46,6 +46,11 @@ pub struct SolverSettings {
     pub backend: BackendKind,
     pub max_iter: u32,
     pub table: &'static str,
+    /// Terminal slack of the nominal QP (MADRPC: `Shared`, the paper's [52]).
+    pub nominal_slack: TerminalSlack,
+    /// Also try the per-row QP when the nominal solve fails numerically (not only when it is
+    /// infeasible). MADRPC: false (spec §5a: numerical failure gives the warm point).
+    pub fallback_on_numerical_error: bool,
 }
 
 /// What one MPC step produced.
@@ -66,6 +71,7 @@ pub struct MpcCore {
     pub nominal: Variant,
     pub fallback: Variant,
     limits: Limits,
+    fallback_on_numerical_error: bool,
     /// Free response over the horizon (length p).
     pub y_free: Vec<f64>,
     /// Free terminal response (length n_t).
@@ -92,7 +98,7 @@ impl MpcCore {
         u_prev: f64,
         u0_prev: f64,
     ) -> Result<Self, ConfigError> {
-        let nominal = Variant::new(&pred, w, &limits, TerminalSlack::Shared, &s)?;
+        let nominal = Variant::new(&pred, w, &limits, s.nominal_slack, &s)?;
         let fallback = Variant::new(&pred, w, &limits, TerminalSlack::PerRow, &s)?;
         let (p, c, nt) = (pred.p, pred.c, pred.n_terminal);
         Ok(MpcCore {
@@ -100,6 +106,7 @@ impl MpcCore {
             nominal,
             fallback,
             limits,
+            fallback_on_numerical_error: s.fallback_on_numerical_error,
             y_free: vec![0.0; p],
             yt_free: vec![0.0; nt],
             du0: vec![0.0; c],
@@ -194,31 +201,32 @@ impl MpcCore {
             // 4. Solve within the budget.
             let rep = nom.backend.solve(&nom.q, &nom.b_ineq, &nom.b_eq, Some(&nom.warm), budget, &mut nom.z);
             iterations += rep.iterations;
-            path = match rep.status {
-                QpStatus::Optimal => {
-                    self.du0.copy_from_slice(&nom.z[..c]);
+            let try_fallback =
+                rep.status == QpStatus::Infeasible || (rep.status == QpStatus::NumericalError && self.fallback_on_numerical_error);
+            path = if rep.status == QpStatus::Optimal {
+                self.du0.copy_from_slice(&nom.z[..c]);
+                cost = rep.objective + offset;
+                StepPath::Optimal
+            } else if try_fallback {
+                // Slack-variable fallback: one terminal slack per row, always feasible.
+                let fb = &mut self.fallback;
+                fb.qp.fill_vectors(&sv, &mut fb.q, &mut fb.b_ineq, &mut fb.b_eq);
+                fb.qp.complete_slacks(&self.du0, &fb.b_ineq, &fb.b_eq, &mut fb.warm);
+                let rep = fb.backend.solve(&fb.q, &fb.b_ineq, &fb.b_eq, Some(&fb.warm), budget, &mut fb.z);
+                iterations += rep.iterations;
+                if rep.status == QpStatus::Optimal {
+                    self.du0.copy_from_slice(&fb.z[..c]);
                     cost = rep.objective + offset;
-                    StepPath::Optimal
+                    StepPath::SlackFallback
+                } else if had_plan {
+                    StepPath::WarmPoint
+                } else {
+                    StepPath::Hold
                 }
-                QpStatus::Infeasible => {
-                    // Slack-variable fallback: one terminal slack per row, always feasible.
-                    let fb = &mut self.fallback;
-                    fb.qp.fill_vectors(&sv, &mut fb.q, &mut fb.b_ineq, &mut fb.b_eq);
-                    fb.qp.complete_slacks(&self.du0, &fb.b_ineq, &fb.b_eq, &mut fb.warm);
-                    let rep = fb.backend.solve(&fb.q, &fb.b_ineq, &fb.b_eq, Some(&fb.warm), budget, &mut fb.z);
-                    iterations += rep.iterations;
-                    if rep.status == QpStatus::Optimal {
-                        self.du0.copy_from_slice(&fb.z[..c]);
-                        cost = rep.objective + offset;
-                        StepPath::SlackFallback
-                    } else if had_plan {
-                        StepPath::WarmPoint
-                    } else {
-                        StepPath::Hold
-                    }
-                }
-                _ if had_plan => StepPath::WarmPoint,
-                _ => StepPath::Hold,
+            } else if had_plan {
+                StepPath::WarmPoint
+            } else {
+                StepPath::Hold
             };
             if self.du0.iter().any(|v| !v.is_finite()) {
                 self.hold_plan(u_prev, ur);

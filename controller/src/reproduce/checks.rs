@@ -101,9 +101,17 @@ pub struct StabilityCheck {
     pub max_cost_increase: f64,
     /// Cost at the step.
     pub cost_at_step: f64,
-    /// Largest `|yt - r|` of the terminal predictions.
+    /// Largest `|yt - r|` of the terminal predictions over the whole transient.
     pub max_terminal_offset: f64,
+    /// First sample from which both terminal predictions stay within
+    /// [`TERMINAL_BAND`] × step of the setpoint (the first samples may not reach it: the rate
+    /// limit makes the terminal equality infeasible there and its slack takes up the rest).
+    pub terminal_settled_from: Option<usize>,
 }
+
+/// Band (fraction of the step) within which the terminal predictions count as "on the
+/// setpoint": the equality is soft (`eps2 = 1e5`), so it holds to about `gradient / eps2`.
+pub const TERMINAL_BAND: f64 = 1e-4;
 
 /// MADRPC on the scenario (the nominal DC motor) up to the second setpoint event, recording the
 /// optimal cost, the terminal predictions and the whole predicted trajectory at `instants`.
@@ -136,7 +144,21 @@ pub fn stability_check(scenario: &Scenario, instants: &[usize]) -> Result<Stabil
     }
     let max_cost_increase = cost.windows(2).map(|w| w[1] - w[0]).fold(f64::NEG_INFINITY, f64::max);
     let max_terminal_offset = terminal.iter().flat_map(|v| v.iter()).map(|v| (v - r).abs()).fold(0.0, f64::max);
-    Ok(StabilityCheck { ts: scenario.ts, r, cost_at_step: cost[0], t, cost, terminal, snapshots, max_cost_increase, max_terminal_offset })
+    let step = (r - y0).abs().max(1e-300);
+    let on = |v: &[f64; 2]| v.iter().all(|y| (y - r).abs() <= TERMINAL_BAND * step);
+    let terminal_settled_from = (0..terminal.len()).rev().take_while(|&k| on(&terminal[k])).last();
+    Ok(StabilityCheck {
+        ts: scenario.ts,
+        r,
+        cost_at_step: cost[0],
+        t,
+        cost,
+        terminal,
+        snapshots,
+        max_cost_increase,
+        max_terminal_offset,
+        terminal_settled_from,
+    })
 }
 
 /// Open-loop CSTR responses `(dq, t, CA)` to coolant-flow steps `q0 + dq` at `t = 0`, with

@@ -178,7 +178,9 @@ fn write_figures(
     let mut names: Vec<&str> = runs.iter().map(|r| r.scenario.name.as_str()).collect();
     names.dedup();
     for name in names {
-        let group: Vec<&Run> = runs.iter().filter(|r| r.scenario.name == name).collect();
+        let mut group: Vec<&Run> = runs.iter().filter(|r| r.scenario.name == name).collect();
+        // MADRPC drawn last, on top.
+        group.sort_by_key(|r| r.controller == ControllerKind::Madrpc);
         let sc = &group[0].scenario;
         let (t0, t1) = (0.0, sc.duration);
         let mut top = vec![Line::new("reference", REFERENCE, group[0].trace.rows.iter().map(|r| (r.t, r.r)).collect()).thin()];

@@ -190,11 +190,14 @@ fn checks(s: &mut String, o: &Outcome) {
     let _ = writeln!(
         s,
         "Nominal DC motor, first transient (0 → {} until the next setpoint step, {} samples). Terminal predictions \
-         `y_(k+p+1), y_(k+p+2)`: largest |yt − r| = {:.3e}. Optimal cost: J at the step = {:.6e}, largest increase \
+         `y_(k+p+1), y_(k+p+2)`: within {:e} of the step from sample {} on (before, the rate limit makes the terminal \
+         equality unreachable and its slack is active; largest |yt − r| there {:.3e}). Optimal cost: J at the step = {:.6e}, largest increase \
          J_(k+1) − J_k = {:.3e} ({:.3e} of J at the step; the cost is non-increasing when this is ≤ 0 up to solver \
          tolerance).\n",
         st.r,
         st.t.len(),
+        super::checks::TERMINAL_BAND,
+        st.terminal_settled_from.map_or_else(|| "never".to_owned(), |k| k.to_string()),
         st.max_terminal_offset,
         st.cost_at_step,
         st.max_cost_increase,
