@@ -1,0 +1,212 @@
+//! The comparison controllers (spec §6): observer poles as designed, OF-MPC offset-free on its
+//! exact model and within its limits, PID's expected rate violations reported, and the paper's
+//! checks (rejector, stability, CSTR linearisation). Qualitative claims only.
+
+use madrpc::comparison::linalg::{butterworth_poles, characteristic_polynomial, discretise_poles, polynomial_distance};
+use madrpc::comparison::ofmpc::{linear_model, Linearisation, OfMpc, OfmpcConfig, PAPER_CSTR_A, PAPER_CSTR_B};
+use madrpc::comparison::{Ladrc, LadrcConfig};
+use madrpc::factory::{loop_setup, tuning};
+use madrpc::metrics::{self, Segment};
+use madrpc::reproduce::checks;
+use madrpc::{sim, ControllerKind, StepPath};
+use nalgebra::Complex;
+use plant_process::{PlantSpec, Scenario};
+
+/// Expand prod (z - r_i) independently of the library (complex arithmetic by hand).
+fn expand(roots: &[Complex<f64>]) -> Vec<f64> {
+    let mut c = vec![Complex::new(1.0, 0.0)];
+    for r in roots {
+        let mut n = vec![Complex::new(0.0, 0.0); c.len() + 1];
+        for i in 0..c.len() {
+            n[i] += c[i];
+            n[i + 1] -= c[i] * r;
+        }
+        c = n;
+    }
+    c.iter().map(|v| v.re).collect()
+}
+
+#[test]
+fn ofmpc_observer_error_dynamics_have_the_designed_poles() {
+    for name in Scenario::builtin_names() {
+        let sc = Scenario::builtin(name).unwrap();
+        let plant = sc.plant().unwrap();
+        let cfg = OfmpcConfig::from_table(tuning(&sc, "ofmpc").unwrap()).unwrap();
+        let wo = cfg.wo;
+        let c = OfMpc::new(cfg, &sc.plant, loop_setup(&sc, plant.output())).unwrap();
+        let n = c.model().a.nrows();
+        // Poles: the stable roots of (s/wo)^(2m) = (-1)^(m+1), m = n + 1, mapped by exp(s Ts).
+        let s_roots = butterworth_poles(n + 1, wo);
+        assert_eq!(s_roots.len(), n + 1);
+        for s in &s_roots {
+            let v = (s / wo).powu(2 * (n as u32 + 1));
+            let want = if (n + 2) % 2 == 0 { 1.0 } else { -1.0 };
+            assert!((v.re - want).abs() < 1e-9 && v.im.abs() < 1e-9 && s.re < 0.0);
+        }
+        let want = expand(&discretise_poles(&s_roots, sc.ts));
+        let got = characteristic_polynomial(&c.observer().error_matrix());
+        let dev = polynomial_distance(&got, &want);
+        assert!(dev < 1e-7, "{name}: error polynomial off by {dev:e}: {got:?} vs {want:?}");
+    }
+}
+
+#[test]
+fn ladrc_observer_error_dynamics_have_the_triple_pole() {
+    for name in Scenario::builtin_names() {
+        let sc = Scenario::builtin(name).unwrap();
+        let Ok(t) = tuning(&sc, "ladrc") else { continue };
+        let cfg = LadrcConfig::from_table(t).unwrap();
+        let zl = (-cfg.wo * sc.ts).exp();
+        let c = Ladrc::new(cfg, loop_setup(&sc, sc.plant().unwrap().output())).unwrap();
+        let got = characteristic_polynomial(&c.error_matrix());
+        let want = expand(&[Complex::new(zl, 0.0); 3]);
+        assert!(polynomial_distance(&got, &want) < 1e-12, "{name}: {got:?} vs {want:?}");
+    }
+}
+
+fn run(sc: &Scenario, kind: ControllerKind) -> (madrpc::trace::Trace, metrics::Metrics) {
+    let (trace, _) = sim::run(sc, kind).unwrap();
+    let m = metrics::compute(sc, kind.as_str(), &trace);
+    (trace, m)
+}
+
+fn assert_hard_limits(m: &metrics::Metrics, rate_too: bool) {
+    let a = &m.audit;
+    assert!(a.u_violation_max <= 1e-9, "{} {}: u violation {}", m.scenario, m.controller, a.u_violation_max);
+    if rate_too {
+        assert!(a.du_violation_max <= 1e-9, "{} {}: du violation {}", m.scenario, m.controller, a.du_violation_max);
+    }
+    assert_eq!(a.guard_clamps, 0, "{} {}: guard clamps", m.scenario, m.controller);
+    assert_eq!(a.warm_point_uses + a.hold_uses, 0, "{} {}: solver gave no answer", m.scenario, m.controller);
+}
+
+/// At the last sample of every segment the output sits on the reference.
+fn assert_offset_free(sc: &Scenario, trace: &madrpc::trace::Trace, m: &metrics::Metrics, rel: f64) {
+    for seg in &m.segments {
+        let (t_end, scale) = match seg {
+            Segment::Servo { t_end, r_from, r_to, .. } => (*t_end, (r_to - r_from).abs()),
+            Segment::Regulatory { t_end, .. } => (*t_end, 1.0),
+        };
+        let row = &trace.rows[sc.sample_of(t_end) - 1];
+        assert!((row.y - row.r).abs() <= rel * scale.max(1e-12), "{} {}: offset {} at t = {}", sc.name, m.controller, row.y - row.r, row.t);
+    }
+}
+
+#[test]
+fn ofmpc_with_the_exact_model_is_offset_free_also_after_an_input_disturbance() {
+    for name in ["dcmotor", "gf", "gr"] {
+        let sc = Scenario::builtin(name).unwrap();
+        let (trace, m) = run(&sc, ControllerKind::Ofmpc);
+        assert_hard_limits(&m, true);
+        assert_offset_free(&sc, &trace, &m, 0.01);
+        if name != "dcmotor" {
+            assert!(m.segments.iter().any(|s| matches!(s, Segment::Regulatory { .. })), "{name}: has a disturbance window");
+        }
+        // Soft output limit respected (up to a small slack).
+        if let Some(ymax) = sc.limits.y_max {
+            assert!(trace.rows.iter().all(|r| r.y <= ymax + 1e-3), "{name}: y_max");
+        }
+        assert!(trace.rows.iter().all(|r| matches!(r.step.path, StepPath::Optimal | StepPath::SlackFallback)));
+    }
+}
+
+#[test]
+fn comparison_controllers_respect_their_limits_on_every_scenario_they_run() {
+    for (name, kinds) in madrpc::reproduce::experiments() {
+        let sc = madrpc::reproduce::scenario(name, true).unwrap();
+        for kind in kinds {
+            if kind == ControllerKind::Madrpc {
+                continue; // covered by scenarios.rs
+            }
+            let (trace, m) = run(&sc, kind);
+            // The PID has no rate limiter by design (spec §6): its rate limit is not asserted.
+            assert_hard_limits(&m, kind != ControllerKind::Pid);
+            let want_path = if kind == ControllerKind::Ofmpc { None } else { Some(StepPath::Law) };
+            if let Some(p) = want_path {
+                assert!(trace.rows.iter().all(|r| r.step.path == p), "{name} {}", kind.as_str());
+                assert!(trace.rows.iter().all(|r| r.step.cost.is_nan() && r.step.u0.is_nan()));
+            }
+        }
+    }
+}
+
+#[test]
+fn pid_exceeds_the_rate_limit_and_the_audit_reports_it() {
+    let sc = Scenario::builtin("dcmotor").unwrap();
+    let (trace, m) = run(&sc, ControllerKind::Pid);
+    assert!(m.audit.du_violation_max > 1.0, "the paper shows the PID exceeding the rate limit");
+    assert!(m.audit.u_violation_max <= 1e-9);
+    // It still brings the output to the setpoint by the end of the run.
+    let last = trace.rows.last().unwrap();
+    assert!((last.y - last.r).abs() < 0.05 * 15.0, "offset {}", last.y - last.r);
+}
+
+#[test]
+fn rejector_check_error_shrinks_as_wo_grows() {
+    for (name, wos, dur) in [("dcmotor", [5.0, 10.0, 20.0], 3.0), ("gf", [2.0, 5.0, 10.0], 10.0)] {
+        let c = checks::rejector_check(&Scenario::builtin(name).unwrap(), &wos, dur).unwrap();
+        let e: Vec<f64> = c.runs.iter().map(|r| r.error).collect();
+        assert!(e.windows(2).all(|w| w[1] < w[0]), "{name}: output errors {e:?}");
+        let er: Vec<f64> = c.runs.iter().map(|r| r.rate_error).collect();
+        assert!(er.windows(2).all(|w| w[1] < w[0]), "{name}: rate errors {er:?}");
+    }
+    // On the DC motor (a FOPI plant itself, b0 close to K/T) the fastest observer is close.
+    let c = checks::rejector_check(&Scenario::builtin("dcmotor").unwrap(), &[20.0], 3.0).unwrap();
+    assert!(c.runs[0].error < 0.01, "{}", c.runs[0].error);
+}
+
+/// Fig. 6: in the nominal DC motor transient the terminal predictions sit on the setpoint
+/// (once the rate limit lets the terminal equality be met; it is soft, `eps2 = 1e5`, so "on" means
+/// within `TERMINAL_BAND` of the step) and the optimal cost is non-increasing. Tolerance on
+/// the cost: 1e-9 of the cost at the step — the solver's relative gap is 1e-9, and the cost
+/// falls over seven decades, so late samples carry absolute rounding of the early magnitude.
+#[test]
+fn madrpc_terminal_predictions_sit_on_the_setpoint_and_the_cost_falls() {
+    let sc = Scenario::builtin("dcmotor").unwrap();
+    let st = checks::stability_check(&sc, &[0, 10, 20]).unwrap();
+    let from = st.terminal_settled_from.expect("terminal predictions reach the setpoint");
+    assert!(from <= st.t.len() / 10, "settled only from sample {from}");
+    assert!(st.cost.iter().all(|c| c.is_finite()));
+    assert!(st.max_cost_increase <= 1e-9 * st.cost_at_step, "cost increase {} vs J0 {}", st.max_cost_increase, st.cost_at_step);
+    assert!(st.cost.last().unwrap() < &(1e-6 * st.cost_at_step));
+    assert_eq!(st.snapshots.len(), 3);
+    assert!(st.snapshots.iter().all(|s| s.1.len() == 40 + 2));
+}
+
+#[test]
+fn cstr_linearisation_agrees_with_the_paper_and_is_selectable() {
+    let sc = Scenario::builtin("cstr").unwrap();
+    let own = linear_model(&sc.plant, Linearisation::Own, sc.ts, sc.u_ss).unwrap();
+    let paper = linear_model(&sc.plant, Linearisation::Paper, sc.ts, sc.u_ss).unwrap();
+    for i in 0..2 {
+        for j in 0..2 {
+            let (a, b) = (own.a[(i, j)], PAPER_CSTR_A[i][j]);
+            assert_eq!(paper.a[(i, j)], b);
+            // Same entries within a few per cent (the paper linearised at its rounded CA0, T0).
+            assert!((a / b - 1.0).abs() < 0.03, "A[{i}][{j}]: ours {a} vs paper {b}");
+        }
+        assert!((own.b[i] / PAPER_CSTR_B[i] - 1.0).abs() < 0.03, "B[{i}]");
+    }
+    // Positive gain dCA/dq (spec §7) in both.
+    assert!(own.b[0] > 0.0 && PAPER_CSTR_B[0] > 0.0);
+    // The paper's model is selectable in the table and the loop runs with it.
+    let mut sc2 = madrpc::reproduce::scenario("cstr", true).unwrap();
+    sc2.controller.get_mut("ofmpc").unwrap().insert("linearisation".into(), toml::Value::String("paper".into()));
+    let (_, m) = run(&sc2, ControllerKind::Ofmpc);
+    assert_hard_limits(&m, true);
+    assert!(matches!(sc.plant, PlantSpec::Cstr(_)));
+}
+
+#[test]
+fn ofmpc_refuses_bad_fields_by_name() {
+    let sc = Scenario::builtin("gf").unwrap();
+    let base = tuning(&sc, "ofmpc").unwrap().clone();
+    for (field, value) in [("wo", toml::Value::Float(-1.0)), ("c", toml::Value::Integer(2)), ("eps1", toml::Value::Float(0.0))] {
+        let mut t = base.clone();
+        t.insert(field.into(), value);
+        let mut s2 = sc.clone();
+        s2.controller.insert("ofmpc".into(), t);
+        let err = madrpc::build_controller(ControllerKind::Ofmpc, &s2, 0.0).err().expect("refused");
+        assert_eq!(err.field, format!("controller.ofmpc.{field}"), "{err}");
+    }
+}

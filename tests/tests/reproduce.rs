@@ -1,0 +1,51 @@
+//! `madrpc reproduce --quick` runs end to end and writes every row, file and figure.
+
+use madrpc::reproduce::{experiments, run, Options};
+
+#[test]
+fn quick_reproduce_writes_every_row_and_figure() {
+    let out = std::env::temp_dir().join(format!("madrpc-reproduce-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let o = run(&Options { out: out.clone(), quick: true, progress: false }).unwrap();
+    let exps = experiments();
+    let n: usize = exps.iter().map(|e| e.1.len()).sum();
+    assert_eq!(o.runs.len(), n);
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for (name, kinds) in &exps {
+        for k in kinds {
+            // The audit table has one row per run.
+            let row = format!("| {name} | {} |", k.as_str());
+            assert!(report.contains(&row), "report lacks the audit row {row}");
+            // And the servo table one row per servo segment.
+            assert!(report.contains(&format!(" | {} | ", k.as_str())), "{name} {}", k.as_str());
+            let dir = out.join(name).join(k.as_str());
+            assert!(dir.join("trace.csv").is_file() && dir.join("metrics.json").is_file(), "{}", dir.display());
+        }
+    }
+    for section in [
+        "## Servo performance",
+        "## Regulatory performance",
+        "## Constraint audit",
+        "## Rejector check",
+        "## Stability check",
+        "## CSTR: our linearisation",
+        "## Parameters and defaults",
+    ] {
+        assert!(report.contains(section), "missing {section}");
+    }
+    let all: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    let arr = all.as_array().unwrap();
+    assert_eq!(arr.len(), n);
+    assert!(arr.iter().all(|m| m["segments"].is_array() && m["audit"].is_object() && m["controller"].is_string()));
+    // Same schema as `madrpc sim`'s metrics.json.
+    let one: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("gf").join("ofmpc").join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(arr.iter().find(|m| m["scenario"] == "gf" && m["controller"] == "ofmpc").unwrap(), &one);
+    // One figure per scenario, the two rejector checks, the stability check, the CSTR open loop.
+    assert_eq!(o.figures.len(), exps.len() + 4);
+    for f in &o.figures {
+        let bytes = std::fs::read(f).unwrap();
+        assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n") && bytes.len() > 5000, "{}", f.display());
+    }
+    let _ = std::fs::remove_dir_all(&out);
+}
