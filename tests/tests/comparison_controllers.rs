@@ -1,6 +1,7 @@
 //! The comparison controllers (spec §6): observer poles as designed, OF-MPC offset-free on its
 //! exact model and within its limits, PID's expected rate violations reported, and the paper's
 //! checks (rejector, stability, CSTR linearisation). Qualitative claims only.
+#![allow(clippy::needless_range_loop)]
 
 use madrpc::comparison::linalg::{butterworth_poles, characteristic_polynomial, discretise_poles, polynomial_distance};
 use madrpc::comparison::ofmpc::{linear_model, Linearisation, OfMpc, OfmpcConfig, PAPER_CSTR_A, PAPER_CSTR_B};
@@ -40,7 +41,7 @@ fn ofmpc_observer_error_dynamics_have_the_designed_poles() {
         assert_eq!(s_roots.len(), n + 1);
         for s in &s_roots {
             let v = (s / wo).powu(2 * (n as u32 + 1));
-            let want = if (n + 2) % 2 == 0 { 1.0 } else { -1.0 };
+            let want = if (n + 2).is_multiple_of(2) { 1.0 } else { -1.0 };
             assert!((v.re - want).abs() < 1e-9 && v.im.abs() < 1e-9 && s.re < 0.0);
         }
         let want = expand(&discretise_poles(&s_roots, sc.ts));

@@ -36,7 +36,7 @@ pub fn polynomial_from_roots(roots: &[Complex<f64>]) -> Vec<f64> {
 /// The `m` stable roots of `(s/wo)^(2m) = (-1)^(m+1)` ([54]): a Butterworth pattern of radius
 /// `wo` (with a real root `-wo` when `m` is odd), in order of increasing angle.
 pub fn butterworth_poles(m: usize, wo: f64) -> Vec<Complex<f64>> {
-    let sign_phase = if (m + 1) % 2 == 0 { 0.0 } else { std::f64::consts::PI };
+    let sign_phase = if (m + 1).is_multiple_of(2) { 0.0 } else { std::f64::consts::PI };
     (0..2 * m)
         .map(|k| (sign_phase + 2.0 * std::f64::consts::PI * k as f64) / (2 * m) as f64)
         .map(|theta| Complex::from_polar(wo, theta))
@@ -93,7 +93,7 @@ mod tests {
                 assert!((s.norm() - 3.0).abs() < 1e-12 && s.re < 0.0);
                 // (s/wo)^(2m) = (-1)^(m+1)
                 let v = (s / 3.0).powu(2 * m as u32);
-                let want = if (m + 1) % 2 == 0 { 1.0 } else { -1.0 };
+                let want = if (m + 1).is_multiple_of(2) { 1.0 } else { -1.0 };
                 assert!((v.re - want).abs() < 1e-9 && v.im.abs() < 1e-9);
             }
         }

@@ -163,7 +163,10 @@ pub fn stability_check(scenario: &Scenario, instants: &[usize]) -> Result<Stabil
 
 /// Open-loop CSTR responses `(dq, t, CA)` to coolant-flow steps `q0 + dq` at `t = 0`, with
 /// the plant in its initial steady state, without events.
-pub fn cstr_open_loop(scenario: &Scenario, dqs: &[f64], duration: f64) -> Result<Vec<(f64, Vec<f64>, Vec<f64>)>, SimError> {
+/// One open-loop response: `(dq, t, CA)`.
+pub type OpenLoopResponse = (f64, Vec<f64>, Vec<f64>);
+
+pub fn cstr_open_loop(scenario: &Scenario, dqs: &[f64], duration: f64) -> Result<Vec<OpenLoopResponse>, SimError> {
     assert!(matches!(scenario.plant, PlantSpec::Cstr(_)), "the open-loop check is for the CSTR");
     let n = (duration / scenario.ts).round() as usize + 1;
     let mut out = Vec::new();

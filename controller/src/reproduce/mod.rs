@@ -64,7 +64,7 @@ pub struct Outcome {
     pub runs: Vec<Run>,
     pub rejector: Vec<checks::RejectorCheck>,
     pub stability: checks::StabilityCheck,
-    pub cstr_open_loop: Vec<(f64, Vec<f64>, Vec<f64>)>,
+    pub cstr_open_loop: Vec<checks::OpenLoopResponse>,
     pub figures: Vec<PathBuf>,
     pub seconds: f64,
 }
@@ -171,7 +171,7 @@ fn write_figures(
     runs: &[Run],
     rejector: &[checks::RejectorCheck],
     stability: &checks::StabilityCheck,
-    cstr: &[(f64, Vec<f64>, Vec<f64>)],
+    cstr: &[checks::OpenLoopResponse],
 ) -> Result<Vec<PathBuf>, Box<dyn std::error::Error>> {
     use figures::{controller_colour, Line, Panel, LIMIT, PALETTE, REFERENCE};
     let mut written = Vec::new();

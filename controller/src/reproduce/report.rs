@@ -214,7 +214,11 @@ fn checks(s: &mut String, o: &Outcome) {
 }
 
 /// Own exact-ZOH linearisation of the CSTR beside the paper's printed matrices.
-pub fn cstr_linearisation_pair() -> Result<(([[f64; 2]; 2], [f64; 2]), ([[f64; 2]; 2], [f64; 2])), String> {
+/// A discrete 2-state model `(A, B)`, `A` row-major.
+pub type Model2 = ([[f64; 2]; 2], [f64; 2]);
+
+/// `(ours, paper's)`.
+pub fn cstr_linearisation_pair() -> Result<(Model2, Model2), String> {
     let sc = Scenario::builtin("cstr").map_err(|e| e.to_string())?;
     let PlantSpec::Cstr(p) = &sc.plant else { return Err("cstr scenario is not a CSTR".into()) };
     let st = cstr::steady_state(p, sc.u_ss)?;
