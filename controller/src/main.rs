@@ -33,6 +33,16 @@ enum Command {
     /// `plant-process` (or waits for an external plant), runs the deadline-aware loop, and writes
     /// trace.csv, metrics.json, latency.json and .hgrm histograms.
     Run(RunArgs),
+    /// The paper's comparison: every scenario with every controller the paper compares on it;
+    /// writes metrics.json, report.md, per-run traces and PNG figures.
+    Reproduce {
+        /// Output folder.
+        #[arg(long, default_value = "reproduce")]
+        out: PathBuf,
+        /// Quick variant (CI): shorter CSTR experiment and checks, every row still reported.
+        #[arg(long)]
+        quick: bool,
+    },
     /// List the built-in scenarios.
     Scenarios,
 }
@@ -114,6 +124,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             Ok(())
         }
         Command::Run(a) => madrpc::runtime::cli::run(a.into_options()?),
+        Command::Reproduce { out, quick } => madrpc::reproduce::main(out, quick),
         Command::Sim { scenario, controller, out } => {
             let scenario = Scenario::load(&scenario)?;
             let (trace, warnings) = sim::run(&scenario, controller)?;

@@ -3,6 +3,7 @@
 pub mod active_set;
 pub mod backend;
 pub mod clarabel_backend;
+pub mod mpc_core;
 pub mod prediction;
 pub mod qp;
 pub mod warm_point;

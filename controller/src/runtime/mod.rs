@@ -153,7 +153,14 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
     // Everything that can be refused is refused before any process starts (spec §2).
     let scenario = Scenario::load(&opts.scenario_arg)?;
     let y0 = scenario.plant()?.output();
-    let (_, warnings) = build_controller(opts.controller, &scenario, y0)?;
+    let (probe, warnings) = build_controller(opts.controller, &scenario, y0)?;
+    if probe.wants_plant_state() {
+        return Err(RunError::Config(crate::config::ConfigError::new(
+            format!("controller.{}.full_state", opts.controller.as_str()),
+            true,
+            "needs the plant's internal state, which the sample protocol does not carry: use `madrpc sim` for this controller, or set full_state = false",
+        )));
+    }
     for w in &warnings {
         eprintln!("warning: {w}");
     }
