@@ -24,7 +24,7 @@
 //! over IPC) the Luenberger estimate is used instead.
 //!
 //! The QP is MADRPC's (cost, soft output rows with `xi1`, soft terminal equality, now on `n`
-//! extra samples, by default with one slack per terminal row: see [`OfmpcConfig::terminal_slack`]) with the rate/magnitude rows "without compensation": `ur = 0`,
+//! extra samples; by default one shared slack for `n <= 2` and one slack per terminal row for `n >= 3`: see [`OfmpcConfig::terminal_slack`]) with the rate/magnitude rows "without compensation": `ur = 0`,
 //! `u0_{k-1} = u_{k-1}`; the free response holds the estimated `d` constant over the horizon.
 //! The step logic (warm point, slack fallback, hold, guard) is the shared
 //! [`MpcCore`](crate::predictive::mpc_core::MpcCore).
@@ -57,8 +57,10 @@ pub enum Linearisation {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TerminalSlackChoice {
-    Shared,
+    /// `shared` for `n <= 2` terminal rows (exactly MADRPC's [52]), `per_row` for `n >= 3`.
     #[default]
+    Auto,
+    Shared,
     PerRow,
 }
 
@@ -87,8 +89,9 @@ pub struct OfmpcConfig {
     /// The nominal plant the model is built from (default: the scenario's plant).
     #[serde(default)]
     pub nominal_plant: Option<PlantSpec>,
-    /// Terminal slack of the nominal QP: `per_row` (default: one slack per terminal row, the
-    /// always-feasible form of spec §5) or `shared` (the paper's single `xi2`). With `n >= 3`
+    /// Terminal slack of the nominal QP: `shared` (the paper's single `xi2`), `per_row` (one
+    /// slack per terminal row, the always-feasible form of spec §5), or `auto` (default: shared
+    /// for `n <= 2`, per-row for `n >= 3`). With `n >= 3`
     /// terminal rows of a stable model far out on the horizon, a shared slack turns the `n - 1`
     /// row differences into hard, nearly degenerate equalities: the QP becomes ill-conditioned
     /// and, with model mismatch, the controller bang-bangs (see the README).
@@ -279,6 +282,8 @@ impl OfMpc {
             nominal_slack: match cfg.terminal_slack {
                 TerminalSlackChoice::Shared => TerminalSlack::Shared,
                 TerminalSlackChoice::PerRow => TerminalSlack::PerRow,
+                TerminalSlackChoice::Auto if n <= 2 => TerminalSlack::Shared,
+                TerminalSlackChoice::Auto => TerminalSlack::PerRow,
             },
             fallback_on_numerical_error: true,
         };

@@ -40,7 +40,7 @@ pub const PALETTE: [RGBColor; 6] = [
 ];
 
 pub const REFERENCE: RGBColor = RGBColor(0, 0, 0);
-pub const LIMIT: RGBColor = RGBColor(150, 150, 150);
+pub const LIMIT: RGBColor = RGBColor(110, 110, 110);
 
 /// A polyline with a legend label.
 pub struct Line {
@@ -60,7 +60,7 @@ impl Line {
     }
     /// A horizontal line over `[t0, t1]`.
     pub fn horizontal(label: impl Into<String>, colour: RGBColor, v: f64, t0: f64, t1: f64) -> Self {
-        Line::new(label, colour, vec![(t0, v), (t1, v)]).thin()
+        Line::new(label, colour, vec![(t0, v), (t1, v)])
     }
 }
 

@@ -242,7 +242,8 @@ fn write_figures(
             let pts = traj.iter().enumerate().map(|(j, y)| (tk + (j + 1) as f64 * s.ts, *y)).collect();
             top.push(Line::new(format!("predicted at t = {tk:.2}"), PALETTE[i % PALETTE.len()], pts));
         }
-        let cost = vec![Line::new("optimal cost J", PALETTE[0], s.t.iter().copied().zip(s.cost.iter().copied()).collect())];
+        let cost =
+            vec![Line::new("log10 of the optimal cost J", PALETTE[0], s.t.iter().copied().zip(s.cost.iter().map(|c| c.log10())).collect())];
         let path = out.join("fig-stability-dcmotor.png");
         figures::panels(
             &path,

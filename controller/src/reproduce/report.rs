@@ -276,7 +276,7 @@ fn parameters(s: &mut String, runs: &[Run]) {
          rate then magnitude limiting, ESO fed the applied input; start `[y0, 0, −b0 u_ss]`.\n\
          - OF-MPC: the *nominal* plant model (`[controller.ofmpc.nominal_plant]`, or the scenario plant) with exact ZOH \
          (CSTR: linearised at the operating point), deviation variables around `(x_op, u_ss)`; MADRPC's QP with the rows \
-         without compensation and `n` = model order terminal samples (shared terminal-slack cost `n eps2 xi2^2`); \
+         without compensation and `n` = model order terminal samples (terminal slack `auto`: one shared slack, cost `n eps2 xi2^2`, for `n <= 2`; one per row for `n >= 3`); \
          current Luenberger observer on `[x; d]`, poles below; DC motor: `full_state = true`, the model state read from the \
          plant, `d` from the one-step state residual with pole exp(−wo Ts).\n\
          - PID: series SIMC form converted to parallel (`Kp = Kc (1 + TD/TI)`, `Ki = Kc/TI`, `Kd = Kc TD`), backward Euler, \
