@@ -93,6 +93,18 @@ struct RunArgs {
     /// Consecutive missing actuations after which the plant's watchdog moves to the safe input.
     #[arg(long)]
     watchdog_misses: Option<u32>,
+    /// Pin the controller to this CPU.
+    #[arg(long)]
+    cpu: Option<usize>,
+    /// Pin the plant child to this CPU.
+    #[arg(long)]
+    plant_cpu: Option<usize>,
+    /// SCHED_FIFO priority (1..=99) for both processes, when permitted (reported when refused).
+    #[arg(long, value_parser = clap::value_parser!(i32).range(1..=99))]
+    fifo: Option<i32>,
+    /// Lock both processes' memory (mlockall), when permitted (reported when refused).
+    #[arg(long)]
+    mlock: bool,
 }
 
 fn parse_mode(s: &str) -> Result<shared_types::Mode, String> {
@@ -181,6 +193,10 @@ impl RunArgs {
             connect_timeout: self.connect_timeout,
             max_restarts: self.restart_plant,
             plant_args,
+            cpu: self.cpu,
+            plant_cpu: self.plant_cpu,
+            fifo: self.fifo,
+            mlock: self.mlock,
         })
     }
 }

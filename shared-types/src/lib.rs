@@ -9,6 +9,7 @@
 pub mod clock;
 pub mod error;
 pub mod names;
+pub mod rt;
 pub mod signal;
 pub mod transport;
 pub mod wire;

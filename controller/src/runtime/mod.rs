@@ -43,6 +43,13 @@ pub struct RunOptions {
     pub max_restarts: u32,
     /// Extra arguments for the plant child (e.g. `--watchdog-misses 5`).
     pub plant_args: Vec<OsString>,
+    /// Pin the controller / the plant child to these CPUs.
+    pub cpu: Option<usize>,
+    pub plant_cpu: Option<usize>,
+    /// SCHED_FIFO priority for both processes, when permitted.
+    pub fifo: Option<i32>,
+    /// mlockall in both processes, when permitted.
+    pub mlock: bool,
 }
 
 /// Errors that end `madrpc run`.
@@ -166,6 +173,10 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
     }
     std::fs::create_dir_all(&opts.out)?;
     shared_types::signal::install_termination_handler()?;
+    let rt = (opts.cpu.is_some() || opts.fifo.is_some() || opts.mlock).then(|| shared_types::rt::setup(opts.cpu, opts.fifo, opts.mlock));
+    if let Some(rt) = &rt {
+        eprintln!("madrpc: real-time set-up: {rt}");
+    }
     let ports = ControllerPorts::open(&opts.loop_name, opts.wait)?;
 
     let plant_report = opts.out.join("plant.json");
@@ -187,6 +198,17 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
         if let Some(d) = opts.ts_wall {
             args.push("--ts-wall".into());
             args.push(fmt_duration_arg(d).into());
+        }
+        if let Some(c) = opts.plant_cpu {
+            args.push("--cpu".into());
+            args.push(c.to_string().into());
+        }
+        if let Some(p) = opts.fifo {
+            args.push("--fifo".into());
+            args.push(p.to_string().into());
+        }
+        if opts.mlock {
+            args.push("--mlock".into());
         }
         args.extend(opts.plant_args.iter().cloned());
         Some(PlantChild::spawn(supervisor::plant_executable(), args, opts.max_restarts)?)
@@ -338,6 +360,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
             "events_dropped": events.dropped,
             "end": end,
             "plant_watchdog": plant_json.as_ref().map(|j| j["watchdog"].clone()),
+            "controller_rt": rt.as_ref().map(|r| r.to_string()),
         }),
     };
     std::fs::write(opts.out.join("latency.json"), serde_json::to_string_pretty(&report.to_json()).map_err(std::io::Error::other)? + "\n")?;

@@ -71,6 +71,15 @@ struct Args {
     /// Write the JSON summary here and the round-trip distribution as FILE with extension .hgrm.
     #[arg(long)]
     report: Option<PathBuf>,
+    /// Pin the plant to this CPU.
+    #[arg(long)]
+    cpu: Option<usize>,
+    /// Run under SCHED_FIFO at this priority (1..=99) when permitted.
+    #[arg(long, value_parser = clap::value_parser!(i32).range(1..=99))]
+    fifo: Option<i32>,
+    /// Lock the plant's memory (mlockall) when permitted.
+    #[arg(long)]
+    mlock: bool,
 }
 
 fn parse_session(s: &str) -> Result<u64, String> {
@@ -133,6 +142,9 @@ fn main() -> ExitCode {
     cfg.start_timeout = args.start_timeout;
     cfg.spin_margin = args.spin_margin;
 
+    if args.cpu.is_some() || args.fifo.is_some() || args.mlock {
+        eprintln!("plant-process: real-time set-up: {}", shared_types::rt::setup(args.cpu, args.fifo, args.mlock));
+    }
     eprintln!(
         "plant-process: serving scenario `{}` ({}) on loop `{}`, session {:#x}, {} / {}; waiting for a controller",
         spec.scenario,

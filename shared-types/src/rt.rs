@@ -1,0 +1,98 @@
+//! Real-time set-up of a loop process: pin to a core, SCHED_FIFO, locked memory. Each call says
+//! clearly whether it was permitted (on shared machines `ulimit -l` is small and SCHED_FIFO is
+//! often refused); nothing here is fatal.
+
+use std::fmt;
+
+/// What the real-time set-up achieved.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RtStatus {
+    pub cpu: Option<Result<usize, String>>,
+    pub fifo: Option<Result<i32, String>>,
+    pub mlock: Option<Result<(), String>>,
+}
+
+impl fmt::Display for RtStatus {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let mut parts = Vec::new();
+        match &self.cpu {
+            Some(Ok(c)) => parts.push(format!("pinned to CPU {c}")),
+            Some(Err(e)) => parts.push(format!("CPU pinning refused ({e})")),
+            None => parts.push("not pinned".to_owned()),
+        }
+        match &self.fifo {
+            Some(Ok(p)) => parts.push(format!("SCHED_FIFO priority {p}")),
+            Some(Err(e)) => parts.push(format!("SCHED_FIFO refused ({e})")),
+            None => parts.push("SCHED_OTHER".to_owned()),
+        }
+        match &self.mlock {
+            Some(Ok(())) => parts.push("memory locked".to_owned()),
+            Some(Err(e)) => parts.push(format!("mlockall refused ({e})")),
+            None => parts.push("memory not locked".to_owned()),
+        }
+        f.write_str(&parts.join(", "))
+    }
+}
+
+fn last_error() -> String {
+    std::io::Error::last_os_error().to_string()
+}
+
+/// Pin the calling thread (and what it spawns later) to one CPU.
+pub fn pin_to_cpu(cpu: usize) -> Result<usize, String> {
+    // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET writes within it.
+    unsafe {
+        let mut set: libc::cpu_set_t = core::mem::zeroed();
+        if cpu >= libc::CPU_SETSIZE as usize {
+            return Err(format!("CPU {cpu} is out of range"));
+        }
+        libc::CPU_SET(cpu, &mut set);
+        if libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+            return Err(last_error());
+        }
+    }
+    Ok(cpu)
+}
+
+/// Switch the calling thread to SCHED_FIFO at `priority` (1..=99).
+pub fn set_fifo(priority: i32) -> Result<i32, String> {
+    let param = libc::sched_param { sched_priority: priority };
+    // SAFETY: plain syscall with a valid parameter struct.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+        return Err(last_error());
+    }
+    Ok(priority)
+}
+
+/// Lock all current and future pages in memory.
+pub fn lock_memory() -> Result<(), String> {
+    // SAFETY: plain syscall.
+    if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
+        let mut lim = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+        // SAFETY: valid out-pointer.
+        unsafe { libc::getrlimit(libc::RLIMIT_MEMLOCK, &mut lim) };
+        return Err(format!("{}; RLIMIT_MEMLOCK = {} bytes", last_error(), lim.rlim_cur));
+    }
+    Ok(())
+}
+
+/// Apply what is asked; report what was achieved.
+pub fn setup(cpu: Option<usize>, fifo: Option<i32>, mlock: bool) -> RtStatus {
+    RtStatus { cpu: cpu.map(pin_to_cpu), fifo: fifo.map(set_fifo), mlock: mlock.then(lock_memory) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pinning_to_cpu_0_works_and_refusals_are_reported_not_fatal() {
+        // Run in a thread so the test harness's own threads are unaffected.
+        let s = std::thread::spawn(|| setup(Some(0), Some(10), false)).join().unwrap();
+        assert_eq!(s.cpu, Some(Ok(0)));
+        // SCHED_FIFO may or may not be permitted here; either way it is reported.
+        assert!(s.fifo.is_some());
+        assert!(!s.to_string().is_empty());
+        assert!(pin_to_cpu(100_000).is_err());
+    }
+}
