@@ -28,12 +28,32 @@ pub enum BackendKind {
     /// Clarabel interior point (sparse, general).
     #[default]
     Clarabel,
+    /// Dense Goldfarb–Idnani dual active set over the constant Hessian, warm-started from the
+    /// previous active set; falls back to clarabel on numerical failure.
+    #[value(name = "active_set")]
+    ActiveSet,
 }
 
 impl BackendKind {
     pub fn as_str(self) -> &'static str {
         match self {
             BackendKind::Clarabel => "clarabel",
+            BackendKind::ActiveSet => "active_set",
+        }
+    }
+
+    /// Every backend, in the order reports list them.
+    pub const ALL: [BackendKind; 2] = [BackendKind::Clarabel, BackendKind::ActiveSet];
+
+    /// Select this backend in a scenario's `[controller.madrpc]` table (the `--backend` command
+    /// line override). Returns false when the scenario has no such table.
+    pub fn apply_to(self, scenario: &mut plant_process::Scenario) -> bool {
+        match scenario.controller.get_mut("madrpc") {
+            Some(t) => {
+                t.insert("backend".to_owned(), toml::Value::String(self.as_str().to_owned()));
+                true
+            }
+            None => false,
         }
     }
 }
@@ -63,7 +83,7 @@ pub struct MadrpcConfig {
     /// Iteration budget of one QP solve (default 200).
     #[serde(default = "default_max_iter")]
     pub max_iter: u32,
-    /// QP backend (default `clarabel`).
+    /// QP backend: `clarabel` (default) or `active_set`.
     #[serde(default)]
     pub backend: BackendKind,
 }

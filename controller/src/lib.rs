@@ -10,6 +10,7 @@
 // `!(a <= b)` is deliberate throughout: it is also true when a value is NaN, which must be refused.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod bench;
 pub mod config;
 pub mod control;
 pub mod factory;

@@ -1,8 +1,9 @@
 //! The `madrpc` command.
 
 use clap::{Parser, Subcommand};
+use madrpc::config::BackendKind;
 use madrpc::factory::ControllerKind;
-use madrpc::{metrics, report, sim};
+use madrpc::{bench, metrics, report, sim};
 use plant_process::Scenario;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -28,6 +29,14 @@ enum Command {
         /// Output folder (default: a fresh folder under ./runs/).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// QP backend of MADRPC (overrides the scenario's `[controller.madrpc] backend`).
+        #[arg(long, value_enum)]
+        backend: Option<BackendKind>,
+    },
+    /// Latency benchmarks.
+    Bench {
+        #[command(subcommand)]
+        which: bench::BenchCommand,
     },
     /// List the built-in scenarios.
     Scenarios,
@@ -53,8 +62,14 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             }
             Ok(())
         }
-        Command::Sim { scenario, controller, out } => {
-            let scenario = Scenario::load(&scenario)?;
+        Command::Bench { which } => bench::run(which),
+        Command::Sim { scenario, controller, out, backend } => {
+            let mut scenario = Scenario::load(&scenario)?;
+            if let Some(b) = backend {
+                if !b.apply_to(&mut scenario) {
+                    return Err(format!("--backend: scenario `{}` has no [controller.madrpc] table", scenario.name).into());
+                }
+            }
             let (trace, warnings) = sim::run(&scenario, controller)?;
             for w in warnings {
                 eprintln!("warning: {w}");

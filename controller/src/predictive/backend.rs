@@ -81,6 +81,11 @@ pub trait QpBackend: Send {
     /// constraint-only warm point of spec §5a); backends may use or ignore it. On `Optimal` the
     /// solution is written to `z` (length `n`). Must not allocate.
     fn solve(&mut self, q: &[f64], b_ineq: &[f64], b_eq: &[f64], warm: Option<&[f64]>, budget: QpBudget, z: &mut [f64]) -> QpReport;
+    /// Name of the solver that produced the last answer. Differs from [`QpBackend::name`] only
+    /// for composite backends (e.g. the active set answered by its clarabel fallback).
+    fn last_solver(&self) -> &'static str {
+        self.name()
+    }
 }
 
 /// A backend could not be built for a structure.

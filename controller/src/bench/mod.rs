@@ -1,0 +1,45 @@
+//! `madrpc bench`: latency benchmarks.
+//!
+//! * [`step`]: the controller's `step` alone, replayed on recorded closed-loop sequences of
+//!   every built-in scenario, per QP backend, with the unconstrained optimum as the lower bound.
+//!
+//! The loop benchmark (controller and plant as two processes) will be a second variant of
+//! [`BenchCommand`] with its own module; the histogram writers ([`hgrm`]), the plot ([`plot`])
+//! and the summary helpers are shared.
+
+pub mod hgrm;
+pub mod plot;
+pub mod png;
+pub mod step;
+
+use std::error::Error;
+
+/// The `bench` subcommands.
+#[derive(Debug, clap::Subcommand)]
+pub enum BenchCommand {
+    /// The controller's step alone, replayed on recorded closed-loop sequences of every built-in
+    /// scenario, per QP backend plus the unconstrained lower bound: markdown summary, `.hgrm`
+    /// files, a PNG percentile plot and optionally JSON.
+    Step(step::StepArgs),
+}
+
+/// Run a `bench` subcommand.
+pub fn run(cmd: BenchCommand) -> Result<(), Box<dyn Error>> {
+    match cmd {
+        BenchCommand::Step(args) => step::run(&args),
+    }
+}
+
+/// The machine a benchmark ran on (for the summary): CPU model, logical CPUs, load average.
+pub fn machine_line() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).map(|s| s.trim().to_owned()))
+        .unwrap_or_else(|| "unknown CPU".to_owned());
+    let ncpu = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let load = std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_default();
+    format!("{cpu}, {ncpu} logical CPUs available, load average {load}")
+}
