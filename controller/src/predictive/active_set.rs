@@ -174,6 +174,59 @@ impl Counter {
     }
 }
 
+/// How the violation scan evaluates the normalised normal `n_k'x` of an inequality row. The MPC
+/// rows are mostly structured: rate rows `±e_i` ([`RowKind::Unit`]), magnitude rows `±L`
+/// (equal entries on columns `0..=i`, [`RowKind::Prefix`], O(1) with the prefix sums of `x`),
+/// output rows `±G_i` and `-xi1` (dense over their nonzero range only).
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum RowKind {
+    Zero,
+    Unit { col: usize, val: f64 },
+    Prefix { last: usize, val: f64 },
+    Dense { lo: usize, len: usize, off: usize },
+}
+
+/// Classify a normalised row and append its values to `dense` when it is dense.
+fn classify(row: &[f64], dense: &mut Vec<f64>) -> RowKind {
+    let nz: Vec<usize> = (0..row.len()).filter(|&c| row[c] != 0.0).collect();
+    match nz.as_slice() {
+        [] => RowKind::Zero,
+        [c] => RowKind::Unit { col: *c, val: row[*c] },
+        _ if nz[0] == 0 && nz.len() == nz[nz.len() - 1] + 1 && nz.iter().all(|&c| row[c] == row[0]) => {
+            RowKind::Prefix { last: nz.len() - 1, val: row[0] }
+        }
+        _ => {
+            let (lo, hi) = (nz[0], nz[nz.len() - 1] + 1);
+            let off = dense.len();
+            dense.extend_from_slice(&row[lo..hi]);
+            RowKind::Dense { lo, len: hi - lo, off }
+        }
+    }
+}
+
+/// The equality phase of every solve, precomputed at construction. The equalities are always
+/// added first and in the same order, and `J`, `R` after them depend on the (constant) normals
+/// only; the point and the multipliers after them are linear in `(q, rhs_eq)`:
+///
+/// ```text
+/// W  = N' H^{-1} N                          (N: normalised equality normals, n x me)
+/// u  = W^{-1} (rhs_eq + N' H^{-1} q)        = U_q q + U_r rhs_eq
+/// x  = H^{-1} (N u - q)                     = X_q q + X_r rhs_eq
+/// ```
+///
+/// so a solve starts from `x`, `u` with one `n x (n + me)` and one `me x (n + me)` product
+/// instead of `me` Givens sweeps over `J`.
+#[derive(Debug, Clone)]
+struct EqualityPhase {
+    /// `J`, `R` after the equalities (column-major `n x n`).
+    j: Vec<f64>,
+    r: Vec<f64>,
+    /// `[X_q X_r]`, row-major `n x (n + me)`.
+    x_map: Vec<f64>,
+    /// `[U_q U_r]`, row-major `me x (n + me)`.
+    u_map: Vec<f64>,
+}
+
 /// Dense Goldfarb–Idnani dual active-set solver (see the module docs).
 #[derive(Debug, Clone)]
 pub struct DenseActiveSet {
@@ -183,16 +236,32 @@ pub struct DenseActiveSet {
     settings: ActiveSetSettings,
     lin_dep_tol: f64,
     default_max_iter: u32,
-    /// `H`, row-major `n x n` (symmetrised).
-    h: Vec<f64>,
     /// Normalised normals in `>=` form, row-major `(mi + me) x n`.
     nrm: Vec<f64>,
-    /// The inequality part of `nrm`, column-major `mi x n` (for the violation scan).
-    nrm_t: Vec<f64>,
+    /// How the violation scan evaluates each inequality row (see [`RowKind`]).
+    kinds: Vec<RowKind>,
+    /// Nonzero ranges of the [`RowKind::Dense`] rows, packed.
+    dense_vals: Vec<f64>,
+    /// Inequality rows that are all zero (checked once per solve, never active).
+    zero_rows: Vec<usize>,
+    /// Prefix sums of `x` (work buffer of the scan).
+    prefix: Vec<f64>,
+    /// Reference point of the pruned violation scan: every inequality's slack `s_ref` was
+    /// evaluated exactly at `x_ref` with right-hand sides `rhs_ref` (see [`Self::most_violated`]).
+    x_ref: Vec<f64>,
+    s_ref: Vec<f64>,
+    rhs_ref: Vec<f64>,
+    ref_valid: bool,
     /// `1 / |a_k|` of the original rows (`0` for all-zero rows).
     inv_norm: Vec<f64>,
     /// `L^{-T}`, column-major.
     j0: Vec<f64>,
+    /// The equality phase, precomputed (see [`EqualityPhase`]); `None` when an equality row is
+    /// zero or dependent on the others (the generic path then handles them every solve).
+    eq_phase: Option<EqualityPhase>,
+    /// Whether `j` / `r` currently hold the factorisation of the active set (lazily restored
+    /// from the equality phase only when an inequality must be added).
+    factor_valid: bool,
 
     // ---- work buffers (reset every solve) ----
     /// `J = L^{-T} Q`, column-major.
@@ -213,8 +282,6 @@ pub struct DenseActiveSet {
     /// Per-row feasibility tolerance, `mi + me`.
     tol: Vec<f64>,
     is_active: Vec<bool>,
-    /// Slacks of the inequalities, `mi`.
-    s: Vec<f64>,
 
     // ---- results of the last solve ----
     out_active: Vec<usize>,
@@ -334,12 +401,6 @@ impl DenseActiveSet {
         let cond_sqrt = dmax / dmin; // lower bound of sqrt(cond(H))
         let lin_dep_tol = settings.lin_dep_tol.max(10.0 * n as f64 * f64::EPSILON * cond_sqrt);
 
-        let mut h = vec![0.0; n * n];
-        for rr in 0..n {
-            for c in 0..n {
-                h[rr * n + c] = hs[(rr, c)];
-            }
-        }
         let mt = mi + me;
         let mut nrm = vec![0.0; mt * n];
         let mut inv_norm = vec![0.0; mt];
@@ -354,24 +415,27 @@ impl DenseActiveSet {
                 }
             }
         }
-        let mut nrm_t = vec![0.0; mi * n];
-        for k in 0..mi {
-            for c in 0..n {
-                nrm_t[c * mi + k] = nrm[k * n + c];
-            }
-        }
+        let mut dense_vals = Vec::new();
+        let kinds: Vec<RowKind> = (0..mi).map(|k| classify(&nrm[k * n..(k + 1) * n], &mut dense_vals)).collect();
+        let zero_rows = (0..mi).filter(|&k| kinds[k] == RowKind::Zero).collect();
         let total = (n + mt) as u64 * 10;
         let default_max_iter = total.min(u32::MAX as u64) as u32;
-        Ok(Self {
+        let mut solver = Self {
             n,
             mi,
             me,
             settings,
             lin_dep_tol,
             default_max_iter,
-            h,
             nrm,
-            nrm_t,
+            kinds,
+            dense_vals,
+            zero_rows,
+            prefix: vec![0.0; n],
+            x_ref: vec![0.0; n],
+            s_ref: vec![0.0; mi],
+            rhs_ref: vec![0.0; mi],
+            ref_valid: false,
             inv_norm,
             j: j0.clone(),
             j0,
@@ -386,14 +450,88 @@ impl DenseActiveSet {
             rhs: vec![0.0; mt],
             tol: vec![0.0; mt],
             is_active: vec![false; mi],
-            s: vec![0.0; mi],
             out_active: vec![0; n],
             out_active_len: 0,
             lam_ineq: vec![0.0; mi],
             nu_eq: vec![0.0; me],
             warm_set: vec![0; n],
             warm_len: 0,
-        })
+            eq_phase: None,
+            factor_valid: false,
+        };
+        solver.eq_phase = solver.precompute_equality_phase();
+        Ok(solver)
+    }
+
+    /// Run the equality phase once on the constant normals (see [`EqualityPhase`]). `None` when
+    /// an equality row is zero or linearly dependent, or the maps are not finite.
+    fn precompute_equality_phase(&mut self) -> Option<EqualityPhase> {
+        let (n, mi, me) = (self.n, self.mi, self.me);
+        if me == 0 || me > n {
+            return None;
+        }
+        self.j.copy_from_slice(&self.j0);
+        self.r.fill(0.0);
+        self.iq = 0;
+        for k in mi..mi + me {
+            if self.inv_norm[k] == 0.0 {
+                return None;
+            }
+            let (nd2, nd) = self.directions(k);
+            if !self.independent(nd2, nd) {
+                return None;
+            }
+            self.act[self.iq] = k;
+            self.add_constraint().ok()?;
+        }
+        // With J = [J1 J2] (J1: me columns) and R (me x me) after the equalities, N'J1 = R',
+        // N'J2 = 0, J J' = H^{-1}:  x = -J2 J2' q + J1 R^{-T} rhs,  u = R^{-1} (J1' q + R^{-T} rhs)
+        // (Hx + q = N u). Built from the orthogonal factors, as accurate as the sequential adds.
+        let jm = nalgebra::DMatrix::from_fn(n, n, |i, c| self.j[c * n + i]);
+        let rm = nalgebra::DMatrix::from_fn(me, me, |i, c| if i <= c { self.r[c * n + i] } else { 0.0 });
+        let j1 = jm.columns(0, me).clone_owned();
+        let j2 = jm.columns(me, n - me).clone_owned();
+        let r_inv = rm.clone().solve_upper_triangular(&nalgebra::DMatrix::identity(me, me))?;
+        let x_q = -(&j2 * j2.transpose());
+        let x_r = &j1 * r_inv.transpose();
+        let u_q = &r_inv * j1.transpose();
+        let w_inv = &r_inv * r_inv.transpose();
+        let w = n + me;
+        let mut x_map = vec![0.0; n * w];
+        let mut u_map = vec![0.0; me * w];
+        for i in 0..n {
+            for c in 0..n {
+                x_map[i * w + c] = x_q[(i, c)];
+            }
+            for e in 0..me {
+                x_map[i * w + n + e] = x_r[(i, e)];
+            }
+        }
+        for e in 0..me {
+            for c in 0..n {
+                u_map[e * w + c] = u_q[(e, c)];
+            }
+            for f in 0..me {
+                u_map[e * w + n + f] = w_inv[(e, f)];
+            }
+        }
+        if x_map.iter().chain(&u_map).any(|v| !v.is_finite()) {
+            return None;
+        }
+        Some(EqualityPhase { j: self.j.clone(), r: self.r.clone(), x_map, u_map })
+    }
+
+    /// Make `j` / `r` hold the factorisation of the current active set (after the precomputed
+    /// equality phase they are restored only when first needed).
+    #[inline]
+    fn ensure_factor(&mut self) {
+        if !self.factor_valid {
+            if let Some(eq) = &self.eq_phase {
+                self.j.copy_from_slice(&eq.j);
+                self.r.copy_from_slice(&eq.r);
+            }
+            self.factor_valid = true;
+        }
     }
 
     /// The settings this solver was built with.
@@ -579,14 +717,110 @@ impl DenseActiveSet {
         self.x.iter().all(|v| v.is_finite())
     }
 
-    /// One complete GI run. On success the optimum is in `self.x` / `self.u` / `self.act`.
-    fn run(&mut self, q: &[f64], warm: bool, ctr: &mut Counter) -> Result<(), Stop> {
+    /// The inactive inequality with the most negative normalised slack beyond its tolerance
+    /// (`usize::MAX` when none), and that slack.
+    ///
+    /// Pruned: rows are normalised, so `|n_k'(x - x_ref)| <= |x - x_ref|` and
+    /// `s_k >= s_ref_k - (rhs_k - rhs_ref_k) - |x - x_ref|`. A row whose bound is `>= 0` cannot
+    /// be violated (rounding of the bound is ~1e-13, far below the feasibility tolerance) and is
+    /// not evaluated; the others are evaluated exactly. When more than half of the rows had to be
+    /// evaluated, the rest are too and the reference moves to the current `x`. The row chosen is
+    /// the one a full scan would choose, so the iterates do not depend on the pruning.
+    fn most_violated(&mut self) -> Result<(usize, f64), Stop> {
+        let mi = self.mi;
+        let mut acc = 0.0;
+        for (p, &x) in self.prefix.iter_mut().zip(&self.x) {
+            acc += x;
+            *p = acc;
+        }
+        let delta = if self.ref_valid {
+            let mut d2 = 0.0;
+            for (a, b) in self.x.iter().zip(&self.x_ref) {
+                d2 += (a - b) * (a - b);
+            }
+            // Rounding of the bound itself: a relative margin on the distance.
+            d2.sqrt() * (1.0 + 1e-12) + 1e-300
+        } else {
+            f64::INFINITY
+        };
+        let x = &self.x[..];
+        let prefix = &self.prefix[..];
+        let dense = &self.dense_vals[..];
+        let kinds = &self.kinds[..];
+        let eval = |kind: RowKind| match kind {
+            RowKind::Unit { col, val } => val * x[col],
+            RowKind::Prefix { last, val } => val * prefix[last],
+            RowKind::Dense { lo, len, off } => dot(&dense[off..off + len], &x[lo..lo + len]),
+            RowKind::Zero => f64::INFINITY,
+        };
+        let mut best = 0.0;
+        let mut ip = usize::MAX;
+        let mut evaluated = 0usize;
+        for k in 0..mi {
+            let rhs = self.rhs[k];
+            if delta.is_finite() && self.s_ref[k] - (rhs - self.rhs_ref[k]) - delta >= 0.0 {
+                continue;
+            }
+            let kind = kinds[k];
+            if kind == RowKind::Zero {
+                continue;
+            }
+            evaluated += 1;
+            let sk = eval(kind) - rhs;
+            if sk < -self.tol[k] && sk < best && !self.is_active[k] {
+                best = sk;
+                ip = k;
+            }
+            if sk.is_nan() {
+                return Err(Stop::Numerical);
+            }
+        }
+        if !self.ref_valid || 2 * evaluated > mi {
+            // Re-anchor the bound at the current point (one full evaluation).
+            for k in 0..mi {
+                let sk = eval(kinds[k]) - self.rhs[k];
+                self.s_ref[k] = if kinds[k] == RowKind::Zero { f64::INFINITY } else { sk };
+            }
+            self.rhs_ref.copy_from_slice(&self.rhs[..mi]);
+            self.x_ref.copy_from_slice(&self.x);
+            self.ref_valid = self.s_ref.iter().all(|v| !v.is_nan());
+        }
+        Ok((ip, best))
+    }
+
+    /// Start of a solve with the precomputed equality phase: `x`, `u` of the equality-constrained
+    /// optimum from the linear maps; `J`, `R` restored lazily ([`Self::ensure_factor`]).
+    fn start_after_equalities(&mut self, q: &[f64], ctr: &mut Counter) -> Result<(), Stop> {
+        let (n, mi, me) = (self.n, self.mi, self.me);
+        for _ in 0..me {
+            ctr.tick()?;
+        }
+        let eq = self.eq_phase.as_ref().expect("equality phase");
+        let w = n + me;
+        let rhs_eq = &self.rhs[mi..mi + me];
+        for (xi, row) in self.x.iter_mut().zip(eq.x_map.chunks_exact(w)) {
+            *xi = dot(&row[..n], q) + dot(&row[n..], rhs_eq);
+        }
+        for (e, row) in eq.u_map.chunks_exact(w).enumerate() {
+            self.u[e] = dot(&row[..n], q) + dot(&row[n..], rhs_eq);
+            self.act[e] = mi + e;
+        }
+        self.iq = me;
+        self.factor_valid = false;
+        if !self.x_finite() || self.u[..me].iter().any(|v| !v.is_finite()) {
+            return Err(Stop::Numerical);
+        }
+        Ok(())
+    }
+
+    /// Start of a solve without precomputation: unconstrained minimiser, then the equalities one
+    /// by one.
+    fn start_generic(&mut self, q: &[f64], ctr: &mut Counter) -> Result<(), Stop> {
         let n = self.n;
         let mi = self.mi;
-        // Reset factorisation.
         self.j.copy_from_slice(&self.j0);
         self.r.fill(0.0);
-        self.is_active.fill(false);
+        self.factor_valid = true;
         self.iq = 0;
         // Unconstrained minimiser x = -J0 J0' q.
         for c in 0..n {
@@ -599,8 +833,6 @@ impl DenseActiveSet {
         if !self.x_finite() {
             return Err(Stop::Numerical);
         }
-
-        // Equalities first.
         for k in mi..mi + self.me {
             let s = self.slack(k);
             if self.inv_norm[k] == 0.0 {
@@ -628,6 +860,19 @@ impl DenseActiveSet {
             self.step(t2, true);
             self.add_constraint()?;
         }
+        Ok(())
+    }
+
+    /// One complete GI run. On success the optimum is in `self.x` / `self.u` / `self.act`.
+    fn run(&mut self, q: &[f64], warm: bool, ctr: &mut Counter) -> Result<(), Stop> {
+        let n = self.n;
+        let mi = self.mi;
+        self.is_active.fill(false);
+        if self.eq_phase.is_some() {
+            self.start_after_equalities(q, ctr)?;
+        } else {
+            self.start_generic(q, ctr)?;
+        }
 
         // Warm start: re-add the previous optimal active set where dual feasibility allows.
         if warm {
@@ -640,6 +885,7 @@ impl DenseActiveSet {
                 if s > 0.0 {
                     continue; // strictly satisfied: would need a negative multiplier
                 }
+                self.ensure_factor();
                 let (nd2, nd) = self.directions(k);
                 if !self.independent(nd2, nd) {
                     continue;
@@ -670,30 +916,9 @@ impl DenseActiveSet {
         }
 
         loop {
-            // Step 1: most violated inequality (normalised violation).
-            // s = N_ineq x - rhs as n axpys over contiguous columns (vectorises; no
-            // reduction chains), then one pass for the most violated inactive row.
-            self.s.copy_from_slice(&self.rhs[..mi]);
-            for v in self.s.iter_mut() {
-                *v = -*v;
-            }
-            for c in 0..n {
-                let xc = self.x[c];
-                if xc != 0.0 {
-                    axpy(xc, &self.nrm_t[c * mi..(c + 1) * mi], &mut self.s);
-                }
-            }
-            let mut best = 0.0;
-            let mut ip = usize::MAX;
-            for (k, (&sk, &tk)) in self.s.iter().zip(&self.tol[..mi]).enumerate() {
-                if sk < -tk && sk < best && !self.is_active[k] {
-                    best = sk;
-                    ip = k;
-                }
-                if sk.is_nan() {
-                    return Err(Stop::Numerical);
-                }
-            }
+            // Step 1: most violated inequality (normalised violation), each row evaluated by its
+            // kind: O(1) for unit and prefix rows, a dot over the nonzero range for dense ones.
+            let (ip, best) = self.most_violated()?;
             if ip == usize::MAX {
                 return Ok(());
             }
@@ -701,6 +926,7 @@ impl DenseActiveSet {
                 return Err(Stop::Infeasible); // 0 <= b with b < 0 (normally caught up front)
             }
             let mut s_ip = best;
+            self.ensure_factor();
             self.act[self.iq] = ip;
             self.u[self.iq] = 0.0;
             // Step 2: add ip, dropping constraints as needed.
@@ -752,9 +978,8 @@ impl DenseActiveSet {
         }
     }
 
+    /// Results of an optimal run (the multiplier buffers were cleared by [`Self::clear_results`]).
     fn write_results(&mut self, z: &mut [f64]) {
-        self.lam_ineq.fill(0.0);
-        self.nu_eq.fill(0.0);
         self.out_active_len = 0;
         for p in 0..self.iq {
             let k = self.act[p];
@@ -769,17 +994,21 @@ impl DenseActiveSet {
         z.copy_from_slice(&self.x);
     }
 
+    /// `1/2 x'Hx + q'x` at the optimum of the active set, with `Hx = N_A u - q` (the run's
+    /// invariant): `= 1/2 (q'x + sum_p u_p n_p'x)`, O(n * |A|) instead of O(n^2).
     fn objective(&self, q: &[f64]) -> f64 {
-        let n = self.n;
-        let mut f = 0.0;
-        for (i, (&xi, &qi)) in self.x.iter().zip(q).enumerate() {
-            f += xi * (0.5 * dot(&self.h[i * n..(i + 1) * n], &self.x) + qi);
+        let mut nu = 0.0;
+        for p in 0..self.iq {
+            nu += self.u[p] * dot(self.row(self.act[p]), &self.x);
         }
-        f
+        0.5 * (dot(q, &self.x) + nu)
     }
 
+    /// Zero the multipliers of the last solve (only the entries it set).
     fn clear_results(&mut self) {
-        self.lam_ineq.fill(0.0);
+        for &k in &self.out_active[..self.out_active_len] {
+            self.lam_ineq[k] = 0.0;
+        }
         self.nu_eq.fill(0.0);
         self.out_active_len = 0;
     }
@@ -807,21 +1036,25 @@ impl QpBackend for DenseActiveSet {
         }
         // b_ineq = +inf rows are allowed (never active); -inf is infeasible.
         let ft = self.settings.feas_tol;
-        for (k, &b) in b_ineq.iter().enumerate() {
-            if self.inv_norm[k] == 0.0 {
-                if b < -ft * (1.0 + b.abs()) {
+        if b_ineq.contains(&f64::NEG_INFINITY) {
+            for (k, &b) in b_ineq.iter().enumerate() {
+                if b == f64::NEG_INFINITY && self.inv_norm[k] != 0.0 {
                     return fail(QpStatus::Infeasible);
                 }
-                self.rhs[k] = 0.0;
-                self.tol[k] = f64::INFINITY;
-                continue;
             }
-            if b == f64::NEG_INFINITY {
+        }
+        for (((r, t), &b), &inv) in self.rhs[..mi].iter_mut().zip(&mut self.tol[..mi]).zip(b_ineq).zip(&self.inv_norm[..mi]) {
+            let v = -b * inv;
+            *r = v;
+            *t = ft * (1.0 + v.abs());
+        }
+        for &k in &self.zero_rows {
+            let b = b_ineq[k];
+            if b < -ft * (1.0 + b.abs()) {
                 return fail(QpStatus::Infeasible);
             }
-            let r = -b * self.inv_norm[k];
-            self.rhs[k] = r;
-            self.tol[k] = ft * (1.0 + r.abs());
+            self.rhs[k] = 0.0;
+            self.tol[k] = f64::INFINITY;
         }
         for (e, &b) in b_eq.iter().enumerate() {
             let k = mi + e;
