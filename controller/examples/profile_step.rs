@@ -48,16 +48,6 @@ fn main() {
         iters as f64 / n as f64,
         active as f64 / n as f64
     );
-    {
-        use madrpc::predictive::active_set::{EVALS, REFRESH, SCANS};
-        use std::sync::atomic::Ordering::Relaxed;
-        println!(
-            "scans {} evals/scan {:.1} refresh {}",
-            SCANS.load(Relaxed),
-            EVALS.load(Relaxed) as f64 / SCANS.load(Relaxed) as f64,
-            REFRESH.load(Relaxed)
-        );
-    }
     // Whole step.
     let mut st = Vec::new();
     for _ in 0..reps {
