@@ -48,6 +48,41 @@ fn main() {
         iters as f64 / n as f64,
         active as f64 / n as f64
     );
+    // The vector work of the step outside the solver (qp.rs): fill_vectors, cost_offset,
+    // complete_slacks, on the recorded states.
+    {
+        let mut ctl = controller(&rec, BackendKind::ActiveSet).unwrap();
+        let qp = ctl.nominal_qp().clone();
+        let pred = ctl.prediction().clone();
+        let (mut q, mut b, mut e) = (vec![0.0; s.n()], vec![0.0; s.m_ineq()], vec![0.0; 2]);
+        let mut warm = vec![0.0; s.n()];
+        let (mut tf, mut tc) = (Vec::new(), Vec::new());
+        let mut u_prev = sc.u_ss;
+        for inp in &rec.inputs {
+            let u0_prev = ctl.step(inp).u0;
+            let xh = ctl.rejector().eso().state();
+            let ur = ctl.rejector().compensation();
+            let y_free = ctl.last_free_response().to_vec();
+            let yt = [0, 1].map(|i| pred.pt[(i, 0)] * xh[0] + pred.pt[(i, 1)] * xh[1] + pred.vt[i] * u0_prev);
+            let sv = madrpc::predictive::StepVectors { y_free: &y_free, yt_free: yt, r: inp.r, u0_prev, u_applied_prev: u_prev, ur };
+            let du0 = ctl.planned_moves().to_vec();
+            for _ in 0..reps {
+                let t0 = Instant::now();
+                qp.fill_vectors(&sv, &mut q, &mut b, &mut e);
+                std::hint::black_box(qp.cost_offset(&sv));
+                let t1 = Instant::now();
+                qp.complete_slacks(&du0, &b, &e, &mut warm);
+                std::hint::black_box(&warm);
+                let t2 = Instant::now();
+                tf.push((t1 - t0).as_nanos() as u64);
+                tc.push((t2 - t1).as_nanos() as u64);
+            }
+            u_prev = inp.u_applied_prev;
+        }
+        tf.sort();
+        tc.sort();
+        println!("{name}: fill_vectors+cost_offset p50 {} ns, complete_slacks p50 {} ns", tf[tf.len() / 2], tc[tc.len() / 2]);
+    }
     // Whole step.
     let mut st = Vec::new();
     for _ in 0..reps {
