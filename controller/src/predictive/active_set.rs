@@ -756,12 +756,11 @@ impl DenseActiveSet {
         let mut best = 0.0;
         let mut ip = usize::MAX;
         let mut evaluated = 0usize;
-        for k in 0..mi {
+        for (k, &kind) in kinds.iter().enumerate() {
             let rhs = self.rhs[k];
             if delta.is_finite() && self.s_ref[k] - (rhs - self.rhs_ref[k]) - delta >= 0.0 {
                 continue;
             }
-            let kind = kinds[k];
             if kind == RowKind::Zero {
                 continue;
             }
@@ -777,9 +776,8 @@ impl DenseActiveSet {
         }
         if !self.ref_valid || 2 * evaluated > mi {
             // Re-anchor the bound at the current point (one full evaluation).
-            for k in 0..mi {
-                let sk = eval(kinds[k]) - self.rhs[k];
-                self.s_ref[k] = if kinds[k] == RowKind::Zero { f64::INFINITY } else { sk };
+            for ((s_ref, &kind), &rhs) in self.s_ref.iter_mut().zip(kinds).zip(&self.rhs[..mi]) {
+                *s_ref = if kind == RowKind::Zero { f64::INFINITY } else { eval(kind) - rhs };
             }
             self.rhs_ref.copy_from_slice(&self.rhs[..mi]);
             self.x_ref.copy_from_slice(&self.x);
