@@ -26,10 +26,11 @@ impl ConfigError {
 #[serde(rename_all = "snake_case")]
 pub enum BackendKind {
     /// Clarabel interior point (sparse, general).
-    #[default]
     Clarabel,
     /// Dense Goldfarb–Idnani dual active set over the constant Hessian, warm-started from the
-    /// previous active set; falls back to clarabel on numerical failure.
+    /// previous active set; falls back to clarabel on numerical failure. The default: faster
+    /// than clarabel on every built-in scenario at every percentile (`madrpc bench step`).
+    #[default]
     #[value(name = "active_set")]
     ActiveSet,
 }
@@ -83,7 +84,7 @@ pub struct MadrpcConfig {
     /// Iteration budget of one QP solve (default 200).
     #[serde(default = "default_max_iter")]
     pub max_iter: u32,
-    /// QP backend: `clarabel` (default) or `active_set`.
+    /// QP backend: `active_set` (default) or `clarabel`.
     #[serde(default)]
     pub backend: BackendKind,
 }

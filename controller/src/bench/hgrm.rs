@@ -66,7 +66,8 @@ mod tests {
         assert_eq!(last[1], 1.0);
         assert_eq!(last[2], 1000.0);
         assert!((last[0] - 10.0).abs() < 0.02, "{last:?}");
-        assert!(text.contains("#[Max     =       10.000, Total count    =         1000]"), "{text}");
+        // Values are reported as the highest equivalent value of their bucket (as in Java).
+        assert!(text.contains("#[Max     =       10.007, Total count    =         1000]"), "{text}");
         assert!(text.contains("SubBuckets     =         2048]"));
     }
 }

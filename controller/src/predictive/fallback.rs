@@ -10,9 +10,10 @@ use super::active_set::{ActiveSetSettings, DenseActiveSet};
 use super::backend::{QpBackend, QpBudget, QpReport, QpSetupError, QpStatus, QpStructure};
 use super::clarabel_backend::{ClarabelBackend, ClarabelSettings};
 
-/// Active set first, clarabel on numerical failure.
-pub struct ActiveSetWithFallback {
-    primary: DenseActiveSet,
+/// Active set first, clarabel on numerical failure. (Generic over the primary so that the
+/// hand-over can be tested with a primary that fails on purpose.)
+pub struct ActiveSetWithFallback<P: QpBackend = DenseActiveSet> {
+    primary: P,
     fallback: ClarabelBackend,
     last: &'static str,
     fallback_uses: u64,
@@ -25,9 +26,11 @@ impl ActiveSetWithFallback {
         let fallback = ClarabelBackend::new(structure, &ClarabelSettings { max_iter, ..Default::default() })?;
         Ok(Self::from_parts(primary, fallback))
     }
+}
 
-    /// Combine two already built solvers (for tests that need a particular primary).
-    pub fn from_parts(primary: DenseActiveSet, fallback: ClarabelBackend) -> Self {
+impl<P: QpBackend> ActiveSetWithFallback<P> {
+    /// Combine two already built solvers.
+    pub fn from_parts(primary: P, fallback: ClarabelBackend) -> Self {
         ActiveSetWithFallback { primary, fallback, last: "active_set", fallback_uses: 0 }
     }
 
@@ -36,13 +39,13 @@ impl ActiveSetWithFallback {
         self.fallback_uses
     }
 
-    /// The active-set solver (active set, multipliers of the last solve).
-    pub fn primary(&self) -> &DenseActiveSet {
+    /// The primary solver (for the active set: active set, multipliers of the last solve).
+    pub fn primary(&self) -> &P {
         &self.primary
     }
 }
 
-impl QpBackend for ActiveSetWithFallback {
+impl<P: QpBackend> QpBackend for ActiveSetWithFallback<P> {
     fn name(&self) -> &'static str {
         "active_set"
     }
@@ -53,15 +56,79 @@ impl QpBackend for ActiveSetWithFallback {
             self.last = self.primary.name();
             return rep;
         }
+        // (The active set keeps the active set of its last *optimal* solve for its warm start,
+        // and has already retried cold once itself.)
         self.fallback_uses += 1;
         self.last = self.fallback.name();
-        // The active set remembered nothing useful from a failed solve: start it cold next time.
-        self.primary.reset_warm_start();
         let fb = self.fallback.solve(q, b_ineq, b_eq, warm, budget, z);
         QpReport { iterations: rep.iterations + fb.iterations, ..fb }
     }
 
     fn last_solver(&self) -> &'static str {
         self.last
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::DMatrix;
+
+    /// A primary that fails numerically on every other solve.
+    struct Flaky {
+        inner: DenseActiveSet,
+        calls: u32,
+    }
+
+    impl QpBackend for Flaky {
+        fn name(&self) -> &'static str {
+            "active_set"
+        }
+        fn solve(&mut self, q: &[f64], b: &[f64], e: &[f64], w: Option<&[f64]>, budget: QpBudget, z: &mut [f64]) -> QpReport {
+            self.calls += 1;
+            if self.calls % 2 == 0 {
+                return QpReport { status: QpStatus::NumericalError, iterations: 3, objective: f64::NAN };
+            }
+            self.inner.solve(q, b, e, w, budget, z)
+        }
+    }
+
+    /// min 1/2 |z|^2 - z0 - z1  s.t.  z0 <= 0.5,  z0 + z1 = 1.5  (optimum z = (0.5, 1)).
+    fn structure() -> QpStructure {
+        QpStructure {
+            h: DMatrix::identity(2, 2),
+            a_ineq: DMatrix::from_row_slice(1, 2, &[1.0, 0.0]),
+            a_eq: DMatrix::from_row_slice(1, 2, &[1.0, 1.0]),
+        }
+    }
+
+    #[test]
+    fn numerical_error_is_answered_by_clarabel_and_reported() {
+        let s = structure();
+        let primary = Flaky { inner: DenseActiveSet::new(&s, ActiveSetSettings::default()).unwrap(), calls: 0 };
+        let mut b = ActiveSetWithFallback::from_parts(primary, ClarabelBackend::new(&s, &ClarabelSettings::default()).unwrap());
+        let budget = QpBudget { max_iter: 100, deadline: None };
+        for k in 0..4 {
+            let mut z = [0.0; 2];
+            let rep = b.solve(&[-1.0, -1.0], &[0.5], &[1.5], None, budget, &mut z);
+            assert_eq!(rep.status, QpStatus::Optimal);
+            assert!((z[0] - 0.5).abs() < 1e-7 && (z[1] - 1.0).abs() < 1e-7, "{z:?}");
+            let expected = if k % 2 == 1 { "clarabel" } else { "active_set" };
+            assert_eq!(b.last_solver(), expected);
+        }
+        assert_eq!(b.fallback_uses(), 2);
+        assert_eq!(b.name(), "active_set");
+    }
+
+    #[test]
+    fn infeasible_stays_infeasible() {
+        let s = structure();
+        let mut b = ActiveSetWithFallback::new(&s, 100).unwrap();
+        let mut z = [0.0; 2];
+        // z0 <= -inf admits no point: the active set says so, clarabel is not asked.
+        let rep = b.solve(&[-1.0, -1.0], &[f64::NEG_INFINITY], &[1.5], None, QpBudget { max_iter: 100, deadline: None }, &mut z);
+        assert_eq!(rep.status, QpStatus::Infeasible);
+        assert_eq!(b.last_solver(), "active_set");
+        assert_eq!(b.fallback_uses(), 0);
     }
 }
