@@ -86,7 +86,7 @@ mod tests {
         }
         fn solve(&mut self, q: &[f64], b: &[f64], e: &[f64], w: Option<&[f64]>, budget: QpBudget, z: &mut [f64]) -> QpReport {
             self.calls += 1;
-            if self.calls % 2 == 0 {
+            if self.calls.is_multiple_of(2) {
                 return QpReport { status: QpStatus::NumericalError, iterations: 3, objective: f64::NAN };
             }
             self.inner.solve(q, b, e, w, budget, z)
