@@ -24,12 +24,32 @@
 //!
 //! # Memory layout
 //!
-//! * constraint normals: row-major, one contiguous `n`-slice per constraint (the violation scan
-//!   and `d = J'n` are contiguous dot products),
+//! * constraint normals: row-major, one contiguous `n`-slice per constraint (`d = J'n` is a
+//!   contiguous dot product),
 //! * `J`, `R`: column-major, so `z = J2 d2`, the Givens updates of `J` and the back-substitution
 //!   with `R` all run over contiguous columns.
 //!
 //! All buffers are allocated in [`DenseActiveSet::new`]; [`QpBackend::solve`] never allocates.
+//!
+//! # Precomputation (what makes a solve cheap)
+//!
+//! * **Equality phase.** The equalities are always added first, in the same order, and `J`, `R`
+//!   after them depend only on the constant normals; the point and multipliers after them are
+//!   linear in `(q, b_eq)`. Both are precomputed (`EqualityPhase`): a solve starts from
+//!   `x = X_q q + X_r b_eq` (one `n x (n + m_eq)` product) and `J`, `R` are copied in only when
+//!   an inequality has to be added. For the MPC QPs most steps have no active inequality, so a
+//!   solve is that product plus one violation scan.
+//! * **Structured rows.** The violation scan evaluates each normalised inequality by its kind
+//!   (`RowKind`): `±e_i` rows (rate limits) and `±(1..1, 0..0)` rows (magnitude limits `±L`) in
+//!   O(1) with the prefix sums of `x`, other rows (outputs `±G_i - xi1`) as dots over their
+//!   nonzero range only.
+//! * **Pruned scan.** With unit-norm rows, `s_k(x) >= s_k(x_ref) - (rhs_k - rhs_ref_k) -
+//!   |x - x_ref|`: rows whose bound is non-negative cannot be violated and are not evaluated.
+//!   The reference (`x_ref`, all slacks there) carries over from solve to solve and moves when
+//!   more than half of the rows had to be evaluated. The row chosen is the one a full scan
+//!   would choose, so the iterates are the same as without pruning.
+//! * The objective at the optimum is `1/2 (q'x + sum_A u_p n_p'x)` (from `Hx + q = N_A u`),
+//!   O(n |A|) instead of O(n^2).
 //!
 //! # Warm start
 //!
@@ -790,9 +810,6 @@ impl DenseActiveSet {
     /// optimum from the linear maps; `J`, `R` restored lazily ([`Self::ensure_factor`]).
     fn start_after_equalities(&mut self, q: &[f64], ctr: &mut Counter) -> Result<(), Stop> {
         let (n, mi, me) = (self.n, self.mi, self.me);
-        for _ in 0..me {
-            ctr.tick()?;
-        }
         let eq = self.eq_phase.as_ref().expect("equality phase");
         let w = n + me;
         let rhs_eq = &self.rhs[mi..mi + me];
@@ -807,6 +824,11 @@ impl DenseActiveSet {
         self.factor_valid = false;
         if !self.x_finite() || self.u[..me].iter().any(|v| !v.is_finite()) {
             return Err(Stop::Numerical);
+        }
+        // One iteration per equality, as in the sequential phase; `x` is already this solve's
+        // (dual-feasible) iterate if the budget stops here.
+        for _ in 0..me {
+            ctr.tick()?;
         }
         Ok(())
     }

@@ -5,6 +5,10 @@
 //! Only numerical failure is handed over. `Infeasible` stays `Infeasible` (the controller then
 //! solves its slack-variable fallback QP), and `IterationLimit` / `TimeLimit` stay as they are:
 //! the step's budget is spent, and clarabel is slower, so the warm point answers instead.
+//!
+//! The active set never allocates; clarabel's solve allocates once per call (~400 bytes,
+//! measured by `tests/tests/step_allocation.rs`), so the rare fallback path is the only one of
+//! this backend that touches the allocator.
 
 use super::active_set::{ActiveSetSettings, DenseActiveSet};
 use super::backend::{QpBackend, QpBudget, QpReport, QpSetupError, QpStatus, QpStructure};
