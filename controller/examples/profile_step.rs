@@ -56,10 +56,27 @@ fn main() {
         let pred = ctl.prediction().clone();
         let (mut q, mut b, mut e) = (vec![0.0; s.n()], vec![0.0; s.m_ineq()], vec![0.0; 2]);
         let mut warm = vec![0.0; s.n()];
-        let (mut tf, mut tc) = (Vec::new(), Vec::new());
+        let (mut tf, mut tc, mut ta) = (Vec::new(), Vec::new(), Vec::new());
+        let gamma = ctl.config().gamma;
+        // q = -2 gamma G'(r 1 - P x - V u0): precompute M = -2 gamma G' [1, -P, -V] (c x 4).
+        let ones = nalgebra::DMatrix::from_element(pred.p, 1, 1.0);
+        let mut basis = nalgebra::DMatrix::zeros(pred.p, 4);
+        basis.set_column(0, &ones.column(0));
+        basis.set_column(1, &(-pred.p_mat.column(0)));
+        basis.set_column(2, &(-pred.p_mat.column(1)));
+        basis.set_column(3, &(-&pred.v));
+        let m_aff = pred.g.transpose() * basis * (-2.0 * gamma);
+        let mut taff = Vec::new();
+        let mut worst_aff = 0.0f64;
+        let g = pred.g.clone(); // p x c, column-major: column j contiguous
+        let (p, c) = (pred.p, pred.c);
+        let mut w = vec![0.0; p];
+        let mut q_alt = vec![0.0; s.n()];
         let mut u_prev = sc.u_ss;
+        let mut u0_last = 0.0; // u0_{-1} = 0 (spec §7)
         for inp in &rec.inputs {
-            let u0_prev = ctl.step(inp).u0;
+            let u0_prev = u0_last;
+            u0_last = ctl.step(inp).u0;
             let xh = ctl.rejector().eso().state();
             let ur = ctl.rejector().compensation();
             let y_free = ctl.last_free_response().to_vec();
@@ -74,6 +91,37 @@ fn main() {
                 qp.complete_slacks(&du0, &b, &e, &mut warm);
                 std::hint::black_box(&warm);
                 let t2 = Instant::now();
+                // Alternative q: w = r - y_free once, q_j = -2 gamma dot(G[:, j], w) over
+                // contiguous columns (what fill_vectors computes with strided rows).
+                let t3 = Instant::now();
+                for (wi, yi) in w.iter_mut().zip(&y_free) {
+                    *wi = inp.r - yi;
+                }
+                for j in 0..c {
+                    let col = &g.as_slice()[j * p..(j + 1) * p];
+                    // Four independent accumulators (a serial sum is add-latency bound).
+                    let mut acc = [0.0f64; 4];
+                    for (a, b) in col.chunks_exact(4).zip(w.chunks_exact(4)) {
+                        for l in 0..4 {
+                            acc[l] += a[l] * b[l];
+                        }
+                    }
+                    let tail: f64 = col.chunks_exact(4).remainder().iter().zip(w.chunks_exact(4).remainder()).map(|(a, b)| a * b).sum();
+                    q_alt[j] = -2.0 * gamma * ((acc[0] + acc[1]) + (acc[2] + acc[3]) + tail);
+                }
+                std::hint::black_box(&q_alt);
+                ta.push(t3.elapsed().as_nanos() as u64);
+                // Affine q: O(4c).
+                let t4 = Instant::now();
+                let th = [inp.r, xh[0], xh[1], u0_prev];
+                for j in 0..c {
+                    q_alt[j] = m_aff[(j, 0)] * th[0] + m_aff[(j, 1)] * th[1] + m_aff[(j, 2)] * th[2] + m_aff[(j, 3)] * th[3];
+                }
+                std::hint::black_box(&q_alt);
+                taff.push(t4.elapsed().as_nanos() as u64);
+                for j in 0..c {
+                    worst_aff = worst_aff.max((q_alt[j] - q[j]).abs() / (1.0 + q[j].abs()));
+                }
                 tf.push((t1 - t0).as_nanos() as u64);
                 tc.push((t2 - t1).as_nanos() as u64);
             }
@@ -81,7 +129,18 @@ fn main() {
         }
         tf.sort();
         tc.sort();
-        println!("{name}: fill_vectors+cost_offset p50 {} ns, complete_slacks p50 {} ns", tf[tf.len() / 2], tc[tc.len() / 2]);
+        ta.sort();
+        taff.sort();
+        println!(
+            "{name}: affine q (c x 4 map of r, x1, x2, u0_prev) p50 {} ns, max rel diff to fill_vectors' q {worst_aff:.1e}",
+            taff[taff.len() / 2]
+        );
+        println!(
+            "{name}: fill_vectors+cost_offset p50 {} ns, complete_slacks p50 {} ns, q over contiguous G columns p50 {} ns",
+            tf[tf.len() / 2],
+            tc[tc.len() / 2],
+            ta[ta.len() / 2]
+        );
     }
     // Whole step.
     let mut st = Vec::new();
