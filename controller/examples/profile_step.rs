@@ -97,25 +97,25 @@ fn main() {
                 for (wi, yi) in w.iter_mut().zip(&y_free) {
                     *wi = inp.r - yi;
                 }
-                for j in 0..c {
+                for (j, qa) in q_alt.iter_mut().enumerate().take(c) {
                     let col = &g.as_slice()[j * p..(j + 1) * p];
                     // Four independent accumulators (a serial sum is add-latency bound).
                     let mut acc = [0.0f64; 4];
                     for (a, b) in col.chunks_exact(4).zip(w.chunks_exact(4)) {
-                        for l in 0..4 {
-                            acc[l] += a[l] * b[l];
+                        for ((acc, a), b) in acc.iter_mut().zip(a).zip(b) {
+                            *acc += a * b;
                         }
                     }
                     let tail: f64 = col.chunks_exact(4).remainder().iter().zip(w.chunks_exact(4).remainder()).map(|(a, b)| a * b).sum();
-                    q_alt[j] = -2.0 * gamma * ((acc[0] + acc[1]) + (acc[2] + acc[3]) + tail);
+                    *qa = -2.0 * gamma * ((acc[0] + acc[1]) + (acc[2] + acc[3]) + tail);
                 }
                 std::hint::black_box(&q_alt);
                 ta.push(t3.elapsed().as_nanos() as u64);
                 // Affine q: O(4c).
                 let t4 = Instant::now();
                 let th = [inp.r, xh[0], xh[1], u0_prev];
-                for j in 0..c {
-                    q_alt[j] = m_aff[(j, 0)] * th[0] + m_aff[(j, 1)] * th[1] + m_aff[(j, 2)] * th[2] + m_aff[(j, 3)] * th[3];
+                for (j, qa) in q_alt.iter_mut().enumerate().take(c) {
+                    *qa = m_aff[(j, 0)] * th[0] + m_aff[(j, 1)] * th[1] + m_aff[(j, 2)] * th[2] + m_aff[(j, 3)] * th[3];
                 }
                 std::hint::black_box(&q_alt);
                 taff.push(t4.elapsed().as_nanos() as u64);

@@ -46,7 +46,7 @@
 //! * **Pruned scan.** With unit-norm rows, `s_k(x) >= s_k(x_ref) - (rhs_k - rhs_ref_k) -
 //!   |x - x_ref|`: rows whose bound is non-negative cannot be violated and are not evaluated.
 //!   The reference (`x_ref`, all slacks there) carries over from solve to solve and moves when
-//!   more than half of the rows had to be evaluated. The row chosen is the one a full scan
+//!   more than half of the rows had to be evaluated in the previous scan. The row chosen is the one a full scan
 //!   would choose, so the iterates are the same as without pruning.
 //! * The objective at the optimum is `1/2 (q'x + sum_A u_p n_p'x)` (from `Hx + q = N_A u`),
 //!   O(n |A|) instead of O(n^2).
@@ -272,6 +272,8 @@ pub struct DenseActiveSet {
     s_ref: Vec<f64>,
     rhs_ref: Vec<f64>,
     ref_valid: bool,
+    /// The last pruned scan had to evaluate more than half of the rows: re-anchor next time.
+    reanchor: bool,
     /// `1 / |a_k|` of the original rows (`0` for all-zero rows).
     inv_norm: Vec<f64>,
     /// `L^{-T}`, column-major.
@@ -456,6 +458,7 @@ impl DenseActiveSet {
             s_ref: vec![0.0; mi],
             rhs_ref: vec![0.0; mi],
             ref_valid: false,
+            reanchor: false,
             inv_norm,
             j: j0.clone(),
             j0,
@@ -744,7 +747,7 @@ impl DenseActiveSet {
     /// `s_k >= s_ref_k - (rhs_k - rhs_ref_k) - |x - x_ref|`. A row whose bound is `>= 0` cannot
     /// be violated (rounding of the bound is ~1e-13, far below the feasibility tolerance) and is
     /// not evaluated; the others are evaluated exactly. When more than half of the rows had to be
-    /// evaluated, the rest are too and the reference moves to the current `x`. The row chosen is
+    /// evaluated, the next scan is a full pass that moves the reference to its `x`. The row chosen is
     /// the one a full scan would choose, so the iterates do not depend on the pruning.
     fn most_violated(&mut self) -> Result<(usize, f64), Stop> {
         let mi = self.mi;
@@ -775,10 +778,33 @@ impl DenseActiveSet {
         };
         let mut best = 0.0;
         let mut ip = usize::MAX;
+        if !delta.is_finite() || self.reanchor {
+            // Full pass that also moves the reference to the current point.
+            for (k, &kind) in kinds.iter().enumerate() {
+                if kind == RowKind::Zero {
+                    self.s_ref[k] = f64::INFINITY;
+                    continue;
+                }
+                let sk = eval(kind) - self.rhs[k];
+                self.s_ref[k] = sk;
+                if sk < -self.tol[k] && sk < best && !self.is_active[k] {
+                    best = sk;
+                    ip = k;
+                }
+                if sk.is_nan() {
+                    return Err(Stop::Numerical);
+                }
+            }
+            self.rhs_ref.copy_from_slice(&self.rhs[..mi]);
+            self.x_ref.copy_from_slice(&self.x);
+            self.ref_valid = true;
+            self.reanchor = false;
+            return Ok((ip, best));
+        }
         let mut evaluated = 0usize;
         for (k, &kind) in kinds.iter().enumerate() {
             let rhs = self.rhs[k];
-            if delta.is_finite() && self.s_ref[k] - (rhs - self.rhs_ref[k]) - delta >= 0.0 {
+            if self.s_ref[k] - (rhs - self.rhs_ref[k]) - delta >= 0.0 {
                 continue;
             }
             if kind == RowKind::Zero {
@@ -794,15 +820,8 @@ impl DenseActiveSet {
                 return Err(Stop::Numerical);
             }
         }
-        if !self.ref_valid || 2 * evaluated > mi {
-            // Re-anchor the bound at the current point (one full evaluation).
-            for ((s_ref, &kind), &rhs) in self.s_ref.iter_mut().zip(kinds).zip(&self.rhs[..mi]) {
-                *s_ref = if kind == RowKind::Zero { f64::INFINITY } else { eval(kind) - rhs };
-            }
-            self.rhs_ref.copy_from_slice(&self.rhs[..mi]);
-            self.x_ref.copy_from_slice(&self.x);
-            self.ref_valid = self.s_ref.iter().all(|v| !v.is_nan());
-        }
+        // Poor pruning: the next scan is a full pass that re-anchors (no row is evaluated twice).
+        self.reanchor = 2 * evaluated > mi;
         Ok((ip, best))
     }
 
