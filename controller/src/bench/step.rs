@@ -11,6 +11,9 @@
 //! * `unconstrained`: the lower bound, the unconstrained optimum `-H^{-1} q` of the nominal QP
 //!   (one dense matrix-vector product) on the `q` of the same replayed steps.
 //!
+//! The configurations are interleaved pass by pass ([`measure_interleaved`]), so the ratios of
+//! one run compare them under the same machine conditions.
+//!
 //! The timed region contains no allocation, printing or locking (the step is allocation-free,
 //! the histograms have fixed bounds).
 
@@ -145,48 +148,67 @@ fn new_histogram() -> Histogram<u64> {
 /// Time `steps` steps of one configuration, replaying the recording (repeated as needed, a
 /// fresh controller per pass).
 pub fn measure(rec: &Recording, config: Config, steps: usize) -> Result<Measured, Box<dyn Error>> {
-    let mut hist = new_histogram();
-    let mut paths = [0u64; StepPath::ALL.len()];
+    Ok(measure_interleaved(rec, &[(config, steps)])?.remove(0))
+}
+
+/// Time several configurations, interleaved pass by pass (one replay of the recorded sequence
+/// per configuration in turn, until each has its number of steps), so that a change of the
+/// machine's state during the run (other load, frequency) affects them alike and the ratios
+/// stay meaningful.
+pub fn measure_interleaved(rec: &Recording, configs: &[(Config, usize)]) -> Result<Vec<Measured>, Box<dyn Error>> {
+    let mut out: Vec<Measured> =
+        configs.iter().map(|&(config, _)| Measured { config, hist: new_histogram(), paths: [0; StepPath::ALL.len()] }).collect();
     if rec.inputs.is_empty() {
-        return Ok(Measured { config, hist, paths });
+        return Ok(out);
     }
-    let mut done = 0;
-    while done < steps {
-        let backend = match config {
-            Config::Backend(b) => b,
-            Config::Unconstrained => BackendKind::ActiveSet,
-        };
-        let mut ctl = controller(rec, backend)?;
-        let mut unc = match config {
-            Config::Unconstrained => Some(UnconstrainedOptimum::new(&ctl.nominal_qp().structure.h)?),
-            Config::Backend(_) => None,
-        };
-        let take = (steps - done).min(rec.inputs.len());
-        for input in &rec.inputs[..take] {
-            match unc.as_mut() {
-                None => {
-                    let t0 = Instant::now();
-                    let out = ctl.step(black_box(input));
-                    let dt = t0.elapsed();
-                    black_box(&out);
-                    hist.saturating_record(dt.as_nanos() as u64);
-                    paths[out.path as usize] += 1;
-                }
-                Some(u) => {
-                    let out = ctl.step(input);
-                    paths[out.path as usize] += 1;
-                    let q = ctl.last_nominal_vectors().0;
-                    let t0 = Instant::now();
-                    let z = u.solve(black_box(q));
-                    black_box(z);
-                    let dt = t0.elapsed();
-                    hist.saturating_record(dt.as_nanos() as u64);
-                }
+    let mut left: Vec<usize> = configs.iter().map(|&(_, n)| n).collect();
+    while left.iter().any(|&n| n > 0) {
+        for (m, n) in out.iter_mut().zip(left.iter_mut()) {
+            if *n > 0 {
+                let take = (*n).min(rec.inputs.len());
+                pass(rec, take, m)?;
+                *n -= take;
             }
         }
-        done += take;
     }
-    Ok(Measured { config, hist, paths })
+    Ok(out)
+}
+
+/// One replay of the first `take` recorded inputs through a fresh controller, timed into `m`.
+fn pass(rec: &Recording, take: usize, m: &mut Measured) -> Result<(), Box<dyn Error>> {
+    let backend = match m.config {
+        Config::Backend(b) => b,
+        Config::Unconstrained => BackendKind::ActiveSet,
+    };
+    let mut ctl = controller(rec, backend)?;
+    let mut unc = match m.config {
+        Config::Unconstrained => Some(UnconstrainedOptimum::new(&ctl.nominal_qp().structure.h)?),
+        Config::Backend(_) => None,
+    };
+    let (hist, paths) = (&mut m.hist, &mut m.paths);
+    for input in &rec.inputs[..take] {
+        match unc.as_mut() {
+            None => {
+                let t0 = Instant::now();
+                let out = ctl.step(black_box(input));
+                let dt = t0.elapsed();
+                black_box(&out);
+                hist.saturating_record(dt.as_nanos() as u64);
+                paths[out.path as usize] += 1;
+            }
+            Some(u) => {
+                let out = ctl.step(input);
+                paths[out.path as usize] += 1;
+                let q = ctl.last_nominal_vectors().0;
+                let t0 = Instant::now();
+                let z = u.solve(black_box(q));
+                black_box(z);
+                let dt = t0.elapsed();
+                hist.saturating_record(dt.as_nanos() as u64);
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Latency of an empty timed region (`Instant::now` twice), for the summary.
@@ -334,16 +356,17 @@ pub fn run(args: &StepArgs) -> Result<(), Box<dyn Error>> {
         eprintln!("bench step: {} (recording)", scenario.name);
         let rec = record(&scenario)?;
         let cfg = MadrpcConfig::from_table(tuning(&scenario, "madrpc")?)?;
-        let mut measured = Vec::new();
-        for config in Config::ALL {
-            let steps = if config == Config::Backend(BackendKind::Clarabel) { clarabel_steps } else { args.steps };
-            eprintln!("bench step: {} {} ({steps} steps)", scenario.name, config.name());
-            let m = measure(&rec, config, steps)?;
+        let plan: Vec<(Config, usize)> = Config::ALL
+            .iter()
+            .map(|&c| (c, if c == Config::Backend(BackendKind::Clarabel) { clarabel_steps } else { args.steps }))
+            .collect();
+        eprintln!("bench step: {} ({} steps per configuration, clarabel {clarabel_steps}, interleaved)", scenario.name, args.steps);
+        let measured = measure_interleaved(&rec, &plan)?;
+        for m in &measured {
             std::fs::write(
-                dir.join(format!("step-{}-{}.hgrm", scenario.name, config.name())),
+                dir.join(format!("step-{}-{}.hgrm", scenario.name, m.config.name())),
                 hgrm::percentile_distribution(&m.hist, 1000.0, 5),
             )?;
-            measured.push(m);
         }
         results.push(ScenarioResult { scenario: scenario.name.clone(), p: cfg.p, c: cfg.c, measured });
     }
