@@ -595,10 +595,18 @@ impl DenseActiveSet {
         let n = self.n;
         let iq = self.iq;
         let np = &self.nrm[k * n..(k + 1) * n];
+        // d = J'n_k by the row's kind: only its nonzeros are touched.
+        let kind = if k < self.mi { self.kinds[k] } else { RowKind::Dense { lo: 0, len: n, off: usize::MAX } };
         let mut dd = 0.0;
         let mut d2 = 0.0;
         for c in 0..n {
-            let v = dot(&self.j[c * n..(c + 1) * n], np);
+            let jc = &self.j[c * n..(c + 1) * n];
+            let v = match kind {
+                RowKind::Unit { col, val } => val * jc[col],
+                RowKind::Prefix { last, val } => val * jc[..=last].iter().sum::<f64>(),
+                RowKind::Dense { lo, len, off } if off != usize::MAX => dot(&jc[lo..lo + len], &self.dense_vals[off..off + len]),
+                _ => dot(jc, np),
+            };
             self.d[c] = v;
             dd += v * v;
             if c >= iq {
