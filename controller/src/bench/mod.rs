@@ -3,11 +3,12 @@
 //! * [`step`]: the controller's `step` alone, replayed on recorded closed-loop sequences of
 //!   every built-in scenario, per QP backend, with the unconstrained optimum as the lower bound.
 //!
-//! The loop benchmark (controller and plant as two processes) will be a second variant of
-//! [`BenchCommand`] with its own module; the histogram writers ([`hgrm`]), the plot ([`plot`])
-//! and the summary helpers are shared.
+//! * [`loop_bench`]: controller and plant as two processes over iceoryx2 in real time.
+//!
+//! The histogram writers ([`hgrm`]), the plot ([`plot`]) and the summary helpers are shared.
 
 pub mod hgrm;
+pub mod loop_bench;
 pub mod plot;
 pub mod png;
 pub mod step;
@@ -21,12 +22,17 @@ pub enum BenchCommand {
     /// scenario, per QP backend plus the unconstrained lower bound: markdown summary, `.hgrm`
     /// files, a PNG percentile plot and optionally JSON.
     Step(step::StepArgs),
+    /// Controller and plant as two processes over iceoryx2 in real time, pinned to one core each
+    /// (SCHED_FIFO and locked memory when permitted), for each Ts_wall and wake-up strategy:
+    /// round trip, compute and deadline misses against Ts_wall.
+    Loop(loop_bench::LoopArgs),
 }
 
 /// Run a `bench` subcommand.
 pub fn run(cmd: BenchCommand) -> Result<(), Box<dyn Error>> {
     match cmd {
         BenchCommand::Step(args) => step::run(&args),
+        BenchCommand::Loop(args) => loop_bench::run(&args),
     }
 }
 

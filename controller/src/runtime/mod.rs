@@ -84,6 +84,8 @@ pub struct RunSummary {
     pub sessions: u32,
     pub end: &'static str,
     pub events: Vec<String>,
+    /// The loop's histograms (ns).
+    pub histograms: LatencySet,
 }
 
 fn same(a: f64, b: f64) -> bool {
@@ -375,5 +377,6 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
         sessions,
         end,
         events: event_lines,
+        histograms: latency,
     })
 }
