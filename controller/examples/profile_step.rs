@@ -81,7 +81,15 @@ fn main() {
             let ur = ctl.rejector().compensation();
             let y_free = ctl.last_free_response().to_vec();
             let yt = [0, 1].map(|i| pred.pt[(i, 0)] * xh[0] + pred.pt[(i, 1)] * xh[1] + pred.vt[i] * u0_prev);
-            let sv = madrpc::predictive::StepVectors { y_free: &y_free, yt_free: &yt, r: inp.r, u0_prev, u_applied_prev: u_prev, ur };
+            let sv = madrpc::predictive::StepVectors {
+                y_free: &y_free,
+                yt_free: &yt,
+                r: inp.r,
+                u0_prev,
+                u_applied_prev: u_prev,
+                ur,
+                state: None,
+            };
             let du0 = ctl.planned_moves().to_vec();
             for _ in 0..reps {
                 let t0 = Instant::now();

@@ -271,7 +271,8 @@ mod tests {
         c.core.hold_plan(u_prev, ur);
         let s = c.nominal_qp().structure.clone();
         let y_free = c.core.y_free.clone();
-        let sv = StepVectors { y_free: &y_free, yt_free: &[0.0; 2], r: 15.0, u0_prev: c.core.u0_prev, u_applied_prev: u_prev, ur };
+        let sv =
+            StepVectors { y_free: &y_free, yt_free: &[0.0; 2], r: 15.0, u0_prev: c.core.u0_prev, u_applied_prev: u_prev, ur, state: None };
         let (mut q, mut bi, mut be) = (vec![0.0; s.n()], vec![0.0; s.m_ineq()], vec![0.0; 2]);
         c.core.nominal.qp.fill_vectors(&sv, &mut q, &mut bi, &mut be);
         // Hard rows are the first 4c rows (magnitude and rate blocks, all present here).

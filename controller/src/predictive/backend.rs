@@ -77,6 +77,10 @@ pub struct QpReport {
 pub trait QpBackend: Send {
     /// Short name used in reports and on the command line (`clarabel`, …).
     fn name(&self) -> &'static str;
+    /// Whether `solve` uses the `warm` point (when false the caller need not form it).
+    fn uses_warm_point(&self) -> bool {
+        false
+    }
     /// Solve with new vectors. `warm`, when given, is a point that satisfies the hard rows (the
     /// constraint-only warm point of spec §5a); backends may use or ignore it. On `Optimal` the
     /// solution is written to `z` (length `n`). Must not allocate.

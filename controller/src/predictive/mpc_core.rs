@@ -193,13 +193,27 @@ impl MpcCore {
             // 3. Constraint-only warm point (also the answer of last resort).
             let had_plan = self.warm_point(u_prev, ur);
             // 2. Vectors of the nominal QP.
-            let sv = StepVectors { y_free: &self.y_free, yt_free: &self.yt_free, r, u0_prev: self.u0_prev, u_applied_prev: u_prev, ur };
+            let sv = StepVectors {
+                y_free: &self.y_free,
+                yt_free: &self.yt_free,
+                r,
+                u0_prev: self.u0_prev,
+                u_applied_prev: u_prev,
+                ur,
+                state: Some((x, u_in)),
+            };
             let nom = &mut self.nominal;
             nom.qp.fill_vectors(&sv, &mut nom.q, &mut nom.b_ineq, &mut nom.b_eq);
             let offset = nom.qp.cost_offset(&sv);
-            nom.qp.complete_slacks(&self.du0, &nom.b_ineq, &nom.b_eq, &mut nom.warm);
+            // The warm point as a full QP point, only for backends that use one.
+            let warm = if nom.backend.uses_warm_point() {
+                nom.qp.complete_slacks(&self.du0, &nom.b_ineq, &nom.b_eq, &mut nom.warm);
+                Some(&nom.warm[..])
+            } else {
+                None
+            };
             // 4. Solve within the budget.
-            let rep = nom.backend.solve(&nom.q, &nom.b_ineq, &nom.b_eq, Some(&nom.warm), budget, &mut nom.z);
+            let rep = nom.backend.solve(&nom.q, &nom.b_ineq, &nom.b_eq, warm, budget, &mut nom.z);
             iterations += rep.iterations;
             let try_fallback =
                 rep.status == QpStatus::Infeasible || (rep.status == QpStatus::NumericalError && self.fallback_on_numerical_error);
@@ -211,8 +225,13 @@ impl MpcCore {
                 // Slack-variable fallback: one terminal slack per row, always feasible.
                 let fb = &mut self.fallback;
                 fb.qp.fill_vectors(&sv, &mut fb.q, &mut fb.b_ineq, &mut fb.b_eq);
-                fb.qp.complete_slacks(&self.du0, &fb.b_ineq, &fb.b_eq, &mut fb.warm);
-                let rep = fb.backend.solve(&fb.q, &fb.b_ineq, &fb.b_eq, Some(&fb.warm), budget, &mut fb.z);
+                let warm = if fb.backend.uses_warm_point() {
+                    fb.qp.complete_slacks(&self.du0, &fb.b_ineq, &fb.b_eq, &mut fb.warm);
+                    Some(&fb.warm[..])
+                } else {
+                    None
+                };
+                let rep = fb.backend.solve(&fb.q, &fb.b_ineq, &fb.b_eq, warm, budget, &mut fb.z);
                 iterations += rep.iterations;
                 if rep.status == QpStatus::Optimal {
                     self.du0.copy_from_slice(&fb.z[..c]);

@@ -73,6 +73,9 @@ pub struct StepVectors<'a> {
     pub u_applied_prev: f64,
     /// Compensation `ur_k = xh3_k / b0`.
     pub ur: f64,
+    /// The state `x_k` and the input `u_in` the free response was computed from, when known:
+    /// `q` is then a (c x (n+2)) map of `(r, x, u_in)` instead of a (c x p) product.
+    pub state: Option<(&'a [f64], f64)>,
 }
 
 /// The constant QP of one variant plus what is needed to fill its vectors.
@@ -86,6 +89,8 @@ pub struct MpcQp {
     layout: RowLayout,
     /// `-2 gamma G'` (c x p), so `q_du = neg2_gamma_gt (r - y_free)`.
     neg2_gamma_gt: DMatrix<f64>,
+    /// `q_du = M [r; x; u_in]` with `M = -2 gamma G' [1, -P, -V]` (c x (n+2)), precomputed.
+    q_map: DMatrix<f64>,
     gamma: f64,
 }
 
@@ -179,6 +184,18 @@ impl MpcQp {
             limits: *limits,
             layout,
             neg2_gamma_gt: pred.g.transpose() * (-2.0 * w.gamma),
+            q_map: {
+                let nx = pred.p_mat.ncols();
+                let mut basis = DMatrix::zeros(p, nx + 2);
+                for i in 0..p {
+                    basis[(i, 0)] = 1.0;
+                    for j in 0..nx {
+                        basis[(i, 1 + j)] = -pred.p_mat[(i, j)];
+                    }
+                    basis[(i, nx + 1)] = -pred.v[i];
+                }
+                pred.g.transpose() * basis * (-2.0 * w.gamma)
+            },
             gamma: w.gamma,
         }
     }
@@ -191,13 +208,27 @@ impl MpcQp {
     pub fn fill_vectors(&self, s: &StepVectors<'_>, q: &mut [f64], b_ineq: &mut [f64], b_eq: &mut [f64]) {
         let (c, p) = (self.c, self.p);
         q.fill(0.0);
-        for (j, qj) in q.iter_mut().enumerate().take(c) {
-            let row = self.neg2_gamma_gt.row(j);
-            let mut acc = 0.0;
-            for i in 0..p {
-                acc += row[i] * (s.r - s.y_free[i]);
+        match s.state {
+            Some((x, u_in)) if x.len() + 2 == self.q_map.ncols() => {
+                let m = &self.q_map;
+                for (j, qj) in q.iter_mut().enumerate().take(c) {
+                    let mut acc = m[(j, 0)] * s.r + m[(j, x.len() + 1)] * u_in;
+                    for (k, xk) in x.iter().enumerate() {
+                        acc += m[(j, 1 + k)] * xk;
+                    }
+                    *qj = acc;
+                }
             }
-            *qj = acc;
+            _ => {
+                for (j, qj) in q.iter_mut().enumerate().take(c) {
+                    let row = self.neg2_gamma_gt.row(j);
+                    let mut acc = 0.0;
+                    for i in 0..p {
+                        acc += row[i] * (s.r - s.y_free[i]);
+                    }
+                    *qj = acc;
+                }
+            }
         }
         let l = &self.limits;
         // Applied first increment = du0_0 + u0_{k-1} - ur_k - u_{k-1}  ([40]-[42], spec §5.2).
@@ -283,5 +314,45 @@ pub fn free_response(p_mat: &DMatrix<f64>, v: &DVector<f64>, x: &[f64], u0_prev:
             acc += p_mat[(i, j)] * xj;
         }
         *o = acc + v[i] * u0_prev;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rejector::ModifiedPlant;
+    use proptest::prelude::*;
+
+    proptest! {
+        /// The precomputed map of `(r, x, u_in)` gives the same `q` as `-2 gamma G'(r - y_free)`
+        /// with the free response computed from the same state.
+        #[test]
+        fn state_map_q_equals_the_free_response_q(
+            c in 2usize..21, extra in 0usize..70, gamma in 0.001f64..10.0,
+            x in prop::array::uniform2(-5.0f64..5.0), u_in in -10.0f64..10.0, r in -5.0f64..5.0,
+        ) {
+            let p = c + extra;
+            let pred = PredictionMatrices::new(&ModifiedPlant::new(0.1, 1.62, 4.5), p, c);
+            let w = Weights { gamma, lambda: 1.0, eps1: 1e5, eps2: 1e5 };
+            let limits = Limits { u_min: Some(-5.0), u_max: Some(5.0), du_min: Some(-1.0), du_max: Some(1.0), y_min: None, y_max: Some(2.0) };
+            let qp = MpcQp::new(&pred, &w, &limits, TerminalSlack::Shared);
+            let mut y_free = vec![0.0; p];
+            free_response(&pred.p_mat, &pred.v, &x, u_in, &mut y_free);
+            let mut yt = vec![0.0; 2];
+            free_response(&pred.pt, &pred.vt, &x, u_in, &mut yt);
+            let base = StepVectors { y_free: &y_free, yt_free: &yt, r, u0_prev: u_in, u_applied_prev: 0.0, ur: 0.0, state: None };
+            let n = qp.n();
+            let (mut q1, mut q2) = (vec![0.0; n], vec![0.0; n]);
+            let (mut b1, mut b2) = (vec![0.0; qp.structure.m_ineq()], vec![0.0; qp.structure.m_ineq()]);
+            let (mut e1, mut e2) = (vec![0.0; 2], vec![0.0; 2]);
+            qp.fill_vectors(&base, &mut q1, &mut b1, &mut e1);
+            qp.fill_vectors(&StepVectors { state: Some((&x, u_in)), ..base }, &mut q2, &mut b2, &mut e2);
+            let scale = q1.iter().fold(1.0f64, |a, v| a.max(v.abs()));
+            for j in 0..n {
+                prop_assert!((q1[j] - q2[j]).abs() <= 1e-11 * scale, "q[{}]: {} vs {}", j, q1[j], q2[j]);
+            }
+            prop_assert_eq!(b1, b2);
+            prop_assert_eq!(e1, e2);
+        }
     }
 }
