@@ -112,7 +112,14 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
                 settings: LoopSettings { qp_budget_share: args.qp_budget, ..Default::default() },
                 connect_timeout: Duration::from_secs(30),
                 max_restarts: 0,
-                plant_args: vec!["--watchdog-misses".into(), "0".into()],
+                // The plant sleeps until shortly before each deadline (event wait): a margin of
+                // Ts_wall/5 keeps it from spinning through whole periods at short Ts_wall.
+                plant_args: vec![
+                    "--watchdog-misses".into(),
+                    "0".into(),
+                    "--spin-margin".into(),
+                    format!("{}ns", (ts_wall.as_nanos() / 5).clamp(1, 200_000)).into(),
+                ],
                 cpu: Some(1),
                 plant_cpu: Some(0),
                 // A busy-polling SCHED_FIFO task never yields: the kernel's RT throttling
@@ -160,6 +167,14 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
             .map(|b| pct(&b.summary.latency.histograms, "round_trip"));
         let misses = o.summary.latency.deadline_misses();
         let steps = o.summary.trace.rows.len().max(1);
+        // The deadline for this benchmark: the answer within half of Ts_wall after the
+        // measurement was published (controller's view of the round trip), or no answer at all.
+        let half = (o.ts_wall.as_nanos() / 2) as u64;
+        let answers = &o.summary.histograms.answer;
+        let over = |t: u64| answers.count_between(answers.highest_equivalent(t) + 1, u64::MAX);
+        // Samples the plant held without any answer, not already counted as a late answer.
+        let unanswered = o.summary.latency.plant_misses.unwrap_or(0).saturating_sub(over(o.ts_wall.as_nanos() as u64));
+        let late_half = over(half) + unanswered;
         let warm = o.summary.latency.path_counts.iter().find(|(p, _)| *p == crate::StepPath::WarmPoint).map_or(0, |(_, n)| *n);
         for name in ["round_trip", "compute"] {
             let p = pct(h, name);
@@ -169,7 +184,7 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
             };
             let _ = writeln!(
                 md,
-                "| {:?} | {} | {name} | {} | {} | {} | {} | {} | {} | {ratio} | {} | {} | {} |",
+                "| {:?} | {} | {name} | {} | {} | {} | {} | {} | {} | {ratio} | {} | {} | {} | {} |",
                 o.ts_wall,
                 o.wait,
                 us(p.p50_ns),
@@ -178,8 +193,9 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
                 us(p.p999_ns),
                 us(p.p9999_ns),
                 us(p.max_ns),
+                if name == "round_trip" { late_half.to_string() } else { String::new() },
+                if name == "round_trip" { format!("{:.1e}", late_half as f64 / steps as f64) } else { String::new() },
                 if name == "round_trip" { misses.to_string() } else { String::new() },
-                if name == "round_trip" { format!("{:.1e}", misses as f64 / steps as f64) } else { String::new() },
                 if name == "round_trip" { warm.to_string() } else { String::new() },
             );
         }
@@ -187,6 +203,7 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
             "ts_wall_ns": o.ts_wall.as_nanos() as u64,
             "wait": o.wait.as_str(),
             "steps": steps,
+            "answers_later_than_half_ts_wall": late_half,
             "latency": o.summary.latency.to_json(),
         }));
     }

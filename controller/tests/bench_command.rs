@@ -1,0 +1,89 @@
+//! `madrpc bench step` and `madrpc bench loop` as a user runs them, on tiny workloads: the files
+//! and JSON records they promise. Nothing here looks at a timing value (speed is measured by the
+//! benchmarks, never asserted in a test).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn tmpdir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("madrpc-bench-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn bench_step_writes_summary_histograms_plot_and_json_records() {
+    let dir = tmpdir("step");
+    let o = Command::new(env!("CARGO_BIN_EXE_madrpc"))
+        .args(["bench", "step", "--steps", "300", "--clarabel-steps", "30", "--scenario", "gf", "--scenario", "dcmotor", "--out"])
+        .arg(dir.join("out"))
+        .arg("--json")
+        .arg(dir.join("step.json"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let records = json(&dir.join("step.json"));
+    let records = records.as_array().unwrap();
+    for scenario in ["gf", "dcmotor"] {
+        for backend in ["clarabel", "active_set", "unconstrained"] {
+            let r = records.iter().find(|r| r["scenario"] == scenario && r["backend"] == backend);
+            let r = r.unwrap_or_else(|| panic!("no record for {scenario}/{backend}"));
+            for k in ["p50_ns", "p99_ns", "p999_ns", "max_ns", "count"] {
+                assert!(r[k].is_u64(), "{scenario}/{backend} lacks {k}");
+            }
+        }
+    }
+    let summary = std::fs::read_to_string(dir.join("out/summary.md")).unwrap();
+    assert!(summary.contains("p99.9") && summary.contains("clarabel/this"), "{summary}");
+    assert!(dir.join("out/step.png").is_file());
+    let hgrms =
+        std::fs::read_dir(dir.join("out")).unwrap().filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "hgrm")).count();
+    assert!(hgrms >= 6, "one .hgrm per scenario and configuration, found {hgrms}");
+}
+
+#[test]
+fn bench_loop_runs_both_wake_up_strategies_over_iceoryx2_and_reports_them() {
+    // Two busy processes: serialised with the other real-process tests.
+    use std::os::fd::AsRawFd;
+    let lock = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(std::env::temp_dir().join("madrpc-real-process-tests.lock"))
+        .unwrap();
+    // SAFETY: valid fd; blocks until the lock is ours; released when the file is closed.
+    assert_eq!(unsafe { libc::flock(lock.as_raw_fd(), libc::LOCK_EX) }, 0);
+    let dir = tmpdir("loop");
+    let o = Command::new(env!("CARGO_BIN_EXE_madrpc"))
+        .args(["bench", "loop", "--steps", "300", "--ts-wall", "2ms", "--wait", "spin,event", "--fifo", "0", "--out"])
+        .arg(dir.join("out"))
+        .arg("--json")
+        .arg(dir.join("loop.json"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let records = json(&dir.join("loop.json"));
+    let records = records.as_array().unwrap();
+    assert_eq!(records.len(), 2);
+    for (r, wait) in records.iter().zip(["spin", "event"]) {
+        assert_eq!(r["wait"], wait);
+        assert_eq!(r["ts_wall_ns"], 2_000_000);
+        let lat = &r["latency"];
+        assert!(lat["deadline_misses"].is_u64());
+        for h in ["round_trip", "compute", "qp", "observer"] {
+            for k in ["p50_ns", "p90_ns", "p99_ns", "p999_ns", "p9999_ns", "max_ns", "count"] {
+                assert!(lat["histograms"][h][k].is_u64(), "{wait}: {h}.{k}");
+            }
+        }
+        assert_eq!(lat["faults"]["end"], "completed");
+    }
+    let summary = std::fs::read_to_string(dir.join("out/summary.md")).unwrap();
+    assert!(summary.contains("round_trip") && summary.contains("vs spin"), "{summary}");
+    assert!(dir.join("out/percentiles.png").is_file());
+    drop(lock);
+}
