@@ -49,15 +49,7 @@ fn bench_step_writes_summary_histograms_plot_and_json_records() {
 #[test]
 fn bench_loop_runs_both_wake_up_strategies_over_iceoryx2_and_reports_them() {
     // Two busy processes: serialised with the other real-process tests.
-    use std::os::fd::AsRawFd;
-    let lock = std::fs::OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(std::env::temp_dir().join("madrpc-real-process-tests.lock"))
-        .unwrap();
-    // SAFETY: valid fd; blocks until the lock is ours; released when the file is closed.
-    assert_eq!(unsafe { libc::flock(lock.as_raw_fd(), libc::LOCK_EX) }, 0);
+    let lock = shared_types::testing::process_test_lock();
     let dir = tmpdir("loop");
     let o = Command::new(env!("CARGO_BIN_EXE_madrpc"))
         .args(["bench", "loop", "--steps", "300", "--ts-wall", "2ms", "--wait", "spin,event", "--fifo", "0", "--out"])

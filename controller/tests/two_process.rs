@@ -15,22 +15,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-struct Serial {
-    _lock: std::fs::File,
-}
-
-fn serial() -> Serial {
-    use std::os::fd::AsRawFd;
-    let f = std::fs::OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(std::env::temp_dir().join("madrpc-real-process-tests.lock"))
-        .unwrap();
-    // SAFETY: valid fd; blocks until the lock is ours; released when the file is closed.
-    assert_eq!(unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX) }, 0);
-    Serial { _lock: f }
-}
+use shared_types::testing::process_test_lock as serial;
 
 fn madrpc_exe() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_madrpc"))

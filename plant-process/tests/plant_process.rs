@@ -14,22 +14,7 @@ use shared_types::{
 };
 
 /// Exclusive lock on a file shared by every real-process test.
-struct Serial {
-    _lock: std::fs::File,
-}
-
-fn serial() -> Serial {
-    use std::os::fd::AsRawFd;
-    let f = std::fs::OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(std::env::temp_dir().join("madrpc-real-process-tests.lock"))
-        .unwrap();
-    // SAFETY: valid fd; blocks until the lock is ours; released when the file is closed.
-    assert_eq!(unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX) }, 0);
-    Serial { _lock: f }
-}
+use shared_types::testing::process_test_lock as serial;
 
 fn tmpdir(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("madrpc-pp-{tag}-{}-{}", std::process::id(), mono_ns()));

@@ -11,6 +11,7 @@ pub mod error;
 pub mod names;
 pub mod rt;
 pub mod signal;
+pub mod testing;
 pub mod transport;
 pub mod wire;
 

@@ -23,22 +23,7 @@ use shared_types::{
     LAYOUT_FINGERPRINT,
 };
 
-/// Exclusive lock on the file shared by every real-process test (as `plant_process.rs`'s
-/// `serial()`: `flock(LOCK_EX)`, released when the file is closed).
-struct Serial {
-    _lock: std::fs::File,
-}
-
-fn serial() -> Serial {
-    let f = std::fs::OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(std::env::temp_dir().join("madrpc-real-process-tests.lock"))
-        .unwrap();
-    f.lock().unwrap();
-    Serial { _lock: f }
-}
+use shared_types::testing::process_test_lock as serial;
 
 fn repo_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
