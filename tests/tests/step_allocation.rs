@@ -1,4 +1,4 @@
-//! `Madrpc::step` with the active-set backend does not allocate after construction.
+//! `Madrpc::step` with the active-set backend, and the comparison controllers' steps, do not allocate after construction.
 //!
 //! A counting global allocator counts the allocations made on the test's own thread while
 //! `step` runs (construction, the plant and the bookkeeping of the test are not counted). Each
@@ -160,5 +160,52 @@ fn clarabel_step_allocations_are_reported() {
             c.bytes,
             c.paths
         );
+    }
+}
+
+/// The comparison controllers (OF-MPC on the default backend, LADRC, PID) are allocation-free
+/// per step too: their closed loops of every scenario they run on, counted after warm-up.
+#[test]
+fn comparison_controllers_step_does_not_allocate() {
+    use madrpc::factory::{build_controller, ControllerKind};
+    let cases: &[(&str, ControllerKind)] = &[
+        ("dcmotor", ControllerKind::Ofmpc),
+        ("dcmotor", ControllerKind::Pid),
+        ("gf", ControllerKind::Ofmpc),
+        ("gf", ControllerKind::Ladrc),
+        ("gr", ControllerKind::Ofmpc),
+        ("gr", ControllerKind::Ladrc),
+        ("cstr", ControllerKind::Ofmpc),
+        ("cstr", ControllerKind::Ladrc),
+    ];
+    for &(name, kind) in cases {
+        let s = Scenario::builtin(name).unwrap();
+        let mut plant = s.plant().unwrap();
+        let y0 = plant.output();
+        let (mut ctl, _) = build_controller(kind, &s, y0).unwrap();
+        let schedule = s.event_schedule();
+        let mut u = s.u_ss;
+        let mut counted = Counted::default();
+        for k in 0..s.n_samples().min(1500) {
+            for (_, e) in schedule.iter().filter(|(ke, _)| *ke == k) {
+                plant.apply(e).unwrap();
+            }
+            if ctl.wants_plant_state() {
+                ctl.set_plant_state(plant.state());
+            }
+            let input = StepInput { y: Some(plant.output()), r: s.reference_at(k, y0), u_applied_prev: u, budget: FREE };
+            let before = COUNT.with(|c| c.get());
+            COUNTING.with(|c| c.set(k >= WARM_UP));
+            let out = ctl.step(&input);
+            COUNTING.with(|c| c.set(false));
+            if k >= WARM_UP {
+                counted.steps += 1;
+                counted.allocations += COUNT.with(|c| c.get()) - before;
+            }
+            plant.advance(out.u);
+            u = out.u;
+        }
+        assert!(counted.steps > 100, "{name}/{kind:?}");
+        assert_eq!(counted.allocations, 0, "{name}/{}: {} allocations over {} steps", kind.as_str(), counted.allocations, counted.steps);
     }
 }
