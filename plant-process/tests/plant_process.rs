@@ -8,13 +8,12 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use shared_types::clock::mono_ns;
-use shared_types::transport::{ControllerPorts, Received, WaitStrategy};
-use shared_types::{
-    encode_name, measurement_flags as mf, Actuation, ControllerHello, Header, InputSource, LoopName, Measurement, MessageKind, PlantHello,
-};
+use shared_types::transport::WaitStrategy;
+use shared_types::{measurement_flags as mf, Actuation, Header, InputSource, LoopName, Measurement, MessageKind};
 
 /// Exclusive lock on a file shared by every real-process test.
 use shared_types::testing::process_test_lock as serial;
+use shared_types::testing::MinimalController;
 
 fn tmpdir(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("madrpc-pp-{tag}-{}-{}", std::process::id(), mono_ns()));
@@ -96,75 +95,12 @@ fn wait_exit(child: &mut Child, within: Duration) -> (i32, String) {
     }
 }
 
-/// A minimal controller in this process.
-struct TestController {
-    ports: ControllerPorts,
-    hello: PlantHello,
-    seq: u64,
-}
+/// A minimal controller in this process (shared with the Python plant's tests).
+struct TestController;
 
 impl TestController {
-    fn connect(loop_name: &LoopName) -> TestController {
-        let ports = ControllerPorts::open_named(loop_name, &format!("it-ctrl-{}", std::process::id()), WaitStrategy::Event).unwrap();
-        let hello = ports
-            .plant_hello
-            .poll_until(mono_ns() + 20_000_000_000, |_| true, || false)
-            .unwrap()
-            .sample()
-            .expect("no PlantHello within 20 s");
-        hello.check().unwrap();
-        TestController { ports, hello, seq: 0 }
-    }
-
-    fn say_hello(&self, tamper: impl FnOnce(&mut ControllerHello)) {
-        let mut ch = ControllerHello {
-            header: Header::new(MessageKind::ControllerHello, self.hello.header.session, 0, mono_ns()),
-            pid: std::process::id(),
-            wait: WaitStrategy::Event.code(),
-            controller: encode_name("test"),
-        };
-        tamper(&mut ch);
-        self.ports.controller_hello.send(&ch).unwrap();
-    }
-
-    fn next(&self) -> Measurement {
-        match self.ports.measurement.receive_until_with(mono_ns() + 20_000_000_000, |_, _| true).unwrap() {
-            Received::Sample { value, .. } => {
-                value.check().unwrap();
-                value
-            }
-            Received::TimedOut => panic!("no measurement within 20 s"),
-        }
-    }
-
-    fn answer(&mut self, m: &Measurement, u: f64) {
-        let a = Actuation {
-            header: Header::new(MessageKind::Actuation, self.hello.header.session, self.seq, mono_ns()),
-            answers_seq: m.header.seq,
-            u,
-            recv_ns: mono_ns(),
-            compute_ns: 0,
-            path: 4,
-            _reserved0: [0; 3],
-            flags: 0,
-        };
-        self.seq += 1;
-        self.ports.actuation.send(&a).unwrap();
-    }
-
-    /// Answer with `law` until END_OF_RUN; returns every measurement.
-    fn run(&mut self, mut law: impl FnMut(&Measurement) -> Option<f64>) -> Vec<Measurement> {
-        let mut ms = Vec::new();
-        loop {
-            let m = self.next();
-            ms.push(m);
-            if m.is_end_of_run() {
-                return ms;
-            }
-            if let Some(u) = law(&m) {
-                self.answer(&m, u);
-            }
-        }
+    fn connect(loop_name: &LoopName) -> MinimalController {
+        MinimalController::connect(loop_name, WaitStrategy::Event)
     }
 }
 

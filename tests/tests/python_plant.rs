@@ -17,11 +17,8 @@ use std::time::{Duration, Instant};
 
 use plant_process::Scenario;
 use shared_types::clock::mono_ns;
-use shared_types::transport::{ControllerPorts, Received, WaitStrategy};
-use shared_types::{
-    encode_name, measurement_flags as mf, Actuation, ControllerHello, Header, InputSource, LoopName, Measurement, MessageKind, PlantHello,
-    LAYOUT_FINGERPRINT,
-};
+use shared_types::transport::WaitStrategy;
+use shared_types::{measurement_flags as mf, InputSource, LoopName, LAYOUT_FINGERPRINT};
 
 use shared_types::testing::process_test_lock as serial;
 
@@ -89,62 +86,8 @@ fn wait_exit(child: &mut Child, within: Duration) -> (i32, String) {
     }
 }
 
-/// A minimal controller in this process (as in `plant-process/tests/plant_process.rs`).
-struct TestController {
-    ports: ControllerPorts,
-    hello: PlantHello,
-    seq: u64,
-}
-
-impl TestController {
-    fn connect(loop_name: &LoopName, wait: WaitStrategy) -> TestController {
-        let ports = ControllerPorts::open_named(loop_name, &format!("py-ctrl-{}", std::process::id()), wait).unwrap();
-        let hello = ports
-            .plant_hello
-            .poll_until(mono_ns() + 20_000_000_000, |_| true, || false)
-            .unwrap()
-            .sample()
-            .expect("no PlantHello from the Python plant within 20 s");
-        hello.check().unwrap();
-        TestController { ports, hello, seq: 0 }
-    }
-
-    fn say_hello(&self, tamper: impl FnOnce(&mut ControllerHello)) {
-        let mut ch = ControllerHello {
-            header: Header::new(MessageKind::ControllerHello, self.hello.header.session, 0, mono_ns()),
-            pid: std::process::id(),
-            wait: self.ports.measurement.strategy().code(),
-            controller: encode_name("rust-test"),
-        };
-        tamper(&mut ch);
-        self.ports.controller_hello.send(&ch).unwrap();
-    }
-
-    fn next(&self) -> Measurement {
-        match self.ports.measurement.receive_until_with(mono_ns() + 20_000_000_000, |_, _| true).unwrap() {
-            Received::Sample { value, .. } => {
-                value.check().unwrap();
-                value
-            }
-            Received::TimedOut => panic!("no measurement within 20 s"),
-        }
-    }
-
-    fn answer(&mut self, m: &Measurement, u: f64) {
-        let a = Actuation {
-            header: Header::new(MessageKind::Actuation, self.hello.header.session, self.seq, mono_ns()),
-            answers_seq: m.header.seq,
-            u,
-            recv_ns: mono_ns(),
-            compute_ns: 0,
-            path: 4,
-            _reserved0: [0; 3],
-            flags: 0,
-        };
-        self.seq += 1;
-        self.ports.actuation.send(&a).unwrap();
-    }
-}
+/// A minimal controller in this process (shared with `plant-process/tests/plant_process.rs`).
+use shared_types::testing::MinimalController as TestController;
 
 /// The deterministic input of sample `k`: a sine beyond the magnitude limit plus a square wave
 /// whose steps exceed the rate limit, scaled to the scenario's input range.
