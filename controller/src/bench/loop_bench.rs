@@ -216,11 +216,14 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
     let mut panels = Vec::new();
     for &ts_wall in &args.ts_wall {
         let mut lines = Vec::new();
+        let mut names = Vec::new();
         for (i, o) in outcomes.iter().filter(|o| o.ts_wall == ts_wall).enumerate() {
             lines.push((2 * i, &o.summary.histograms.answer));
+            names.push(format!("{} answer", o.wait));
             lines.push((2 * i + 1, &o.summary.histograms.compute));
+            names.push(format!("{} compute", o.wait));
         }
-        panels.push(super::plot::Panel { lines });
+        panels.push(super::plot::Panel { title: format!("Ts_wall = {ts_wall:?}"), lines, names });
     }
     super::plot::write_percentile_plot(&out.join("percentiles.png"), &panels, panels.len())?;
     let mut legend = String::from("\nPlot `percentiles.png` (one panel per Ts_wall; latency against percentile, log scales):");

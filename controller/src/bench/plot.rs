@@ -2,10 +2,9 @@
 //! HdrHistogram axis `1/(1-percentile)` (log scale: 0 %, 90 %, 99 %, 99.9 %, … at equal
 //! distances), one panel per scenario, one line per configuration.
 //!
-//! The plot carries no text: plotters is built without a font backend (no system fonts are
-//! assumed). Gridlines are drawn at every decade of latency (0.1, 1, 10, 100 µs, …) and at the
-//! percentiles 90, 99, 99.9, 99.99, 99.999 %; the colours are listed by [`COLOURS`] and in the
-//! markdown summary.
+//! Text (title, axis labels at the percentiles 90, 99, 99.9 % … and at every decade of latency,
+//! legend) goes through ab_glyph with the font shipped in `docs/fonts/`, as in the figures of
+//! `madrpc reproduce`; the colours are also listed by [`COLOURS`] and in the markdown summary.
 
 use super::png;
 use hdrhistogram::Histogram;
@@ -22,7 +21,30 @@ pub const COLOURS: [(RGBColor, &str); 4] = [
 
 /// One panel: its lines (configuration index into [`COLOURS`], histogram in nanoseconds).
 pub struct Panel<'a> {
+    /// Title of the panel.
+    pub title: String,
     pub lines: Vec<(usize, &'a Histogram<u64>)>,
+    /// Legend entry of each line (same order as `lines`; empty: no legend).
+    pub names: Vec<String>,
+}
+
+/// `x = log10(1/(1-p))` as a percentile label.
+fn percentile_label(x: &f64) -> String {
+    let p = 100.0 * (1.0 - 10f64.powf(-x));
+    match x.round() as i32 {
+        0 => "0%".to_owned(),
+        d => format!("{p:.*}%", (d - 2).max(0) as usize),
+    }
+}
+
+/// `y = log10(µs)` as a latency label.
+fn latency_label(y: &f64) -> String {
+    let v = 10f64.powf(*y);
+    if v >= 1.0 {
+        format!("{v:.0}")
+    } else {
+        format!("{v}")
+    }
 }
 
 fn curve(h: &Histogram<u64>) -> Vec<(f64, f64)> {
@@ -46,9 +68,10 @@ fn curve(h: &Histogram<u64>) -> Vec<(f64, f64)> {
 
 /// Draw the panels (a grid of `cols` columns) into a PNG file.
 pub fn write_percentile_plot(path: &Path, panels: &[Panel<'_>], cols: usize) -> Result<(), String> {
-    let cols = cols.max(1);
+    let cols = cols.clamp(1, panels.len().max(1));
     let rows = panels.len().div_ceil(cols).max(1);
-    let (pw, ph) = (400u32, 300u32);
+    crate::reproduce::figures::register_font();
+    let (pw, ph) = (440u32, 340u32);
     let (w, h) = (pw * cols as u32, ph * rows as u32);
     let mut buf = vec![0u8; w as usize * h as usize * 3];
     {
@@ -62,7 +85,26 @@ pub fn write_percentile_plot(path: &Path, panels: &[Panel<'_>], cols: usize) -> 
         let y_hi = all.iter().map(|h| (h.max().max(1) as f64 / 1000.0).log10()).fold(f64::NEG_INFINITY, f64::max);
         let (y_lo, y_hi) = if y_lo.is_finite() { (y_lo.floor(), y_hi.ceil().max(y_lo.floor() + 1.0)) } else { (-1.0, 1.0) };
         for (panel, area) in panels.iter().zip(areas.iter()) {
-            let mut chart = ChartBuilder::on(area).margin(12).build_cartesian_2d(0.0..x_max, y_lo..y_hi).map_err(|e| e.to_string())?;
+            let mut chart = ChartBuilder::on(area)
+                .margin(10)
+                .caption(&panel.title, ("sans-serif", 15))
+                .x_label_area_size(34)
+                .y_label_area_size(44)
+                .build_cartesian_2d(0.0..x_max, y_lo..y_hi)
+                .map_err(|e| e.to_string())?;
+            chart
+                .configure_mesh()
+                .disable_mesh()
+                .x_labels(x_max as usize + 1)
+                .y_labels((y_hi - y_lo) as usize + 1)
+                .x_label_formatter(&percentile_label)
+                .y_label_formatter(&latency_label)
+                .x_desc("percentile")
+                .y_desc("latency, µs")
+                .label_style(("sans-serif", 11))
+                .axis_desc_style(("sans-serif", 12))
+                .draw()
+                .map_err(|e| e.to_string())?;
             let grid = RGBColor(200, 200, 200);
             for d in 0..=(x_max as i32) {
                 let x = d as f64;
@@ -76,9 +118,22 @@ pub fn write_percentile_plot(path: &Path, panels: &[Panel<'_>], cols: usize) -> 
             chart
                 .draw_series(LineSeries::new([(0.0, y_lo), (x_max, y_lo), (x_max, y_hi), (0.0, y_hi), (0.0, y_lo)], BLACK))
                 .map_err(|e| e.to_string())?;
-            for (idx, hist) in &panel.lines {
+            for (i, (idx, hist)) in panel.lines.iter().enumerate() {
                 let colour = COLOURS[*idx % COLOURS.len()].0;
-                chart.draw_series(LineSeries::new(curve(hist), colour.stroke_width(2))).map_err(|e| e.to_string())?;
+                let series = chart.draw_series(LineSeries::new(curve(hist), colour.stroke_width(2))).map_err(|e| e.to_string())?;
+                if let Some(name) = panel.names.get(i) {
+                    series.label(name.as_str()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], colour.stroke_width(2)));
+                }
+            }
+            if !panel.names.is_empty() {
+                chart
+                    .configure_series_labels()
+                    .position(SeriesLabelPosition::LowerRight)
+                    .background_style(WHITE.mix(0.85))
+                    .border_style(BLACK)
+                    .label_font(("sans-serif", 11))
+                    .draw()
+                    .map_err(|e| e.to_string())?;
             }
         }
         root.present().map_err(|e| e.to_string())?;

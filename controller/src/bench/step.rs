@@ -370,8 +370,14 @@ pub fn run(args: &StepArgs) -> Result<(), Box<dyn Error>> {
         }
         results.push(ScenarioResult { scenario: scenario.name.clone(), p: cfg.p, c: cfg.c, measured });
     }
-    let panels: Vec<plot::Panel<'_>> =
-        results.iter().map(|r| plot::Panel { lines: r.measured.iter().enumerate().map(|(i, m)| (i, &m.hist)).collect() }).collect();
+    let panels: Vec<plot::Panel<'_>> = results
+        .iter()
+        .map(|r| plot::Panel {
+            title: format!("{} (p = {}, c = {})", r.scenario, r.p, r.c),
+            lines: r.measured.iter().enumerate().map(|(i, m)| (i, &m.hist)).collect(),
+            names: r.measured.iter().map(|m| m.config.name().to_owned()).collect(),
+        })
+        .collect();
     plot::write_percentile_plot(&dir.join("step.png"), &panels, 4)?;
 
     let mut md = String::new();
