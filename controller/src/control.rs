@@ -105,6 +105,24 @@ pub struct StepTiming {
     pub qp_ns: u64,
 }
 
+impl StepOutput {
+    /// The output of a control law without optimisation (no `u0`, QP cost or plan): `xh` is the
+    /// law's observer state, NaN where it has none.
+    pub fn law(u: f64, path: StepPath, xh: [f64; 3]) -> StepOutput {
+        StepOutput {
+            u,
+            u0: f64::NAN,
+            xh,
+            path,
+            qp_iterations: 0,
+            cost: f64::NAN,
+            terminal: [f64::NAN; 2],
+            du0_first: f64::NAN,
+            guard_clamped: false,
+        }
+    }
+}
+
 /// A sampled controller.
 pub trait Controller: Send {
     /// Short name (`madrpc`, `ladrc`, `ofmpc`, `pid`).

@@ -204,17 +204,7 @@ mod tests {
     }
 
     fn row(k: usize, ts: f64, r: f64, y: f64, u: f64) -> TraceRow {
-        let step = StepOutput {
-            u,
-            u0: f64::NAN,
-            xh: [f64::NAN; 3],
-            path: StepPath::Optimal,
-            qp_iterations: 0,
-            cost: f64::NAN,
-            terminal: [f64::NAN; 2],
-            du0_first: f64::NAN,
-            guard_clamped: false,
-        };
+        let step = StepOutput::law(u, StepPath::Optimal, [f64::NAN; 3]);
         TraceRow { k, t: k as f64 * ts, r, y, step }
     }
 

@@ -4,10 +4,10 @@
 //! two-process tests.
 
 use shared_types::clock::mono_ns;
-use std::io::Read;
+use shared_types::testing::wait_exit;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::{Command, Stdio};
+use std::time::Duration;
 
 use shared_types::testing::process_test_lock as serial;
 
@@ -29,27 +29,6 @@ fn venv_python() -> Option<PathBuf> {
     let py = PathBuf::from(String::from_utf8(out.stdout).unwrap().lines().last().unwrap().trim());
     assert!(py.exists());
     Some(py)
-}
-
-fn wait_exit(child: &mut Child, within: Duration) -> (i32, String, String) {
-    let t0 = Instant::now();
-    loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            let (mut out, mut err) = (String::new(), String::new());
-            if let Some(mut s) = child.stdout.take() {
-                s.read_to_string(&mut out).unwrap();
-            }
-            if let Some(mut s) = child.stderr.take() {
-                s.read_to_string(&mut err).unwrap();
-            }
-            return (status.code().unwrap_or(-1), out, err);
-        }
-        if t0.elapsed() > within {
-            let _ = child.kill();
-            panic!("process did not exit within {within:?}");
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
 }
 
 fn csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {

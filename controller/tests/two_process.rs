@@ -6,13 +6,13 @@
 //! lock shared with the plant-process tests (the machines have 2 cores). No timing is asserted.
 
 use shared_types::clock::mono_ns;
+use shared_types::testing::wait_exit;
 use shared_types::transport::PlantPorts;
 use shared_types::{
     actuation_flags, encode_name, measurement_flags, Header, LoopName, Measurement, MessageKind, Mode, PlantHello, WaitStrategy,
 };
-use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use shared_types::testing::process_test_lock as serial;
@@ -35,32 +35,6 @@ fn tmpdir(tag: &str) -> PathBuf {
 
 fn loop_name(tag: &str) -> String {
     format!("t2p-{tag}-{}-{}", std::process::id(), mono_ns() % 1_000_000_000)
-}
-
-fn wait_exit(child: &mut Child, within: Duration) -> (i32, String, String) {
-    let t0 = Instant::now();
-    loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            let (mut out, mut err) = (String::new(), String::new());
-            if let Some(mut s) = child.stdout.take() {
-                s.read_to_string(&mut out).unwrap();
-            }
-            if let Some(mut s) = child.stderr.take() {
-                s.read_to_string(&mut err).unwrap();
-            }
-            return (status.code().unwrap_or(-1), out, err);
-        }
-        if t0.elapsed() > within {
-            let _ = child.kill();
-            let _ = child.wait();
-            let mut err = String::new();
-            if let Some(mut s) = child.stderr.take() {
-                s.read_to_string(&mut err).unwrap();
-            }
-            panic!("process did not exit within {within:?}; stderr:\n{err}");
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
 }
 
 fn madrpc(args: &[&str], out: &Path) -> Command {
@@ -163,6 +137,18 @@ fn children_of(pid: u32) -> Vec<u32> {
     v
 }
 
+/// The plant child that `madrpc run` (process `pid`) started, once it exists (30 s at most).
+fn plant_child_of(pid: u32) -> u32 {
+    let t0 = Instant::now();
+    loop {
+        if let Some(&c) = children_of(pid).first() {
+            return c;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(30), "no plant child");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
 fn kill9(pid: u32) {
     // SAFETY: kill(2) of a process this test started (or its child).
     assert_eq!(unsafe { libc::kill(pid as libc::pid_t, libc::SIGKILL) }, 0);
@@ -175,14 +161,7 @@ fn a_plant_child_killed_mid_run_is_detected_restarted_and_the_run_resumes() {
     let l = loop_name("kill");
     let mut run = madrpc(&["--scenario", "gf", "--mode", "realtime", "--ts-wall", "10ms", "--loop", &l], &dir).spawn().unwrap();
     // Wait until the plant child runs and has served some samples, then SIGKILL it.
-    let t0 = Instant::now();
-    let child = loop {
-        if let Some(&c) = children_of(run.id()).first() {
-            break c;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(30), "no plant child");
-        std::thread::sleep(Duration::from_millis(10));
-    };
+    let child = plant_child_of(run.id());
     std::thread::sleep(Duration::from_millis(1000));
     kill9(child);
     let (code, out, err) = wait_exit(&mut run, Duration::from_secs(120));
@@ -394,14 +373,7 @@ fn ctrl_c_stops_controller_and_plant_cleanly_and_writes_the_report() {
     let dir = tmpdir("sigint");
     let l = loop_name("sigint");
     let mut run = madrpc(&["--scenario", "gf", "--mode", "realtime", "--ts-wall", "20ms", "--loop", &l], &dir).spawn().unwrap();
-    let t0 = Instant::now();
-    let child = loop {
-        if let Some(&c) = children_of(run.id()).first() {
-            break c;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(30), "no plant child");
-        std::thread::sleep(Duration::from_millis(10));
-    };
+    let child = plant_child_of(run.id());
     std::thread::sleep(Duration::from_millis(800));
     // SAFETY: kill(2) of the process this test started.
     assert_eq!(unsafe { libc::kill(run.id() as libc::pid_t, libc::SIGINT) }, 0);

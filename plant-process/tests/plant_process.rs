@@ -2,7 +2,6 @@
 //! iceoryx2 ports). The tests of this file run one at a time (a file lock, so also across test
 //! binaries), because two busy processes per test on 2 cores is enough.
 
-use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
@@ -13,6 +12,12 @@ use shared_types::{measurement_flags as mf, Actuation, Header, InputSource, Loop
 
 /// Exclusive lock on a file shared by every real-process test.
 use shared_types::testing::process_test_lock as serial;
+
+/// Exit code and stderr of a plant process (the shared helper, stdout not needed here).
+fn wait_exit(child: &mut Child, within: Duration) -> (i32, String) {
+    let (code, _, err) = shared_types::testing::wait_exit(child, within);
+    (code, err)
+}
 use shared_types::testing::MinimalController;
 
 fn tmpdir(tag: &str) -> PathBuf {
@@ -74,25 +79,6 @@ fn spawn_plant(scenario: &Path, loop_name: &LoopName, extra: &[&str]) -> Child {
         .stderr(Stdio::piped())
         .spawn()
         .expect("start plant-process")
-}
-
-fn wait_exit(child: &mut Child, within: Duration) -> (i32, String) {
-    let t0 = std::time::Instant::now();
-    loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            let mut err = String::new();
-            child.stderr.take().unwrap().read_to_string(&mut err).unwrap();
-            return (status.code().unwrap_or(-1), err);
-        }
-        if t0.elapsed() > within {
-            child.kill().unwrap();
-            let _ = child.wait();
-            let mut err = String::new();
-            child.stderr.take().unwrap().read_to_string(&mut err).unwrap();
-            panic!("plant-process did not exit within {within:?}; stderr:\n{err}");
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
 }
 
 /// A minimal controller in this process (shared with the Python plant's tests).

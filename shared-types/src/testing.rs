@@ -101,3 +101,31 @@ impl MinimalController {
         }
     }
 }
+
+/// Wait for `child` to exit; returns its exit code (-1 when killed by a signal), stdout and
+/// stderr (those that were piped). Kills it and panics, with its stderr, after `within`.
+pub fn wait_exit(child: &mut std::process::Child, within: std::time::Duration) -> (i32, String, String) {
+    use std::io::Read;
+    let read = |s: Option<&mut dyn Read>| {
+        let mut out = String::new();
+        if let Some(s) = s {
+            let _ = s.read_to_string(&mut out);
+        }
+        out
+    };
+    let t0 = std::time::Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().expect("wait for the child") {
+            let out = read(child.stdout.as_mut().map(|s| s as &mut dyn Read));
+            let err = read(child.stderr.as_mut().map(|s| s as &mut dyn Read));
+            return (status.code().unwrap_or(-1), out, err);
+        }
+        if t0.elapsed() > within {
+            let _ = child.kill();
+            let _ = child.wait();
+            let err = read(child.stderr.as_mut().map(|s| s as &mut dyn Read));
+            panic!("process did not exit within {within:?}; stderr:\n{err}");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+}

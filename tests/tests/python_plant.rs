@@ -9,11 +9,10 @@
 //! `plant-process/tests/plant_process.rs` (two busy processes per test on a 2-core machine), so
 //! they run one at a time, also across test binaries.
 
-use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::OnceLock;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use plant_process::Scenario;
 use shared_types::clock::mono_ns;
@@ -21,6 +20,12 @@ use shared_types::transport::WaitStrategy;
 use shared_types::{measurement_flags as mf, InputSource, LoopName, LAYOUT_FINGERPRINT};
 
 use shared_types::testing::process_test_lock as serial;
+
+/// Exit code and stderr of a plant process (the shared helper, stdout not needed here).
+fn wait_exit(child: &mut Child, within: Duration) -> (i32, String) {
+    let (code, _, err) = shared_types::testing::wait_exit(child, within);
+    (code, err)
+}
 
 fn repo_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
@@ -65,25 +70,6 @@ fn spawn_python_plant(py: &Path, scenario: &str, loop_name: &LoopName, extra: &[
         .stderr(Stdio::piped())
         .spawn()
         .expect("start the Python plant")
-}
-
-fn wait_exit(child: &mut Child, within: Duration) -> (i32, String) {
-    let t0 = Instant::now();
-    loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            let mut err = String::new();
-            child.stderr.take().unwrap().read_to_string(&mut err).unwrap();
-            return (status.code().unwrap_or(-1), err);
-        }
-        if t0.elapsed() > within {
-            child.kill().unwrap();
-            let _ = child.wait();
-            let mut err = String::new();
-            child.stderr.take().unwrap().read_to_string(&mut err).unwrap();
-            panic!("the Python plant did not exit within {within:?}; stderr:\n{err}");
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
 }
 
 /// A minimal controller in this process (shared with `plant-process/tests/plant_process.rs`).

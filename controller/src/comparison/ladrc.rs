@@ -124,17 +124,7 @@ impl Controller for Ladrc {
             None => (u_prev.clamp(lo, hi), StepPath::RejectedSample),
         };
         self.u_prev = u;
-        StepOutput {
-            u,
-            u0: f64::NAN,
-            xh: [xh[0], xh[1], xh[2]],
-            path,
-            qp_iterations: 0,
-            cost: f64::NAN,
-            terminal: [f64::NAN; 2],
-            du0_first: f64::NAN,
-            guard_clamped: false,
-        }
+        StepOutput::law(u, path, [xh[0], xh[1], xh[2]])
     }
 }
 

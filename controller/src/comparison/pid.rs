@@ -109,17 +109,7 @@ impl Controller for Pid {
 }
 
 fn out(u: f64, path: StepPath) -> StepOutput {
-    StepOutput {
-        u,
-        u0: f64::NAN,
-        xh: [f64::NAN; 3],
-        path,
-        qp_iterations: 0,
-        cost: f64::NAN,
-        terminal: [f64::NAN; 2],
-        du0_first: f64::NAN,
-        guard_clamped: false,
-    }
+    StepOutput::law(u, path, [f64::NAN; 3])
 }
 
 #[cfg(test)]
