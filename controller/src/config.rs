@@ -3,8 +3,8 @@
 //! Every rule of spec §2 and the paper's stability Conditions 1–5 is checked before anything
 //! runs; a violation is refused with a [`ConfigError`] naming the field, the value and the rule.
 
-use plant_process::Limits;
 use serde::{Deserialize, Serialize};
+use shared_types::Limits;
 
 /// A refused configuration value.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -22,7 +22,7 @@ impl ConfigError {
 }
 
 /// Which QP backend solves the MPC problem.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum BackendKind {
     /// Clarabel interior point (sparse, general).
@@ -31,8 +31,18 @@ pub enum BackendKind {
     /// previous active set; falls back to clarabel on numerical failure. The default: faster
     /// than clarabel on every built-in scenario at every percentile (`madrpc bench step`).
     #[default]
-    #[value(name = "active_set")]
     ActiveSet,
+}
+
+impl std::str::FromStr for BackendKind {
+    type Err = String;
+    /// `active_set` or `clarabel`.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        BackendKind::ALL
+            .into_iter()
+            .find(|b| b.as_str() == s)
+            .ok_or_else(|| format!("unknown QP backend {s:?} (expected `active_set` or `clarabel`)"))
+    }
 }
 
 impl BackendKind {
@@ -48,7 +58,7 @@ impl BackendKind {
 
     /// Select this backend in a scenario's `[controller.madrpc]` table (the `--backend` command
     /// line override). Returns false when the scenario has no such table.
-    pub fn apply_to(self, scenario: &mut plant_process::Scenario) -> bool {
+    pub fn apply_to(self, scenario: &mut shared_types::Scenario) -> bool {
         match scenario.controller.get_mut("madrpc") {
             Some(t) => {
                 t.insert("backend".to_owned(), toml::Value::String(self.as_str().to_owned()));

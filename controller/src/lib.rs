@@ -10,7 +10,6 @@
 // `!(a <= b)` is deliberate throughout: it is also true when a value is NaN, which must be refused.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
-pub mod bench;
 pub mod comparison;
 pub mod config;
 pub mod control;
@@ -19,8 +18,6 @@ pub mod madrpc;
 pub mod metrics;
 pub mod predictive;
 pub mod rejector;
-pub mod reproduce;
-pub mod runtime;
 pub mod sim;
 pub mod trace;
 
@@ -28,4 +25,3 @@ pub use config::{ConfigError, LoopSetup, MadrpcConfig};
 pub use control::{Controller, StepInput, StepOutput, StepPath, StepTiming};
 pub use factory::{build_controller, ControllerKind};
 pub use madrpc::Madrpc;
-pub mod report;

@@ -132,8 +132,8 @@ mod tests {
     use crate::control::StepPath;
     use crate::predictive::{ClarabelBackend, ClarabelSettings, QpBackend, QpBudget, QpStatus, QpStructure, StepVectors};
     use nalgebra::{DMatrix, DVector};
-    use plant_process::Limits;
     use proptest::prelude::*;
+    use shared_types::Limits;
 
     pub(crate) fn dc_motor_config() -> (MadrpcConfig, LoopSetup) {
         let cfg = MadrpcConfig {

@@ -3,8 +3,8 @@
 
 use crate::control::StepPath;
 use crate::trace::Trace;
-use plant_process::{Limits, Scenario};
 use serde::Serialize;
+use shared_types::{Limits, Scenario};
 
 /// One reported segment.
 #[derive(Debug, Clone, PartialEq, Serialize)]

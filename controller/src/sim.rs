@@ -1,13 +1,12 @@
-//! In-process closed-loop simulation (`madrpc sim`): plant and controller in one process, no
-//! IPC, no computation delay (spec §7 conventions). Deterministic: the QP budget is the
-//! iteration limit only (spec §5a).
+//! In-process closed-loop simulation: plant and controller in one process, no IPC, no
+//! computation delay (docs/method.md §7 conventions). Deterministic: the QP budget is the
+//! iteration limit only (docs/method.md §5a).
 
 use crate::config::ConfigError;
 use crate::control::{Controller, StepInput};
-use crate::factory::{build_controller, ControllerKind};
 use crate::predictive::QpBudget;
 use crate::trace::{Trace, TraceRow};
-use plant_process::{PlantError, Scenario};
+use shared_types::{Plant, PlantError, Scenario};
 
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
@@ -20,16 +19,12 @@ pub enum SimError {
 /// The budget of a deterministic step: the controller's own iteration limit, no clock.
 pub const DETERMINISTIC_BUDGET: QpBudget = QpBudget { max_iter: u32::MAX, deadline: None };
 
-/// Run a scenario with a controller built from its tuning. Returns the trace and the
-/// controller's start-up warnings.
-pub fn run(scenario: &Scenario, kind: ControllerKind) -> Result<(Trace, Vec<String>), SimError> {
-    let plant = scenario.plant()?;
-    let (mut controller, warnings) = build_controller(kind, scenario, plant.output())?;
-    Ok((run_with(scenario, plant, controller.as_mut())?, warnings))
-}
-
-/// Run a scenario with a given plant and controller.
-pub fn run_with(scenario: &Scenario, mut plant: Box<dyn plant_process::Plant>, controller: &mut dyn Controller) -> Result<Trace, SimError> {
+/// Run the loop of `scenario` (its sample time, length, setpoint schedule and events) with
+/// `plant` and `controller` in this process: per sample `k`, apply the events of `k` to the
+/// plant (markers only close metrics segments), read `y_k`, step the controller with the input
+/// applied over the last interval, hold its `u_k` over the next one (docs/method.md §7
+/// conventions). The plant must be at rest under the loop's `u_ss`.
+pub fn run_with(scenario: &Scenario, plant: &mut dyn Plant, controller: &mut dyn Controller) -> Result<Trace, SimError> {
     let n = scenario.n_samples();
     let schedule = scenario.event_schedule();
     let mut next_event = 0;
@@ -38,7 +33,9 @@ pub fn run_with(scenario: &Scenario, mut plant: Box<dyn plant_process::Plant>, c
     let mut trace = Trace { rows: Vec::with_capacity(n) };
     for k in 0..n {
         while next_event < schedule.len() && schedule[next_event].0 <= k {
-            plant.apply(&schedule[next_event].1)?;
+            if schedule[next_event].1.acts_on_plant() {
+                plant.apply(&schedule[next_event].1)?;
+            }
             next_event += 1;
         }
         let y = plant.output();

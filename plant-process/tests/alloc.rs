@@ -4,7 +4,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
-use plant_process::scenario::Scenario;
+use plant_process::scenarios;
 use plant_process::PlantEvent;
 
 struct Counting;
@@ -36,9 +36,9 @@ fn allocations() -> u64 {
 
 #[test]
 fn advance_does_not_allocate() {
-    for name in Scenario::builtin_names() {
-        let sc = Scenario::builtin(name).unwrap();
-        let mut plant = sc.plant().unwrap();
+    for name in scenarios::builtin_names() {
+        let sc = scenarios::builtin(name).unwrap();
+        let mut plant = sc.build().unwrap();
         plant.apply(&PlantEvent::InputDisturbance { value: 0.1 }).unwrap();
         let u = sc.u_ss;
         let before = allocations();

@@ -2,8 +2,8 @@
 //! differences), never numbers copied from a previous run.
 
 use nalgebra::{DMatrix, DVector};
+use plant_process::plants::CstrParams;
 use plant_process::plants::{self, linear::StateSpace, Cstr, LinearPlant};
-use plant_process::scenario::CstrParams;
 use plant_process::{Plant, PlantError, PlantEvent};
 
 /// Deterministic pseudo-random numbers in [-1, 1] (xorshift64*).
@@ -367,10 +367,10 @@ fn cstr_linearisation_matches_small_step_simulation() {
 
 #[test]
 fn every_builtin_scenario_runs_open_loop_with_its_events() {
-    use plant_process::Scenario;
-    for name in Scenario::builtin_names() {
-        let sc = Scenario::builtin(name).unwrap();
-        let mut plant = sc.plant().unwrap();
+    use plant_process::scenarios;
+    for name in scenarios::builtin_names() {
+        let sc = scenarios::builtin(name).unwrap();
+        let mut plant = sc.build().unwrap();
         let y0 = plant.output();
         let schedule = sc.event_schedule();
         let mut next = 0;

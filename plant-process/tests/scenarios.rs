@@ -1,8 +1,9 @@
 //! Scenario loading, validation (one test per rule, the field must be named), schedules, and a
 //! fuzzed-input test (never a panic).
 
-use plant_process::scenario::{PlantSpec, Scenario, ScenarioError, SetpointStep};
+use plant_process::scenarios;
 use plant_process::PlantEvent;
+use plant_process::{LoopPlant as Scenario, PlantSpec, ScenarioError, SetpointStep};
 use proptest::prelude::*;
 
 fn field_of(r: Result<(), ScenarioError>) -> String {
@@ -20,31 +21,31 @@ fn refused(sc: &Scenario, field: &str) {
 }
 
 fn gf() -> Scenario {
-    Scenario::builtin("gf").unwrap()
+    scenarios::builtin("gf").unwrap()
 }
 
 #[test]
 fn every_builtin_loads_and_validates() {
-    let names = Scenario::builtin_names();
+    let names = scenarios::builtin_names();
     assert_eq!(names, &["dcmotor", "dcmotor-uncertain", "gf", "gf-uncertain", "gf-uncertain-plus", "gr", "gr-uncertain", "cstr"]);
     for name in names {
-        let sc = Scenario::builtin(name).unwrap();
+        let sc = scenarios::builtin(name).unwrap();
         assert_eq!(&sc.name, name);
         sc.validate().unwrap();
-        assert_eq!(Scenario::load(name).unwrap(), sc);
+        assert_eq!(scenarios::load(name).unwrap(), sc);
         for c in ["madrpc", "ofmpc"] {
             let t = sc.controller_table(c).unwrap_or_else(|| panic!("{name}: [controller.{c}]"));
             assert_eq!(t["eps1"].as_float(), Some(1e5));
             assert_eq!(t["eps2"].as_float(), Some(1e5));
         }
-        let src = Scenario::builtin_source(name).unwrap();
+        let src = scenarios::builtin_source(name).unwrap();
         assert!(src.starts_with('#') && src.contains("spec §7"), "{name}: header comment");
     }
 }
 
 #[test]
 fn builtin_contents_follow_the_spec() {
-    let sc = Scenario::builtin("dcmotor").unwrap();
+    let sc = scenarios::builtin("dcmotor").unwrap();
     assert_eq!(sc.plant, PlantSpec::DcMotor { k: 2.5, t: 0.9 });
     assert_eq!(sc.n_samples(), 301);
     assert_eq!(sc.setpoint_schedule(), vec![(0, 15.0), (100, 30.0), (200, 15.0)]);
@@ -55,7 +56,7 @@ fn builtin_contents_follow_the_spec() {
     let pid = sc.controller_table("pid").unwrap();
     assert_eq!(pid["kc"].as_float(), Some(1.6));
     assert_eq!(sc.controller_table("ofmpc").unwrap()["full_state"].as_bool(), Some(true));
-    let u = Scenario::builtin("dcmotor-uncertain").unwrap();
+    let u = scenarios::builtin("dcmotor-uncertain").unwrap();
     assert_eq!(u.plant, PlantSpec::DcMotor { k: 2.0, t: 1.08 });
     assert_eq!(u.controller, sc.controller, "uncertain keeps the nominal tuning");
 
@@ -64,20 +65,20 @@ fn builtin_contents_follow_the_spec() {
     assert_eq!(sc.event_schedule(), vec![(150, PlantEvent::InputDisturbance { value: 1.0 })]);
     assert_eq!(sc.events_at(150).count(), 1);
     assert_eq!(sc.events_at(149).count(), 0);
-    assert_eq!(Scenario::builtin("gf-uncertain").unwrap().plant, PlantSpec::Gf { k: 1.0, b: 0.4 });
-    assert_eq!(Scenario::builtin("gf-uncertain-plus").unwrap().plant, PlantSpec::Gf { k: 1.0, b: 0.6 });
+    assert_eq!(scenarios::builtin("gf-uncertain").unwrap().plant, PlantSpec::Gf { k: 1.0, b: 0.4 });
+    assert_eq!(scenarios::builtin("gf-uncertain-plus").unwrap().plant, PlantSpec::Gf { k: 1.0, b: 0.6 });
 
-    let sc = Scenario::builtin("gr").unwrap();
+    let sc = scenarios::builtin("gr").unwrap();
     assert_eq!(sc.plant, PlantSpec::Gr { b: 1.0, t: 1.0, order: 3 });
     assert_eq!(sc.n_samples(), 501);
     assert_eq!(sc.event_schedule()[0].0, 250);
-    assert_eq!(Scenario::builtin("gr-uncertain").unwrap().plant, PlantSpec::Gr { b: 1.2, t: 0.98, order: 3 });
+    assert_eq!(scenarios::builtin("gr-uncertain").unwrap().plant, PlantSpec::Gr { b: 1.2, t: 0.98, order: 3 });
 
-    let sc = Scenario::builtin("cstr").unwrap();
+    let sc = scenarios::builtin("cstr").unwrap();
     assert_eq!(sc.time_unit, "min");
     assert_eq!(sc.u_ss, 103.0);
     assert_eq!(sc.n_samples(), (400.0f64 / 0.083).round() as usize + 1);
-    let y0 = sc.plant().unwrap().output();
+    let y0 = sc.build().unwrap().output();
     assert_eq!(sc.reference_at(0, y0), y0, "first setpoint = initial steady state");
     assert_eq!(sc.reference_at(sc.sample_of(50.0) - 1, y0), y0);
     assert_eq!(sc.reference_at(sc.sample_of(50.0), y0), 0.11);
@@ -87,11 +88,11 @@ fn builtin_contents_follow_the_spec() {
     assert_eq!(ev[0].0, (125.0f64 / 0.083).round() as usize);
     assert_eq!(ev[2], ((270.0f64 / 0.083).round() as usize, PlantEvent::SetParam { param: "tc".into(), value: 352.0 }));
     // `model = "cstr"` alone gives the paper's parameters.
-    let text = Scenario::builtin_source("cstr").unwrap();
+    let text = scenarios::builtin_source("cstr").unwrap();
     let start = text.find("[plant]").unwrap();
     let end = text.find("[limits]").unwrap();
     let short = format!("{}[plant]\nmodel = \"cstr\"\n\n{}", &text[..start], &text[end..]);
-    assert_eq!(Scenario::from_toml_str(&short, "short").unwrap().plant, sc.plant);
+    assert_eq!(scenarios::from_toml_str(&short, "short").unwrap().plant, sc.plant);
 }
 
 #[test]
@@ -99,15 +100,15 @@ fn load_by_path_and_unknown_name() {
     let dir = std::env::temp_dir().join(format!("plant-process-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("my.toml");
-    std::fs::write(&path, Scenario::builtin_source("gr").unwrap().replace("name = \"gr\"", "name = \"mine\"")).unwrap();
-    let sc = Scenario::load(path.to_str().unwrap()).unwrap();
+    std::fs::write(&path, scenarios::builtin_source("gr").unwrap().replace("name = \"gr\"", "name = \"mine\"")).unwrap();
+    let sc = scenarios::load(path.to_str().unwrap()).unwrap();
     assert_eq!(sc.name, "mine");
     std::fs::remove_dir_all(&dir).unwrap();
-    assert!(matches!(Scenario::load("nosuch"), Err(ScenarioError::Unknown { .. })));
-    assert!(matches!(Scenario::builtin("nosuch"), Err(ScenarioError::Unknown { .. })));
-    assert!(matches!(Scenario::load("/nonexistent/x.toml"), Err(ScenarioError::Io { .. })));
-    let bad = Scenario::builtin_source("gf").unwrap().replace("ts = 0.1", "ts = 0.1\nbogus = 1");
-    assert!(matches!(Scenario::from_toml_str(&bad, "bad"), Err(ScenarioError::Parse { .. })));
+    assert!(matches!(scenarios::load("nosuch"), Err(ScenarioError::Unknown { .. })));
+    assert!(matches!(scenarios::builtin("nosuch"), Err(ScenarioError::Unknown { .. })));
+    assert!(matches!(scenarios::load("/nonexistent/x.toml"), Err(ScenarioError::Io { .. })));
+    let bad = scenarios::builtin_source("gf").unwrap().replace("ts = 0.1", "ts = 0.1\nbogus = 1");
+    assert!(matches!(scenarios::from_toml_str(&bad, "bad"), Err(ScenarioError::Parse { .. })));
 }
 
 #[test]
@@ -164,7 +165,7 @@ fn refuses_setpoint_time_outside_the_run() {
 
 #[test]
 fn refuses_unsorted_setpoints() {
-    let mut sc = Scenario::builtin("dcmotor").unwrap();
+    let mut sc = scenarios::builtin("dcmotor").unwrap();
     sc.setpoints.swap(1, 2);
     sc.setpoints[1] = SetpointStep { t: 10.0, r: 15.0 };
     sc.setpoints[2] = SetpointStep { t: 5.0, r: 30.0 };
@@ -189,14 +190,14 @@ fn refuses_event_time_outside_the_run() {
 
 #[test]
 fn refuses_unsorted_events() {
-    let mut sc = Scenario::builtin("cstr").unwrap();
+    let mut sc = scenarios::builtin("cstr").unwrap();
     sc.events[1].t = 100.0;
     refused(&sc, "events[1].t");
 }
 
 #[test]
 fn refuses_unknown_event_param() {
-    let mut sc = Scenario::builtin("cstr").unwrap();
+    let mut sc = scenarios::builtin("cstr").unwrap();
     sc.events[0].event = PlantEvent::ScaleParam { param: "ca_f".into(), factor: 0.98 };
     refused(&sc, "events[0].param");
     let text = sc.validate().unwrap_err().to_string();
@@ -205,7 +206,7 @@ fn refuses_unknown_event_param() {
 
 #[test]
 fn refuses_nonfinite_event_value() {
-    let mut sc = Scenario::builtin("cstr").unwrap();
+    let mut sc = scenarios::builtin("cstr").unwrap();
     sc.events[0].event = PlantEvent::ScaleParam { param: "caf".into(), factor: f64::NAN };
     refused(&sc, "events[0].factor");
     let mut sc = gf();
@@ -215,7 +216,7 @@ fn refuses_nonfinite_event_value() {
 
 #[test]
 fn refuses_event_that_makes_a_parameter_invalid() {
-    let mut sc = Scenario::builtin("cstr").unwrap();
+    let mut sc = scenarios::builtin("cstr").unwrap();
     sc.events[2].event = PlantEvent::SetParam { param: "tc".into(), value: -1.0 };
     refused(&sc, "events[2].tc");
 }
@@ -259,7 +260,7 @@ fn refuses_negative_du_max() {
 
 #[test]
 fn refuses_u_ss_outside_limits() {
-    let mut sc = Scenario::builtin("cstr").unwrap();
+    let mut sc = scenarios::builtin("cstr").unwrap();
     sc.u_ss = 120.0;
     refused(&sc, "u_ss");
     sc.u_ss = 79.0;
@@ -270,7 +271,7 @@ fn refuses_u_ss_outside_limits() {
 
 #[test]
 fn refuses_u_ss_without_steady_state() {
-    let mut sc = Scenario::builtin("dcmotor").unwrap();
+    let mut sc = scenarios::builtin("dcmotor").unwrap();
     sc.u_ss = 1.0;
     refused(&sc, "u_ss");
     assert!(sc.validate().unwrap_err().to_string().contains("integrating"));
@@ -278,7 +279,7 @@ fn refuses_u_ss_without_steady_state() {
 
 #[test]
 fn refuses_invalid_plant_parameters() {
-    let mut sc = Scenario::builtin("dcmotor").unwrap();
+    let mut sc = scenarios::builtin("dcmotor").unwrap();
     sc.plant = PlantSpec::DcMotor { k: 2.5, t: 0.0 };
     refused(&sc, "plant.t");
     sc.plant = PlantSpec::DcMotor { k: 0.0, t: 0.9 };
@@ -286,19 +287,19 @@ fn refuses_invalid_plant_parameters() {
     let mut sc = gf();
     sc.plant = PlantSpec::Gf { k: 1.0, b: -0.5 };
     refused(&sc, "plant.b");
-    let mut sc = Scenario::builtin("gr").unwrap();
+    let mut sc = scenarios::builtin("gr").unwrap();
     sc.plant = PlantSpec::Gr { b: 1.0, t: -1.0, order: 3 };
     refused(&sc, "plant.t");
     sc.plant = PlantSpec::Gr { b: 1.0, t: 1.0, order: 1 };
     refused(&sc, "plant.order");
     sc.plant = PlantSpec::Gr { b: 1.0, t: 1.0, order: 4_000_000_000 };
     refused(&sc, "plant.order");
-    let mut sc = Scenario::builtin("cstr").unwrap();
+    let mut sc = scenarios::builtin("cstr").unwrap();
     if let PlantSpec::Cstr(p) = &mut sc.plant {
         p.v = 0.0;
     }
     refused(&sc, "plant.v");
-    let mut sc = Scenario::builtin("cstr").unwrap();
+    let mut sc = scenarios::builtin("cstr").unwrap();
     if let PlantSpec::Cstr(p) = &mut sc.plant {
         p.rtol = f64::NAN;
     }
@@ -331,7 +332,7 @@ fn exercise(sc: &Scenario) {
     let n = sc.n_samples();
     let _ = sc.reference_at(n.saturating_sub(1), 0.0);
     let _ = sc.event_schedule();
-    let _ = sc.plant();
+    let _ = sc.build();
 }
 
 const TOKENS: &[&str] = &[
@@ -406,14 +407,14 @@ proptest! {
 
     #[test]
     fn random_strings_never_panic(text in any::<String>()) {
-        if let Ok(sc) = Scenario::from_toml_str(&text, "fuzz") {
+        if let Ok(sc) = scenarios::from_toml_str(&text, "fuzz") {
             exercise(&sc);
         }
     }
 
     #[test]
     fn tomlish_strings_never_panic(text in "([a-z_]{1,8} = (-?[0-9.e]{1,6}|\"[a-z_]{0,6}\"|true)\n|\\[[a-z.]{1,10}\\]\n|\\[\\[events\\]\\]\n){0,20}") {
-        if let Ok(sc) = Scenario::from_toml_str(&text, "fuzz") {
+        if let Ok(sc) = scenarios::from_toml_str(&text, "fuzz") {
             exercise(&sc);
         }
     }
@@ -423,9 +424,9 @@ proptest! {
         which in 0usize..8,
         ops in proptest::collection::vec((0usize..4, any::<usize>(), any::<usize>()), 1..6),
     ) {
-        let name = Scenario::builtin_names()[which];
-        let text = mutate(Scenario::builtin_source(name).unwrap(), &ops);
-        if let Ok(sc) = Scenario::from_toml_str(&text, "fuzz") {
+        let name = scenarios::builtin_names()[which];
+        let text = mutate(scenarios::builtin_source(name).unwrap(), &ops);
+        if let Ok(sc) = scenarios::from_toml_str(&text, "fuzz") {
             exercise(&sc);
         }
     }

@@ -86,6 +86,18 @@ impl Mode {
     }
 }
 
+impl core::str::FromStr for Mode {
+    type Err = String;
+    /// `lockstep` or `realtime`: the one parser of both command lines.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "lockstep" => Ok(Mode::Lockstep),
+            "realtime" => Ok(Mode::Realtime),
+            _ => Err(format!("unknown mode {s:?} (expected `lockstep` or `realtime`)")),
+        }
+    }
+}
+
 /// Where the `u_applied` of a [`Measurement`] came from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u32)]

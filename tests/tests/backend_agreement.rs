@@ -61,14 +61,15 @@ impl Controller for Recorder {
 }
 
 fn record(scenario: &Scenario) -> (Recorder, QpStructure, QpStructure, usize) {
-    let plant = scenario.plant().unwrap();
+    let plant = madrpc_cli::loops::build_plant(scenario).unwrap();
     let mut cfg = MadrpcConfig::from_table(tuning(scenario, "madrpc").unwrap()).unwrap();
     cfg.backend = BackendKind::ActiveSet;
     let c = cfg.c;
     let inner = Madrpc::new(cfg, loop_setup(scenario, plant.output())).unwrap();
     let (sn, sf) = (inner.nominal_qp().structure.clone(), inner.fallback_qp().structure.clone());
     let mut rec = Recorder { inner, nominal: Vec::new(), fallback: Vec::new(), paths: Vec::new() };
-    sim::run_with(scenario, plant, &mut rec).unwrap();
+    let mut plant = plant;
+    sim::run_with(scenario, plant.as_mut(), &mut rec).unwrap();
     (rec, sn, sf, c)
 }
 
@@ -237,8 +238,8 @@ fn check(scenario: &Scenario) -> (usize, usize) {
 
 #[test]
 fn every_builtin_scenario_agrees() {
-    for name in Scenario::builtin_names() {
-        let s = Scenario::builtin(name).unwrap();
+    for name in plant_process::scenarios::builtin_names() {
+        let s = madrpc_cli::loops::builtin(name).unwrap();
         let (n1, _) = check(&s);
         assert!(n1 > 0, "{name}: nothing compared");
     }
@@ -249,7 +250,7 @@ fn every_builtin_scenario_agrees() {
 /// the slack-variable fallback QP answers.
 #[test]
 fn slack_fallback_problems_agree() {
-    let mut s = Scenario::builtin("dcmotor").unwrap();
+    let mut s = madrpc_cli::loops::builtin("dcmotor").unwrap();
     s.name = "dcmotor-tight".into();
     s.limits.u_min = Some(-1.0);
     s.limits.u_max = Some(1.0);

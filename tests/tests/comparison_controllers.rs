@@ -4,14 +4,17 @@
 #![allow(clippy::needless_range_loop)]
 
 use madrpc::comparison::linalg::{butterworth_poles, characteristic_polynomial, discretise_poles, polynomial_distance};
-use madrpc::comparison::ofmpc::{linear_model, Linearisation, OfMpc, OfmpcConfig, PAPER_CSTR_A, PAPER_CSTR_B};
+use madrpc::comparison::ofmpc::{OfMpc, OfmpcConfig};
 use madrpc::comparison::{Ladrc, LadrcConfig};
 use madrpc::factory::{loop_setup, tuning};
 use madrpc::metrics::{self, Segment};
-use madrpc::reproduce::checks;
-use madrpc::{sim, ControllerKind, StepPath};
+use madrpc::{ControllerKind, StepPath};
+use madrpc_cli::reproduce::checks;
 use nalgebra::Complex;
-use plant_process::{PlantSpec, Scenario};
+use plant_process::nominal::{linear_model, CstrLinearisation};
+use plant_process::plants::cstr::{PAPER_CSTR_A, PAPER_CSTR_B};
+use plant_process::PlantSpec;
+use shared_types::Scenario;
 
 /// Expand prod (z - r_i) independently of the library (complex arithmetic by hand).
 fn expand(roots: &[Complex<f64>]) -> Vec<f64> {
@@ -29,12 +32,13 @@ fn expand(roots: &[Complex<f64>]) -> Vec<f64> {
 
 #[test]
 fn ofmpc_observer_error_dynamics_have_the_designed_poles() {
-    for name in Scenario::builtin_names() {
-        let sc = Scenario::builtin(name).unwrap();
-        let plant = sc.plant().unwrap();
+    for name in plant_process::scenarios::builtin_names() {
+        let sc = madrpc_cli::loops::builtin(name).unwrap();
+        let plant = madrpc_cli::loops::build_plant(&sc).unwrap();
         let cfg = OfmpcConfig::from_table(tuning(&sc, "ofmpc").unwrap()).unwrap();
         let wo = cfg.wo;
-        let c = OfMpc::new(cfg, &sc.plant, loop_setup(&sc, plant.output())).unwrap();
+        let model = madrpc_cli::loops::ofmpc_model(&sc, &cfg).unwrap();
+        let c = OfMpc::new(cfg, model, loop_setup(&sc, plant.output())).unwrap();
         let n = c.model().a.nrows();
         // Poles: the stable roots of (s/wo)^(2m) = (-1)^(m+1), m = n + 1, mapped by exp(s Ts).
         let s_roots = butterworth_poles(n + 1, wo);
@@ -53,12 +57,12 @@ fn ofmpc_observer_error_dynamics_have_the_designed_poles() {
 
 #[test]
 fn ladrc_observer_error_dynamics_have_the_triple_pole() {
-    for name in Scenario::builtin_names() {
-        let sc = Scenario::builtin(name).unwrap();
+    for name in plant_process::scenarios::builtin_names() {
+        let sc = madrpc_cli::loops::builtin(name).unwrap();
         let Ok(t) = tuning(&sc, "ladrc") else { continue };
         let cfg = LadrcConfig::from_table(t).unwrap();
         let zl = (-cfg.wo * sc.ts).exp();
-        let c = Ladrc::new(cfg, loop_setup(&sc, sc.plant().unwrap().output())).unwrap();
+        let c = Ladrc::new(cfg, loop_setup(&sc, madrpc_cli::loops::build_plant(&sc).unwrap().output())).unwrap();
         let got = characteristic_polynomial(&c.error_matrix());
         let want = expand(&[Complex::new(zl, 0.0); 3]);
         assert!(polynomial_distance(&got, &want) < 1e-12, "{name}: {got:?} vs {want:?}");
@@ -66,7 +70,7 @@ fn ladrc_observer_error_dynamics_have_the_triple_pole() {
 }
 
 fn run(sc: &Scenario, kind: ControllerKind) -> (madrpc::trace::Trace, metrics::Metrics) {
-    let (trace, _) = sim::run(sc, kind).unwrap();
+    let (trace, _) = madrpc_cli::loops::simulate(sc, kind).unwrap();
     let m = metrics::compute(sc, kind.as_str(), &trace);
     (trace, m)
 }
@@ -96,7 +100,7 @@ fn assert_offset_free(sc: &Scenario, trace: &madrpc::trace::Trace, m: &metrics::
 #[test]
 fn ofmpc_with_the_exact_model_is_offset_free_also_after_an_input_disturbance() {
     for name in ["dcmotor", "gf", "gr"] {
-        let sc = Scenario::builtin(name).unwrap();
+        let sc = madrpc_cli::loops::builtin(name).unwrap();
         let (trace, m) = run(&sc, ControllerKind::Ofmpc);
         assert_hard_limits(&m, true);
         assert_offset_free(&sc, &trace, &m, 0.01);
@@ -113,8 +117,8 @@ fn ofmpc_with_the_exact_model_is_offset_free_also_after_an_input_disturbance() {
 
 #[test]
 fn comparison_controllers_respect_their_limits_on_every_scenario_they_run() {
-    for (name, kinds) in madrpc::reproduce::experiments() {
-        let sc = madrpc::reproduce::scenario(name, true).unwrap();
+    for (name, kinds) in madrpc_cli::reproduce::experiments() {
+        let sc = madrpc_cli::reproduce::scenario(name, true).unwrap();
         for kind in kinds {
             if kind == ControllerKind::Madrpc {
                 continue; // covered by scenarios.rs
@@ -133,7 +137,7 @@ fn comparison_controllers_respect_their_limits_on_every_scenario_they_run() {
 
 #[test]
 fn pid_exceeds_the_rate_limit_and_the_audit_reports_it() {
-    let sc = Scenario::builtin("dcmotor").unwrap();
+    let sc = madrpc_cli::loops::builtin("dcmotor").unwrap();
     let (trace, m) = run(&sc, ControllerKind::Pid);
     assert!(m.audit.du_violation_max > 1.0, "the paper shows the PID exceeding the rate limit");
     assert!(m.audit.u_violation_max <= 1e-9);
@@ -145,14 +149,14 @@ fn pid_exceeds_the_rate_limit_and_the_audit_reports_it() {
 #[test]
 fn rejector_check_error_shrinks_as_wo_grows() {
     for (name, wos, dur) in [("dcmotor", [5.0, 10.0, 20.0], 3.0), ("gf", [2.0, 5.0, 10.0], 10.0)] {
-        let c = checks::rejector_check(&Scenario::builtin(name).unwrap(), &wos, dur).unwrap();
+        let c = checks::rejector_check(&madrpc_cli::loops::builtin(name).unwrap(), &wos, dur).unwrap();
         let e: Vec<f64> = c.runs.iter().map(|r| r.error).collect();
         assert!(e.windows(2).all(|w| w[1] < w[0]), "{name}: output errors {e:?}");
         let er: Vec<f64> = c.runs.iter().map(|r| r.rate_error).collect();
         assert!(er.windows(2).all(|w| w[1] < w[0]), "{name}: rate errors {er:?}");
     }
     // On the DC motor (a FOPI plant itself, b0 close to K/T) the fastest observer is close.
-    let c = checks::rejector_check(&Scenario::builtin("dcmotor").unwrap(), &[20.0], 3.0).unwrap();
+    let c = checks::rejector_check(&madrpc_cli::loops::builtin("dcmotor").unwrap(), &[20.0], 3.0).unwrap();
     assert!(c.runs[0].error < 0.01, "{}", c.runs[0].error);
 }
 
@@ -163,7 +167,7 @@ fn rejector_check_error_shrinks_as_wo_grows() {
 /// falls over seven decades, so late samples carry absolute rounding of the early magnitude.
 #[test]
 fn madrpc_terminal_predictions_sit_on_the_setpoint_and_the_cost_falls() {
-    let sc = Scenario::builtin("dcmotor").unwrap();
+    let sc = madrpc_cli::loops::builtin("dcmotor").unwrap();
     let st = checks::stability_check(&sc, &[0, 10, 20]).unwrap();
     let from = st.terminal_settled_from.expect("terminal predictions reach the setpoint");
     assert!(from <= st.t.len() / 10, "settled only from sample {from}");
@@ -176,9 +180,10 @@ fn madrpc_terminal_predictions_sit_on_the_setpoint_and_the_cost_falls() {
 
 #[test]
 fn cstr_linearisation_agrees_with_the_paper_and_is_selectable() {
-    let sc = Scenario::builtin("cstr").unwrap();
-    let own = linear_model(&sc.plant, Linearisation::Own, sc.ts, sc.u_ss).unwrap();
-    let paper = linear_model(&sc.plant, Linearisation::Paper, sc.ts, sc.u_ss).unwrap();
+    let sc = madrpc_cli::loops::builtin("cstr").unwrap();
+    let spec = madrpc_cli::loops::plant_spec(&sc).unwrap();
+    let own = linear_model(&spec, CstrLinearisation::Own, sc.ts, sc.u_ss).unwrap();
+    let paper = linear_model(&spec, CstrLinearisation::Paper, sc.ts, sc.u_ss).unwrap();
     for i in 0..2 {
         for j in 0..2 {
             let (a, b) = (own.a[(i, j)], PAPER_CSTR_A[i][j]);
@@ -191,23 +196,23 @@ fn cstr_linearisation_agrees_with_the_paper_and_is_selectable() {
     // Positive gain dCA/dq (spec §7) in both.
     assert!(own.b[0] > 0.0 && PAPER_CSTR_B[0] > 0.0);
     // The paper's model is selectable in the table and the loop runs with it.
-    let mut sc2 = madrpc::reproduce::scenario("cstr", true).unwrap();
+    let mut sc2 = madrpc_cli::reproduce::scenario("cstr", true).unwrap();
     sc2.controller.get_mut("ofmpc").unwrap().insert("linearisation".into(), toml::Value::String("paper".into()));
     let (_, m) = run(&sc2, ControllerKind::Ofmpc);
     assert_hard_limits(&m, true);
-    assert!(matches!(sc.plant, PlantSpec::Cstr(_)));
+    assert!(matches!(spec, PlantSpec::Cstr(_)));
 }
 
 #[test]
 fn ofmpc_refuses_bad_fields_by_name() {
-    let sc = Scenario::builtin("gf").unwrap();
+    let sc = madrpc_cli::loops::builtin("gf").unwrap();
     let base = tuning(&sc, "ofmpc").unwrap().clone();
     for (field, value) in [("wo", toml::Value::Float(-1.0)), ("c", toml::Value::Integer(2)), ("eps1", toml::Value::Float(0.0))] {
         let mut t = base.clone();
         t.insert(field.into(), value);
         let mut s2 = sc.clone();
         s2.controller.insert("ofmpc".into(), t);
-        let err = madrpc::build_controller(ControllerKind::Ofmpc, &s2, 0.0).err().expect("refused");
+        let err = madrpc_cli::loops::build_controller(ControllerKind::Ofmpc, &s2, 0.0).err().expect("refused");
         assert_eq!(err.field, format!("controller.ofmpc.{field}"), "{err}");
     }
 }

@@ -1,8 +1,8 @@
 //! A fuzzed scenario file never panics anywhere on the way to a running controller: it is
 //! either refused with an error or yields a controller whose first steps respect the limits.
 
-use madrpc::{build_controller, ControllerKind, StepInput};
-use plant_process::Scenario;
+use madrpc::{ControllerKind, StepInput};
+use madrpc_cli::loops::build_controller;
 use proptest::prelude::*;
 
 fn mutate(text: &str, cuts: &[(usize, u8, u8)]) -> String {
@@ -28,10 +28,10 @@ proptest! {
     #![proptest_config(ProptestConfig { cases: 200, .. ProptestConfig::default() })]
     #[test]
     fn mutated_scenarios_never_panic(which in 0usize..8, cuts in prop::collection::vec((0usize..5000, 0u8..4, 0u8..21), 1..6)) {
-        let name = Scenario::builtin_names()[which % Scenario::builtin_names().len()];
-        let text = mutate(Scenario::builtin_source(name).unwrap(), &cuts);
-        let Ok(s) = Scenario::from_toml_str(&text, "fuzz") else { return Ok(()) };
-        let Ok(plant) = s.plant() else { return Ok(()) };
+        let name = plant_process::scenarios::builtin_names()[which % plant_process::scenarios::builtin_names().len()];
+        let text = mutate(plant_process::scenarios::builtin_source(name).unwrap(), &cuts);
+        let Ok(s) = madrpc_cli::loops::from_toml_str(&text, "fuzz") else { return Ok(()) };
+        let Ok(plant) = madrpc_cli::loops::build_plant(&s) else { return Ok(()) };
         let y0 = plant.output();
         if let Ok((mut c, _)) = build_controller(ControllerKind::Madrpc, &s, y0) {
             let mut u = s.u_ss;

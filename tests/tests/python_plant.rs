@@ -14,7 +14,6 @@ use std::process::{Child, Command, Stdio};
 use std::sync::OnceLock;
 use std::time::Duration;
 
-use plant_process::Scenario;
 use shared_types::clock::mono_ns;
 use shared_types::transport::WaitStrategy;
 use shared_types::{measurement_flags as mf, InputSource, LoopName, LAYOUT_FINGERPRINT};
@@ -91,9 +90,9 @@ fn close(a: f64, b: f64) -> bool {
 fn lockstep_matches_rust(scenario: &str, wait: &str) {
     let Some(py) = venv_python() else { return };
     let _s = serial();
-    let sc = Scenario::builtin(scenario).unwrap();
+    let sc = madrpc_cli::loops::builtin(scenario).unwrap();
     let n = sc.n_samples() as u64;
-    let mut rust = sc.plant().unwrap();
+    let mut rust = madrpc_cli::loops::build_plant(&sc).unwrap();
     let events = sc.event_schedule();
     let l = sc.limits;
     let (u_min, u_max) = (l.u_min.unwrap_or(f64::NEG_INFINITY), l.u_max.unwrap_or(f64::INFINITY));

@@ -1,6 +1,6 @@
 //! `madrpc reproduce --quick` runs end to end and writes every row, file and figure.
 
-use madrpc::reproduce::{experiments, run, Options};
+use madrpc_cli::reproduce::{experiments, run, Options};
 
 #[test]
 fn quick_reproduce_writes_every_row_and_figure() {

@@ -4,12 +4,12 @@
 //! limit is active where the paper shows it active.
 
 use madrpc::metrics::{self, Segment};
-use madrpc::{sim, ControllerKind, StepPath};
-use plant_process::Scenario;
+use madrpc::{ControllerKind, StepPath};
+use shared_types::Scenario;
 
 fn run(name: &str) -> (Scenario, madrpc::trace::Trace, metrics::Metrics) {
-    let s = Scenario::builtin(name).unwrap();
-    let (trace, _) = sim::run(&s, ControllerKind::Madrpc).unwrap();
+    let s = madrpc_cli::loops::builtin(name).unwrap();
+    let (trace, _) = madrpc_cli::loops::simulate(&s, ControllerKind::Madrpc).unwrap();
     let m = metrics::compute(&s, "madrpc", &trace);
     (s, trace, m)
 }

@@ -70,7 +70,7 @@ struct Counted {
 /// measurement (None = rejected sample) and budget. Counts allocations inside `step` only,
 /// after `WARM_UP` steps.
 fn closed_loop(scenario: &Scenario, backend: BackendKind, steps: usize, disturb: impl Fn(usize) -> (bool, QpBudget)) -> Counted {
-    let mut plant = scenario.plant().unwrap();
+    let mut plant = madrpc_cli::loops::build_plant(scenario).unwrap();
     let mut cfg = MadrpcConfig::from_table(tuning(scenario, "madrpc").unwrap()).unwrap();
     cfg.backend = backend;
     let y0 = plant.output();
@@ -109,7 +109,7 @@ fn closed_loop(scenario: &Scenario, backend: BackendKind, steps: usize, disturb:
 /// DC motor with `|u| <= 1` and a 3 V input disturbance from t = 2 s: the shared-slack QP
 /// becomes infeasible and the slack-variable fallback answers (see `backend_agreement.rs`).
 fn tight_dcmotor() -> Scenario {
-    let mut s = Scenario::builtin("dcmotor").unwrap();
+    let mut s = madrpc_cli::loops::builtin("dcmotor").unwrap();
     s.limits.u_min = Some(-1.0);
     s.limits.u_max = Some(1.0);
     s.events.push(ScheduledEvent { t: 2.0, event: PlantEvent::InputDisturbance { value: 3.0 } });
@@ -127,12 +127,12 @@ fn mixed(k: usize) -> (bool, QpBudget) {
 fn active_set_step_does_not_allocate() {
     let mut seen: BTreeMap<&'static str, u64> = BTreeMap::new();
     let runs: Vec<(String, Counted)> = vec![
-        ("dcmotor".into(), closed_loop(&Scenario::builtin("dcmotor").unwrap(), BackendKind::ActiveSet, 301, |_| (true, FREE))),
-        ("dcmotor mixed".into(), closed_loop(&Scenario::builtin("dcmotor").unwrap(), BackendKind::ActiveSet, 301, mixed)),
+        ("dcmotor".into(), closed_loop(&madrpc_cli::loops::builtin("dcmotor").unwrap(), BackendKind::ActiveSet, 301, |_| (true, FREE))),
+        ("dcmotor mixed".into(), closed_loop(&madrpc_cli::loops::builtin("dcmotor").unwrap(), BackendKind::ActiveSet, 301, mixed)),
         ("dcmotor tight".into(), closed_loop(&tight_dcmotor(), BackendKind::ActiveSet, 301, |_| (true, FREE))),
         ("dcmotor tight mixed".into(), closed_loop(&tight_dcmotor(), BackendKind::ActiveSet, 301, mixed)),
-        ("gr".into(), closed_loop(&Scenario::builtin("gr").unwrap(), BackendKind::ActiveSet, 501, mixed)),
-        ("cstr".into(), closed_loop(&Scenario::builtin("cstr").unwrap(), BackendKind::ActiveSet, 800, mixed)),
+        ("gr".into(), closed_loop(&madrpc_cli::loops::builtin("gr").unwrap(), BackendKind::ActiveSet, 501, mixed)),
+        ("cstr".into(), closed_loop(&madrpc_cli::loops::builtin("cstr").unwrap(), BackendKind::ActiveSet, 800, mixed)),
     ];
     for (name, c) in &runs {
         eprintln!("active_set {name}: {} steps, {} allocations ({} bytes), paths {:?}", c.steps, c.allocations, c.bytes, c.paths);
@@ -150,7 +150,7 @@ fn active_set_step_does_not_allocate() {
 /// asserted.
 #[test]
 fn clarabel_step_allocations_are_reported() {
-    for (name, s) in [("dcmotor", Scenario::builtin("dcmotor").unwrap()), ("dcmotor tight", tight_dcmotor())] {
+    for (name, s) in [("dcmotor", madrpc_cli::loops::builtin("dcmotor").unwrap()), ("dcmotor tight", tight_dcmotor())] {
         let c = closed_loop(&s, BackendKind::Clarabel, 120, |_| (true, FREE));
         eprintln!(
             "clarabel {name}: {} steps, {} allocations ({:.1} per step, {} bytes), paths {:?}",
@@ -167,7 +167,8 @@ fn clarabel_step_allocations_are_reported() {
 /// per step too: their closed loops of every scenario they run on, counted after warm-up.
 #[test]
 fn comparison_controllers_step_does_not_allocate() {
-    use madrpc::factory::{build_controller, ControllerKind};
+    use madrpc::factory::ControllerKind;
+    use madrpc_cli::loops::build_controller;
     let cases: &[(&str, ControllerKind)] = &[
         ("dcmotor", ControllerKind::Ofmpc),
         ("dcmotor", ControllerKind::Pid),
@@ -179,8 +180,8 @@ fn comparison_controllers_step_does_not_allocate() {
         ("cstr", ControllerKind::Ladrc),
     ];
     for &(name, kind) in cases {
-        let s = Scenario::builtin(name).unwrap();
-        let mut plant = s.plant().unwrap();
+        let s = madrpc_cli::loops::builtin(name).unwrap();
+        let mut plant = madrpc_cli::loops::build_plant(&s).unwrap();
         let y0 = plant.output();
         let (mut ctl, _) = build_controller(kind, &s, y0).unwrap();
         let schedule = s.event_schedule();

@@ -8,7 +8,6 @@
 //! and paste the printed table here, saying in the commit why the traces moved.
 
 use madrpc::ControllerKind;
-use plant_process::Scenario;
 
 /// `(scenario, controller, FNV-1a 64 of trace.csv, samples)`.
 const EXPECTED: &[(&str, &str, u64, usize)] = &[
@@ -51,13 +50,13 @@ fn fnv1a(bytes: &[u8]) -> u64 {
 fn every_builtin_trace_is_unchanged() {
     let print = std::env::var_os("MADRPC_PRINT_TRACE_HASHES").is_some();
     let mut got = Vec::new();
-    for &name in Scenario::builtin_names() {
-        let sc = Scenario::builtin(name).unwrap();
+    for &name in plant_process::scenarios::builtin_names() {
+        let sc = madrpc_cli::loops::builtin(name).unwrap();
         for k in ControllerKind::ALL {
             if !sc.controller.contains_key(k.as_str()) {
                 continue;
             }
-            let (trace, _) = madrpc::sim::run(&sc, k).unwrap();
+            let (trace, _) = madrpc_cli::loops::simulate(&sc, k).unwrap();
             got.push((name, k.as_str(), fnv1a(trace.to_csv().as_bytes()), trace.rows.len()));
         }
     }

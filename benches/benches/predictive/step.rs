@@ -6,11 +6,10 @@
 //! `cargo bench -p madrpc-benches --bench predictive_step [-- FILTER]`, e.g. `-- active_set/gr`.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use madrpc::bench::step::{controller, record, Recording, UnconstrainedOptimum};
 use madrpc::config::BackendKind;
 use madrpc::control::Controller;
 use madrpc::Madrpc;
-use plant_process::Scenario;
+use madrpc_cli::bench::step::{controller, record, Recording, UnconstrainedOptimum};
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
@@ -39,7 +38,8 @@ impl<'a> Replay<'a> {
 }
 
 fn bench_steps(c: &mut Criterion) {
-    let recordings: Vec<Recording> = Scenario::builtin_names().iter().map(|n| record(&Scenario::builtin(n).unwrap()).unwrap()).collect();
+    let recordings: Vec<Recording> =
+        plant_process::scenarios::builtin_names().iter().map(|n| record(&madrpc_cli::loops::builtin(n).unwrap()).unwrap()).collect();
     let mut group = c.benchmark_group("step");
     group.sample_size(20).warm_up_time(Duration::from_millis(300)).measurement_time(Duration::from_secs(2));
     for rec in &recordings {

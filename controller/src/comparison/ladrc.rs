@@ -131,7 +131,7 @@ impl Controller for Ladrc {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use plant_process::Limits;
+    use shared_types::Limits;
 
     fn setup(ts: f64) -> LoopSetup {
         let limits = Limits { u_min: Some(-5.0), u_max: Some(5.0), du_min: Some(-1.0), du_max: Some(1.0), ..Default::default() };

@@ -38,9 +38,8 @@ use crate::control::{Controller, StepInput, StepOutput};
 use crate::predictive::mpc_core::{MpcCore, SolverSettings};
 use crate::predictive::{PredictionMatrices, TerminalSlack, Weights};
 use nalgebra::{DMatrix, DVector};
-use plant_process::plants::{cstr, models};
-use plant_process::{Limits, PlantSpec};
 use serde::{Deserialize, Serialize};
+use shared_types::Limits;
 
 /// Which linear model of the CSTR the OF-MPC uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -64,10 +63,6 @@ pub enum TerminalSlackChoice {
     PerRow,
 }
 
-/// The CSTR model printed in the paper (spec §7), deviation variables `[CA, T]`, input `q`.
-pub const PAPER_CSTR_A: [[f64; 2]; 2] = [[0.2248, -0.00342], [133.3, 1.501]];
-pub const PAPER_CSTR_B: [f64; 2] = [1.3071e-4, -0.0926];
-
 /// The `[controller.ofmpc]` table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -86,9 +81,10 @@ pub struct OfmpcConfig {
     /// CSTR only: `own` (default) or `paper`.
     #[serde(default)]
     pub linearisation: Linearisation,
-    /// The nominal plant the model is built from (default: the scenario's plant).
+    /// The nominal plant the model is built from, with the keys of a `[plant]` table (default:
+    /// the loop's plant). Interpreted by whoever supplies the [`LinearModel`] (the plant side).
     #[serde(default)]
-    pub nominal_plant: Option<PlantSpec>,
+    pub nominal_plant: Option<toml::Table>,
     /// Terminal slack of the nominal QP: `shared` (the paper's single `xi2`), `per_row` (one
     /// slack per terminal row, the always-feasible form of spec §5), or `auto` (default: shared
     /// for `n <= 2`, per-row for `n >= 3`). With `n >= 3`
@@ -108,8 +104,34 @@ fn default_max_iter() -> u32 {
 }
 
 impl OfmpcConfig {
+    /// Parse a `[controller.ofmpc]` table.
     pub fn from_table(t: &toml::Table) -> Result<Self, ConfigError> {
         parse_table("ofmpc", t)
+    }
+
+    /// The rules that need no model: `p >= c`, weights, slack weights, iteration budget and
+    /// observer bandwidth (docs/method.md §2, §6). Returns the warnings. (`c >= n`, the model
+    /// order, is checked when the controller is built on its model.)
+    pub fn validate(&self, setup: &LoopSetup) -> Result<Vec<String>, ConfigError> {
+        let mut warnings = Vec::new();
+        if self.p < self.c {
+            return Err(ConfigError::new("controller.ofmpc.p", self.p, format!("must be >= c = {}", self.c)));
+        }
+        for (f, v) in [("gamma", self.gamma), ("lambda", self.lambda)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(ConfigError::new(format!("controller.ofmpc.{f}"), v, "must be a finite number >= 0"));
+            }
+        }
+        if self.gamma == 0.0 && self.lambda == 0.0 {
+            return Err(ConfigError::new("controller.ofmpc.gamma", self.gamma, "gamma or lambda must be > 0"));
+        }
+        positive("ofmpc", "eps1", self.eps1)?;
+        positive("ofmpc", "eps2", self.eps2)?;
+        if self.max_iter == 0 {
+            return Err(ConfigError::new("controller.ofmpc.max_iter", self.max_iter, "must be >= 1"));
+        }
+        observer_bandwidth("ofmpc", self.wo, setup.ts, &mut warnings)?;
+        Ok(warnings)
     }
 }
 
@@ -126,44 +148,9 @@ pub struct LinearModel {
     pub source: String,
 }
 
-fn model_err(e: impl std::fmt::Display) -> ConfigError {
+/// A refusal of the model supplied for `controller.ofmpc.nominal_plant` (or the loop's plant).
+pub fn model_error(e: impl std::fmt::Display) -> ConfigError {
     ConfigError::new("controller.ofmpc.nominal_plant", "(model)", e.to_string())
-}
-
-/// Build the OF-MPC's model of `plant` at sample time `ts`, around the steady state under `u_ss`.
-pub fn linear_model(plant: &PlantSpec, linearisation: Linearisation, ts: f64, u_ss: f64) -> Result<LinearModel, ConfigError> {
-    let ss = match plant {
-        PlantSpec::DcMotor { k, t } => models::dc_motor_ss(&[*k, *t]).map_err(model_err)?,
-        PlantSpec::Gf { k, b } => models::gf_ss(&[*k, *b]).map_err(model_err)?,
-        PlantSpec::Gr { b, t, order } => {
-            let o = models::check_gr_order(*order).map_err(model_err)?;
-            models::gr_ss(&[*b, *t], o).map_err(model_err)?
-        }
-        PlantSpec::Cstr(p) => {
-            let st = cstr::steady_state(p, u_ss).map_err(model_err)?;
-            let (a, b, source) = match linearisation {
-                Linearisation::Own => {
-                    let (a, b) = cstr::linearise_zoh(p, &st.x, u_ss, ts).map_err(model_err)?;
-                    (a, b, format!("CSTR, own exact-ZOH linearisation at q = {u_ss}, CA = {:.6}, T = {:.4}", st.x[0], st.x[1]))
-                }
-                Linearisation::Paper => (PAPER_CSTR_A, PAPER_CSTR_B, "CSTR, the paper's printed linear model".to_owned()),
-            };
-            return Ok(LinearModel {
-                a: DMatrix::from_row_slice(2, 2, &[a[0][0], a[0][1], a[1][0], a[1][1]]),
-                b: DVector::from_column_slice(&b),
-                c: DVector::from_column_slice(&[1.0, 0.0]),
-                x_op: DVector::from_column_slice(&st.x),
-                u_op: u_ss,
-                y_op: st.x[0],
-                source,
-            });
-        }
-    };
-    let (a, b) = ss.zoh(ts).map_err(model_err)?;
-    let x_op = ss.steady_state(u_ss).map_err(model_err)?;
-    let y_op = ss.c.dot(&x_op);
-    let source = format!("{plant:?}, exact ZOH at Ts = {ts}");
-    Ok(LinearModel { a, b, c: ss.c.clone(), x_op, u_op: u_ss, y_op, source })
 }
 
 /// The augmented model `[x; d]` and its current-observer gain for bandwidth `wo`.
@@ -244,34 +231,30 @@ fn shift_limits(l: &Limits, u_op: f64, y_op: f64) -> Limits {
 }
 
 impl OfMpc {
-    /// Validate the table and build model, observer and QP. `plant` is the scenario's plant
-    /// (used when the table names no nominal plant).
-    pub fn new(cfg: OfmpcConfig, plant: &PlantSpec, setup: LoopSetup) -> Result<Self, ConfigError> {
+    /// Validate the table and build observer and QP on `model`, the discrete linear model of
+    /// the nominal plant at the loop's `Ts` around its operating point (supplied by the plant
+    /// side: `plant_process::nominal::linear_model`).
+    pub fn new(cfg: OfmpcConfig, model: LinearModel, setup: LoopSetup) -> Result<Self, ConfigError> {
         validate_loop(&setup)?;
         let mut warnings = Vec::new();
-        let spec = cfg.nominal_plant.as_ref().unwrap_or(plant);
-        let model = linear_model(spec, cfg.linearisation, setup.ts, setup.u_ss)?;
         let n = model.a.nrows();
+        if n == 0 || model.a.ncols() != n || model.b.len() != n || model.c.len() != n || model.x_op.len() != n {
+            return Err(model_error(format!(
+                "inconsistent model dimensions (A {}x{}, B {}, C {}, x_op {})",
+                model.a.nrows(),
+                model.a.ncols(),
+                model.b.len(),
+                model.c.len(),
+                model.x_op.len()
+            )));
+        }
+        if !model.a.iter().chain(model.b.iter()).chain(model.c.iter()).chain(model.x_op.iter()).all(|v| v.is_finite()) {
+            return Err(model_error("non-finite entry in the model"));
+        }
         if cfg.c < n {
             return Err(ConfigError::new("controller.ofmpc.c", cfg.c, format!("must be >= the model order n = {n}")));
         }
-        if cfg.p < cfg.c {
-            return Err(ConfigError::new("controller.ofmpc.p", cfg.p, format!("must be >= c = {}", cfg.c)));
-        }
-        for (f, v) in [("gamma", cfg.gamma), ("lambda", cfg.lambda)] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(ConfigError::new(format!("controller.ofmpc.{f}"), v, "must be a finite number >= 0"));
-            }
-        }
-        if cfg.gamma == 0.0 && cfg.lambda == 0.0 {
-            return Err(ConfigError::new("controller.ofmpc.gamma", cfg.gamma, "gamma or lambda must be > 0"));
-        }
-        positive("ofmpc", "eps1", cfg.eps1)?;
-        positive("ofmpc", "eps2", cfg.eps2)?;
-        if cfg.max_iter == 0 {
-            return Err(ConfigError::new("controller.ofmpc.max_iter", cfg.max_iter, "must be >= 1"));
-        }
-        observer_bandwidth("ofmpc", cfg.wo, setup.ts, &mut warnings)?;
+        warnings.extend(cfg.validate(&setup)?);
         let obs = AugmentedObserver::new(&model, cfg.wo, setup.ts)?;
         let pred = PredictionMatrices::from_state_space(&model.a, &model.b, &model.c, cfg.p, cfg.c, n);
         let w = Weights { gamma: cfg.gamma, lambda: cfg.lambda, eps1: cfg.eps1, eps2: cfg.eps2 };

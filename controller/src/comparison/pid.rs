@@ -116,7 +116,7 @@ fn out(u: f64, path: StepPath) -> StepOutput {
 mod tests {
     use super::*;
     use crate::predictive::QpBudget;
-    use plant_process::Limits;
+    use shared_types::Limits;
 
     #[test]
     fn series_to_parallel_and_limits() {

@@ -13,7 +13,7 @@ use super::warm_point::{admissible_interval, clamp_forward, shift};
 use super::{build_backend, MpcQp, QpBackend, QpBudget, QpStatus, StepVectors, TerminalSlack, Weights};
 use crate::config::{BackendKind, ConfigError};
 use crate::control::StepPath;
-use plant_process::Limits;
+use shared_types::Limits;
 
 /// A clamp of the final guard larger than this is counted as a defect (spec §5).
 pub const GUARD_TOLERANCE: f64 = 1e-9;

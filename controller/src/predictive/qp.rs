@@ -26,7 +26,7 @@
 use super::backend::QpStructure;
 use super::prediction::PredictionMatrices;
 use nalgebra::{DMatrix, DVector};
-use plant_process::Limits;
+use shared_types::Limits;
 
 /// Cost weights of [51]/[52].
 #[derive(Debug, Clone, Copy, PartialEq)]

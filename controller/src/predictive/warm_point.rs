@@ -2,7 +2,7 @@
 //! shifted by one (last repeated) and clamped forward so that every hard magnitude and rate row
 //! holds. A clamp, not a projection; O(c); never fails.
 
-use plant_process::Limits;
+use shared_types::Limits;
 
 /// Clamp `v` forward in place, starting from `v_{-1} = u_applied_prev`:
 /// `v_i := min(max(v_i, max(u_min, v_{i-1} + du_min)), min(u_max, v_{i-1} + du_max))`.

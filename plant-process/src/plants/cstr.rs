@@ -13,8 +13,58 @@
 
 use super::params::{self, def, ParamDef, Rule};
 use super::rk::{Dopri5, RkStats};
-use crate::plant::{Plant, PlantError, PlantEvent};
-use crate::scenario::CstrParams;
+use shared_types::{Plant, PlantError, PlantEvent};
+
+/// Parameters of the CSTR (spec §7), with the paper's values as defaults (so a scenario may just
+/// say `model = "cstr"`). Units: mol/L, L, 1/min, K, cal/mol, g/L, cal/(g K), cal/(min K), L/min.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CstrParams {
+    pub caf: f64,
+    pub v: f64,
+    pub k0: f64,
+    pub e_over_r: f64,
+    pub dh: f64,
+    pub rho: f64,
+    pub cp: f64,
+    pub rho_c: f64,
+    pub cp_c: f64,
+    pub ua: f64,
+    pub f: f64,
+    pub tf: f64,
+    pub tc: f64,
+    /// Relative tolerance of the adaptive integrator (default `1e-10`).
+    pub rtol: f64,
+    /// Absolute tolerance of the adaptive integrator (default `1e-12`, same units as the states).
+    pub atol: f64,
+}
+
+impl Default for CstrParams {
+    fn default() -> Self {
+        Self {
+            caf: 1.0,
+            v: 100.0,
+            k0: 7.2e10,
+            e_over_r: 1e4,
+            dh: -2e5,
+            rho: 1e3,
+            cp: 1.0,
+            rho_c: 1e3,
+            cp_c: 1.0,
+            ua: 7e5,
+            f: 100.0,
+            tf: 350.0,
+            tc: 350.0,
+            rtol: 1e-10,
+            atol: 1e-12,
+        }
+    }
+}
+
+/// The CSTR model printed in the paper (docs/method.md §7), deviation variables `[CA, T]`, input `q`.
+pub const PAPER_CSTR_A: [[f64; 2]; 2] = [[0.2248, -0.00342], [133.3, 1.501]];
+/// Input column of the paper's printed CSTR model.
+pub const PAPER_CSTR_B: [f64; 2] = [1.3071e-4, -0.0926];
 
 /// Event-settable parameters of the CSTR (and their rules).
 pub const CSTR_PARAMS: &[ParamDef] = &[
@@ -312,6 +362,7 @@ impl Plant for Cstr {
                 self.p = np;
                 Ok(())
             }
+            PlantEvent::Marker { .. } => Ok(()),
         }
     }
 

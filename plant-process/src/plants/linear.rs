@@ -8,7 +8,7 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::params::{self, ParamDef};
-use crate::plant::{Plant, PlantError, PlantEvent};
+use shared_types::{Plant, PlantError, PlantEvent};
 
 /// Largest `||[[A, B],[0, 0]] Ts||_1` accepted for the matrix exponential (beyond this the ratio of
 /// the sample time to the fastest time constant is absurd and `exp` loses all accuracy).
@@ -175,10 +175,10 @@ impl LinearPlant {
         Self::build(model, &[], Vec::new(), None, ss, ts, u_ss)
     }
 
-    /// A plant from `num(s)/den(s)` (descending powers of `s`, strictly proper), model name `tf`.
+    /// A plant from `num(s)/den(s)` (descending powers of `s`, strictly proper), model name `transfer_function`.
     pub fn from_transfer_function(num: &[f64], den: &[f64], ts: f64, u_ss: f64) -> Result<Self, PlantError> {
-        let ss = StateSpace::from_transfer_function(num, den).map_err(|m| model_err("tf", m))?;
-        Self::from_state_space("tf", ss, ts, u_ss)
+        let ss = StateSpace::from_transfer_function(num, den).map_err(|m| model_err("transfer_function", m))?;
+        Self::from_state_space("transfer_function", ss, ts, u_ss)
     }
 
     /// A parametrised plant: `realise(values)` gives the realisation; parameters named in `defs`
@@ -292,6 +292,7 @@ impl Plant for LinearPlant {
                 let v = params::new_value(self.model, &self.defs[i], self.values[i], event)?;
                 self.set_param(i, v)
             }
+            PlantEvent::Marker { .. } => Ok(()),
         }
     }
 

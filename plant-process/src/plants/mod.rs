@@ -1,7 +1,8 @@
-//! The benchmark plants of spec §7.
+//! The plants.
 //!
-//! * [`linear`]: generic strictly proper SISO plant with exact ZOH (matrix exponential).
+//! * [`linear`]: generic SISO plant with exact ZOH (matrix exponential).
 //! * [`models`]: DC motor, `G_F`, `G_R` as parametrised linear plants.
+//! * [`transfer_function`]: a user's own `num(s)/den(s) exp(-delay s)`.
 //! * [`cstr`]: the non-linear CSTR, integrated with [`rk`] (adaptive Dormand–Prince 5(4)).
 //! * [`params`]: named parameters and their validity rules.
 
@@ -10,7 +11,9 @@ pub mod linear;
 pub mod models;
 pub mod params;
 pub mod rk;
+pub mod transfer_function;
 
-pub use cstr::{Cstr, CstrSteadyState};
+pub use cstr::{Cstr, CstrParams, CstrSteadyState};
 pub use linear::{LinearPlant, StateSpace};
 pub use models::{dc_motor, gf, gr};
+pub use transfer_function::{TransferFunctionPlant, TransferFunctionSpec};

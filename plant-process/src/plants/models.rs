@@ -11,7 +11,7 @@ use nalgebra::{DMatrix, DVector};
 
 use super::linear::{LinearPlant, StateSpace, MAX_ORDER};
 use super::params::{def, ParamDef, Rule};
-use crate::plant::PlantError;
+use shared_types::PlantError;
 
 /// Parameters of the DC motor: gain `k`, time constant `t`.
 pub const DC_MOTOR_PARAMS: &[ParamDef] = &[def("k", Rule::NonZero), def("t", Rule::Positive)];

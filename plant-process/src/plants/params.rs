@@ -1,6 +1,6 @@
 //! Named scalar parameters with validity rules, shared by every plant.
 
-use crate::plant::PlantError;
+use shared_types::PlantError;
 
 /// Validity rule of a plant parameter.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -82,8 +82,8 @@ pub fn check_all(model: &'static str, defs: &[ParamDef], values: &[f64]) -> Resu
 }
 
 /// The new value of a parameter under a `SetParam`/`ScaleParam` event; refuses a non-finite factor.
-pub fn new_value(model: &'static str, d: &ParamDef, old: f64, event: &crate::plant::PlantEvent) -> Result<f64, PlantError> {
-    use crate::plant::PlantEvent;
+pub fn new_value(model: &'static str, d: &ParamDef, old: f64, event: &shared_types::PlantEvent) -> Result<f64, PlantError> {
+    use shared_types::PlantEvent;
     let v = match event {
         PlantEvent::SetParam { value, .. } => *value,
         PlantEvent::ScaleParam { factor, .. } => {
@@ -97,7 +97,7 @@ pub fn new_value(model: &'static str, d: &ParamDef, old: f64, event: &crate::pla
             }
             old * factor
         }
-        PlantEvent::InputDisturbance { .. } => old,
+        PlantEvent::InputDisturbance { .. } | PlantEvent::Marker { .. } => old,
     };
     check(model, d, v)?;
     Ok(v)

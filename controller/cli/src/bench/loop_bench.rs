@@ -1,0 +1,238 @@
+//! `madrpc bench loop`: controller and plant as two processes over iceoryx2 in real time, each
+//! pinned to its own core, with SCHED_FIFO and locked memory when permitted, for every
+//! combination of `Ts_wall` and wake-up strategy. Reports the round trip, the compute time and
+//! the deadline misses against `Ts_wall`; busy-polling is the baseline the event-driven wake-up
+//! is compared with (a ratio, same run).
+
+use crate::runtime::latency::Percentiles;
+use crate::runtime::session::LoopSettings;
+use crate::runtime::{self, RunOptions, RunSummary};
+use madrpc::ControllerKind;
+use shared_types::SetpointStep;
+use shared_types::{LoopName, Mode, WaitStrategy};
+use std::error::Error;
+use std::fmt::Write as _;
+use std::path::PathBuf;
+use std::time::Duration;
+
+#[derive(Debug, clap::Args)]
+pub struct LoopArgs {
+    /// Scenario whose plant and controller run (its setpoint pattern is repeated over the run).
+    #[arg(long, default_value = "dcmotor")]
+    pub scenario: String,
+    /// Sample periods, comma-separated (`1ms,100us`).
+    #[arg(long, value_delimiter = ',', default_value = "1ms,100us", value_parser = shared_types::duration::parse_duration)]
+    pub ts_wall: Vec<Duration>,
+    /// Wake-up strategies, comma-separated (`spin,event`).
+    #[arg(long, value_delimiter = ',', default_value = "spin,event")]
+    pub wait: Vec<WaitStrategy>,
+    /// Control steps per configuration.
+    #[arg(long, default_value_t = 20_000)]
+    pub steps: usize,
+    /// Share of Ts_wall the QP may use (the deadline of the issue: half of Ts_wall).
+    #[arg(long, default_value_t = 0.5)]
+    pub qp_budget: f64,
+    /// SCHED_FIFO priority for both processes (when permitted); 0 = do not ask.
+    #[arg(long, default_value_t = 50)]
+    pub fifo: i32,
+    /// Output folder (default: a fresh folder under ./runs/).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Also write every figure to this JSON file.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// The scenario stretched to `steps` samples, its setpoint pattern repeated, written to `dir`.
+fn bench_scenario(name: &str, steps: usize, dir: &std::path::Path) -> Result<PathBuf, Box<dyn Error>> {
+    let mut s = crate::loops::load(name)?;
+    let period = s.duration;
+    let pattern = s.setpoints.clone();
+    s.duration = (steps.max(2) - 1) as f64 * s.ts;
+    s.name = format!("{}-bench", s.name);
+    let mut setpoints = Vec::new();
+    let mut offset = 0.0;
+    while offset <= s.duration && !pattern.is_empty() {
+        for p in &pattern {
+            let t = offset + p.t;
+            if t <= s.duration {
+                setpoints.push(SetpointStep { t, r: p.r });
+            }
+        }
+        offset += period;
+    }
+    s.setpoints = setpoints;
+    // Scenario events are one-off: keep those within the run.
+    let end = s.duration;
+    s.events.retain(|e| e.t <= end);
+    s.validate()?;
+    let path = dir.join(format!("{}.toml", s.name));
+    std::fs::write(&path, toml::to_string(&s)?)?;
+    Ok(path)
+}
+
+struct Outcome {
+    ts_wall: Duration,
+    wait: WaitStrategy,
+    summary: RunSummary,
+}
+
+fn pct(h: &[(String, Percentiles)], name: &str) -> Percentiles {
+    h.iter().find(|(n, _)| n == name).map(|(_, p)| *p).unwrap_or_default()
+}
+
+/// Whether the kernel throttles real-time tasks (`sched_rt_runtime_us` not -1).
+fn rt_runtime_limited() -> bool {
+    std::fs::read_to_string("/proc/sys/kernel/sched_rt_runtime_us").map_or(true, |s| s.trim() != "-1")
+}
+
+pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
+    let machine = super::machine_line();
+    let out = match &args.out {
+        Some(d) => d.clone(),
+        None => crate::report::fresh_run_dir("bench-loop")?,
+    };
+    std::fs::create_dir_all(&out)?;
+    let scenario_path = bench_scenario(&args.scenario, args.steps, &out)?;
+    let mut outcomes = Vec::new();
+    for &ts_wall in &args.ts_wall {
+        for &wait in &args.wait {
+            let label = format!("{}us-{}", ts_wall.as_nanos() as f64 / 1e3, wait.as_str());
+            eprintln!("bench loop: Ts_wall {ts_wall:?}, wait {wait}, {} steps ...", args.steps);
+            let opts = RunOptions {
+                scenario_arg: scenario_path.to_string_lossy().into_owned(),
+                controller: ControllerKind::Madrpc,
+                mode: Mode::Realtime,
+                ts_wall: Some(ts_wall),
+                wait,
+                out: out.join(&label),
+                external_plant: false,
+                loop_name: LoopName::new(&format!("bench-{}-{}", std::process::id(), label.replace('.', "_")))?,
+                settings: LoopSettings { qp_budget_share: args.qp_budget, ..Default::default() },
+                connect_timeout: Duration::from_secs(30),
+                max_restarts: 0,
+                // The plant sleeps until shortly before each deadline (event wait): a margin of
+                // Ts_wall/5 keeps it from spinning through whole periods at short Ts_wall.
+                plant_args: vec![
+                    "--watchdog-misses".into(),
+                    "0".into(),
+                    "--spin-margin".into(),
+                    format!("{}ns", (ts_wall.as_nanos() / 5).clamp(1, 200_000)).into(),
+                ],
+                cpu: Some(1),
+                plant_cpu: Some(0),
+                // A busy-polling SCHED_FIFO task never yields: the kernel's RT throttling
+                // (sched_rt_runtime_us, 950 ms per second by default) then stops it for tens of
+                // ms every second. So only the event-driven configurations run under FIFO.
+                fifo: (args.fifo > 0 && (wait == WaitStrategy::Event || !rt_runtime_limited())).then_some(args.fifo),
+                mlock: true,
+            };
+            let summary = runtime::run(&opts)?;
+            outcomes.push(Outcome { ts_wall, wait, summary });
+        }
+    }
+
+    // Summary: round trip (plant side), compute, misses; ratio of each configuration's round
+    // trip to busy-polling at the same Ts_wall (the baseline).
+    let mut md = String::new();
+    let _ = writeln!(md, "# madrpc bench loop\n");
+    let _ = writeln!(
+        md,
+        "Machine: {}. Scenario `{}`, {} steps per configuration, controller on CPU 1, plant on CPU 0.",
+        machine, args.scenario, args.steps
+    );
+    for o in &outcomes {
+        if let Some(rt) = o.summary.latency.faults["controller_rt"].as_str() {
+            let _ = writeln!(md, "- {:?} {}: controller {rt} (the plant is set up alike; spin configurations run SCHED_OTHER: a busy-polling FIFO task is throttled by the kernel).", o.ts_wall, o.wait);
+        }
+    }
+    md.push('\n');
+    let _ = writeln!(
+        md,
+        "Round trip = measurement published by the plant → matching actuation received by the plant (plant side). Values in µs.\n"
+    );
+    let _ = writeln!(
+        md,
+        "| Ts_wall | wait | histogram | p50 | p90 | p99 | p99.9 | p99.99 | max | p50 vs spin | deadline misses | miss rate | warm points |"
+    );
+    let _ = writeln!(md, "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let us = |v: u64| format!("{:.2}", v as f64 / 1e3);
+    let mut json = Vec::new();
+    for o in &outcomes {
+        let h = &o.summary.latency.histograms;
+        let base = outcomes
+            .iter()
+            .find(|b| b.ts_wall == o.ts_wall && b.wait == WaitStrategy::Spin)
+            .map(|b| pct(&b.summary.latency.histograms, "round_trip"));
+        let misses = o.summary.latency.deadline_misses();
+        let steps = o.summary.trace.rows.len().max(1);
+        // The issue's deadline for this benchmark: the answer within half of Ts_wall after the
+        // measurement was published (controller's view of the round trip), or no answer at all.
+        let half = (o.ts_wall.as_nanos() / 2) as u64;
+        let answers = &o.summary.histograms.answer;
+        let over = |t: u64| answers.count_between(answers.highest_equivalent(t) + 1, u64::MAX);
+        // Samples the plant held without any answer, not already counted as a late answer.
+        let unanswered = o.summary.latency.plant_misses.unwrap_or(0).saturating_sub(over(o.ts_wall.as_nanos() as u64));
+        let late_half = over(half) + unanswered;
+        let warm = o.summary.latency.path_counts.iter().find(|(p, _)| *p == madrpc::StepPath::WarmPoint).map_or(0, |(_, n)| *n);
+        for name in ["round_trip", "compute"] {
+            let p = pct(h, name);
+            let ratio = match (name, base) {
+                ("round_trip", Some(b)) if b.p50_ns > 0 => format!("{:.2}×", p.p50_ns as f64 / b.p50_ns as f64),
+                _ => String::new(),
+            };
+            let _ = writeln!(
+                md,
+                "| {:?} | {} | {name} | {} | {} | {} | {} | {} | {} | {ratio} | {} | {} | {} | {} |",
+                o.ts_wall,
+                o.wait,
+                us(p.p50_ns),
+                us(p.p90_ns),
+                us(p.p99_ns),
+                us(p.p999_ns),
+                us(p.p9999_ns),
+                us(p.max_ns),
+                if name == "round_trip" { late_half.to_string() } else { String::new() },
+                if name == "round_trip" { format!("{:.1e}", late_half as f64 / steps as f64) } else { String::new() },
+                if name == "round_trip" { misses.to_string() } else { String::new() },
+                if name == "round_trip" { warm.to_string() } else { String::new() },
+            );
+        }
+        json.push(serde_json::json!({
+            "ts_wall_ns": o.ts_wall.as_nanos() as u64,
+            "wait": o.wait.as_str(),
+            "steps": steps,
+            "answers_later_than_half_ts_wall": late_half,
+            "latency": o.summary.latency.to_json(),
+        }));
+    }
+    std::fs::write(out.join("summary.md"), &md)?;
+    if let Some(j) = &args.json {
+        std::fs::write(j, serde_json::to_string_pretty(&json)? + "\n")?;
+    }
+    // Percentile plot: one panel per Ts_wall, one line per wake-up strategy (answer latency as
+    // the controller sees it, and the compute time), colours as listed in the summary.
+    let mut panels = Vec::new();
+    for &ts_wall in &args.ts_wall {
+        let mut lines = Vec::new();
+        let mut names = Vec::new();
+        for (i, o) in outcomes.iter().filter(|o| o.ts_wall == ts_wall).enumerate() {
+            lines.push((2 * i, &o.summary.histograms.answer));
+            names.push(format!("{} answer", o.wait));
+            lines.push((2 * i + 1, &o.summary.histograms.compute));
+            names.push(format!("{} compute", o.wait));
+        }
+        panels.push(super::plot::Panel { title: format!("Ts_wall = {ts_wall:?}"), lines, names });
+    }
+    super::plot::write_percentile_plot(&out.join("percentiles.png"), &panels, panels.len())?;
+    let mut legend = String::from("\nPlot `percentiles.png` (one panel per Ts_wall; latency against percentile, log scales):");
+    for (i, w) in args.wait.iter().enumerate() {
+        let c = |k: usize| super::plot::COLOURS[k % super::plot::COLOURS.len()].1;
+        let _ = write!(legend, " {w}: {} = answer latency, {} = compute;", c(2 * i), c(2 * i + 1));
+    }
+    legend.push('\n');
+    std::fs::write(out.join("summary.md"), md.clone() + &legend)?;
+    print!("{md}{legend}");
+    println!("wrote {}", out.display());
+    Ok(())
+}

@@ -1,0 +1,19 @@
+//! The `madrpc` application: what the command does, as a library so that its tests and
+//! benchmarks can call it. The method itself is the `madrpc` library; the plants are
+//! `plant-process`; the wire protocol and transport are `shared-types`.
+//!
+//! - [`loops`]: a loop file checked by every rule (format, plant, every controller tuning),
+//!   controllers built for it (the OF-MPC's model from the plant side), the in-process
+//!   simulation of a simulatable plant;
+//! - [`runtime`]: `madrpc run`, controller and plant as two processes over iceoryx2;
+//! - [`reproduce`]: the paper's comparison, report and figures;
+//! - [`bench`]: latency benchmarks;
+//! - [`report`]: run folders, `trace.csv`, `metrics.json`, the metrics table.
+// `!(a <= b)` is deliberate throughout: it is also true when a value is NaN, which must be refused.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
+pub mod bench;
+pub mod loops;
+pub mod report;
+pub mod reproduce;
+pub mod runtime;

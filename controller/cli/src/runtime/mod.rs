@@ -1,0 +1,392 @@
+//! `madrpc run`: the controller and the plant as separate processes over iceoryx2 (the
+//! product's shape). The controller side: hand-shake, the deadline-aware loop of spec §5a with
+//! latency histograms, fault handling (lost, late, bad or duplicate samples; a plant that dies
+//! and comes back), supervision of the plant child, and the run's report.
+
+pub mod cli;
+pub mod latency;
+pub mod session;
+pub mod supervisor;
+
+use crate::loops::build_controller;
+use latency::{LatencyReport, LatencySet, Percentiles};
+use madrpc::control::StepPath;
+use madrpc::trace::Trace;
+use madrpc::ControllerKind;
+use serde_json::{json, Value};
+use session::{EventLog, FaultCounters, LoopEvent, LoopSettings, Session, SessionEnd};
+use shared_types::clock::mono_ns;
+use shared_types::transport::ControllerPorts;
+use shared_types::Scenario;
+use shared_types::{encode_name, ControllerHello, Header, LoopName, MessageKind, Mode, PlantHello, WaitStrategy};
+use std::ffi::OsString;
+use std::path::PathBuf;
+use std::time::Duration;
+use supervisor::PlantChild;
+
+/// Everything `madrpc run` is told.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Built-in scenario name or path (passed on to the plant child as given).
+    pub scenario_arg: String,
+    pub controller: ControllerKind,
+    pub mode: Mode,
+    /// Real-time sample period; default the scenario's `Ts` in real time.
+    pub ts_wall: Option<Duration>,
+    pub wait: WaitStrategy,
+    pub out: PathBuf,
+    pub external_plant: bool,
+    pub loop_name: LoopName,
+    pub settings: LoopSettings,
+    /// How long to wait for a plant to announce itself.
+    pub connect_timeout: Duration,
+    /// How many times a crashed plant child is restarted.
+    pub max_restarts: u32,
+    /// Extra arguments for the plant child (e.g. `--watchdog-misses 5`).
+    pub plant_args: Vec<OsString>,
+    /// Pin the controller / the plant child to these CPUs.
+    pub cpu: Option<usize>,
+    pub plant_cpu: Option<usize>,
+    /// SCHED_FIFO priority for both processes, when permitted.
+    pub fifo: Option<i32>,
+    /// mlockall in both processes, when permitted.
+    pub mlock: bool,
+}
+
+/// Errors that end `madrpc run`.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error(transparent)]
+    Scenario(#[from] shared_types::ScenarioError),
+    #[error(transparent)]
+    Plant(#[from] shared_types::PlantError),
+    #[error(transparent)]
+    Config(#[from] madrpc::config::ConfigError),
+    #[error(transparent)]
+    Transport(#[from] shared_types::TransportError),
+    #[error("incompatible plant: {0}")]
+    IncompatiblePlant(shared_types::ProtocolError),
+    #[error("the plant announced {field} = {plant}, but scenario `{scenario}` says {ours}: start both with the same scenario")]
+    ScenarioMismatch { scenario: String, field: &'static str, plant: String, ours: String },
+    #[error("no plant announced itself on loop `{loop_name}` within {timeout:?}{hint}")]
+    NoPlant { loop_name: String, timeout: Duration, hint: String },
+    #[error(
+        "scenario `{scenario}` has `model = \"external\"`: there is no plant to start; start your plant process and pass --external-plant"
+    )]
+    ExternalModel { scenario: String },
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// What a finished run reports.
+pub struct RunSummary {
+    pub out: PathBuf,
+    pub time_unit: String,
+    pub trace: Trace,
+    pub metrics: madrpc::metrics::Metrics,
+    pub latency: LatencyReport,
+    pub faults: FaultCounters,
+    pub sessions: u32,
+    pub end: &'static str,
+    pub events: Vec<String>,
+    /// The loop's histograms (ns).
+    pub histograms: LatencySet,
+}
+
+fn same(a: f64, b: f64) -> bool {
+    a == b || (a - b).abs() <= 1e-12 * a.abs().max(b.abs())
+}
+
+/// The plant must run the scenario the controller was configured for.
+fn check_hello_matches(h: &PlantHello, s: &Scenario) -> Result<(), RunError> {
+    let inf = |v: Option<f64>, d: f64| v.unwrap_or(d);
+    let l = &s.limits;
+    let checks: [(&'static str, f64, f64); 7] = [
+        ("ts", h.ts, s.ts),
+        ("u_ss", h.u_ss, s.u_ss),
+        ("u_min", h.u_min, inf(l.u_min, f64::NEG_INFINITY)),
+        ("u_max", h.u_max, inf(l.u_max, f64::INFINITY)),
+        ("du_min", h.du_min, inf(l.du_min, f64::NEG_INFINITY)),
+        ("du_max", h.du_max, inf(l.du_max, f64::INFINITY)),
+        ("n_samples", h.n_samples as f64, s.n_samples() as f64),
+    ];
+    for (field, plant, ours) in checks {
+        if !same(plant, ours) {
+            return Err(RunError::ScenarioMismatch { scenario: s.name.clone(), field, plant: plant.to_string(), ours: ours.to_string() });
+        }
+    }
+    Ok(())
+}
+
+/// Wait for a PlantHello of a session other than `previous`, check it and answer with our
+/// ControllerHello. `Ok(None)`: time-out, signal, or the plant child died.
+#[allow(clippy::too_many_arguments)]
+fn handshake(
+    ports: &ControllerPorts,
+    scenario: &Scenario,
+    kind: ControllerKind,
+    wait: WaitStrategy,
+    previous: Option<u64>,
+    pending: Option<PlantHello>,
+    timeout: Duration,
+    alive: &mut dyn FnMut() -> bool,
+) -> Result<Option<PlantHello>, RunError> {
+    let hello = match pending {
+        Some(h) => h,
+        None => {
+            let deadline = mono_ns() + timeout.as_nanos() as u64;
+            let got = ports.plant_hello.poll_until(
+                deadline,
+                |h| Some(h.header.session) != previous,
+                || shared_types::signal::termination_requested().is_some() || !alive(),
+            )?;
+            match got.sample() {
+                Some(h) => h,
+                None => return Ok(None),
+            }
+        }
+    };
+    hello.check().map_err(RunError::IncompatiblePlant)?;
+    check_hello_matches(&hello, scenario)?;
+    let ch = ControllerHello {
+        header: Header::new(MessageKind::ControllerHello, hello.header.session, 0, mono_ns()),
+        pid: std::process::id(),
+        wait: wait.code(),
+        controller: encode_name(kind.as_str()),
+    };
+    ports.controller_hello.send(&ch)?;
+    Ok(Some(hello))
+}
+
+fn fmt_duration_arg(d: Duration) -> String {
+    format!("{}ns", d.as_nanos())
+}
+
+/// Run the two-process loop to its end and write the report files into `opts.out`.
+pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
+    // Everything that can be refused is refused before any process starts (spec §2).
+    let scenario = crate::loops::load(&opts.scenario_arg)?;
+    if scenario.is_external() && !opts.external_plant {
+        return Err(RunError::ExternalModel { scenario: scenario.name.clone() });
+    }
+    // The probe controller only checks the tuning; an external plant's first output is not
+    // known before its hello (the session's controller is built from the hello's y0).
+    let y0 = if scenario.is_external() { 0.0 } else { crate::loops::build_plant(&scenario)?.output() };
+    let (probe, warnings) = build_controller(opts.controller, &scenario, y0)?;
+    if probe.wants_plant_state() {
+        return Err(RunError::Config(madrpc::config::ConfigError::new(
+            format!("controller.{}.full_state", opts.controller.as_str()),
+            true,
+            "needs the plant's internal state, which the sample protocol does not carry: use `madrpc sim` for this controller, or set full_state = false",
+        )));
+    }
+    for w in &warnings {
+        eprintln!("warning: {w}");
+    }
+    std::fs::create_dir_all(&opts.out)?;
+    shared_types::signal::install_termination_handler()?;
+    let rt = (opts.cpu.is_some() || opts.fifo.is_some() || opts.mlock).then(|| shared_types::rt::setup(opts.cpu, opts.fifo, opts.mlock));
+    if let Some(rt) = &rt {
+        eprintln!("madrpc: real-time set-up: {rt}");
+    }
+    let ports = ControllerPorts::open(&opts.loop_name, opts.wait)?;
+
+    let plant_report = opts.out.join("plant.json");
+    let mut child = if opts.external_plant {
+        None
+    } else {
+        let mut args: Vec<OsString> = vec![
+            "--scenario".into(),
+            opts.scenario_arg.clone().into(),
+            "--loop".into(),
+            opts.loop_name.as_str().into(),
+            "--mode".into(),
+            opts.mode.as_str().into(),
+            "--wait".into(),
+            opts.wait.as_str().into(),
+            "--report".into(),
+            plant_report.clone().into(),
+        ];
+        if let Some(d) = opts.ts_wall {
+            args.push("--ts-wall".into());
+            args.push(fmt_duration_arg(d).into());
+        }
+        if let Some(c) = opts.plant_cpu {
+            args.push("--cpu".into());
+            args.push(c.to_string().into());
+        }
+        if let Some(p) = opts.fifo {
+            args.push("--fifo".into());
+            args.push(p.to_string().into());
+        }
+        if opts.mlock {
+            args.push("--mlock".into());
+        }
+        args.extend(opts.plant_args.iter().cloned());
+        Some(PlantChild::spawn(supervisor::plant_executable(), args, opts.max_restarts)?)
+    };
+
+    let capacity = scenario.n_samples() * (opts.max_restarts as usize + 2) + 16;
+    let mut trace = Trace { rows: Vec::with_capacity(capacity) };
+    let mut latency = LatencySet::default();
+    let mut faults = FaultCounters::default();
+    let mut events = EventLog::with_capacity(256);
+    let mut late_answers = 0u64;
+    let mut sessions = 0u32;
+    let mut session_starts: Vec<usize> = Vec::new();
+    let mut previous: Option<u64> = None;
+    let mut pending: Option<PlantHello> = None;
+    let mut first_hello: Option<PlantHello> = None;
+    let end: &'static str;
+    loop {
+        let mut alive = || child.as_mut().is_none_or(|c| c.alive());
+        let timeout = if sessions == 0 || opts.external_plant { opts.connect_timeout } else { Duration::from_secs(10) };
+        let hello = handshake(&ports, &scenario, opts.controller, opts.wait, previous, pending.take(), timeout, &mut alive)?;
+        let Some(hello) = hello else {
+            if shared_types::signal::termination_requested().is_some() {
+                end = "signal";
+                break;
+            }
+            if let Some(c) = child.as_mut() {
+                if c.restart()? {
+                    continue;
+                }
+                if sessions == 0 {
+                    return Err(RunError::NoPlant {
+                        loop_name: opts.loop_name.to_string(),
+                        timeout,
+                        hint: format!(": the plant process {}", c.exits.last().cloned().unwrap_or_else(|| "did not answer".into())),
+                    });
+                }
+                end = "plant_gone";
+                break;
+            }
+            if sessions == 0 {
+                return Err(RunError::NoPlant {
+                    loop_name: opts.loop_name.to_string(),
+                    timeout,
+                    hint: " (start the plant with the same --loop, e.g. `plant-process --scenario ... --loop ...`)".into(),
+                });
+            }
+            end = "plant_gone";
+            break;
+        };
+        sessions += 1;
+        previous = Some(hello.header.session);
+        first_hello.get_or_insert(hello);
+        session_starts.push(trace.rows.len());
+        // A fresh controller per plant run: the new plant starts from its initial state.
+        let (mut controller, _) = build_controller(opts.controller, &scenario, hello.y0)?;
+        let mut alive = || child.as_mut().is_none_or(|c| c.alive());
+        let mut session = Session {
+            ports: &ports,
+            hello,
+            scenario: &scenario,
+            settings: opts.settings,
+            controller: controller.as_mut(),
+            trace: &mut trace,
+            latency: &mut latency,
+            faults: &mut faults,
+            events: &mut events,
+            late_answers: &mut late_answers,
+            plant_alive: &mut alive,
+        };
+        match session.run()? {
+            SessionEnd::Completed => {
+                end = "completed";
+                break;
+            }
+            SessionEnd::Interrupted => {
+                end = "plant_interrupted";
+                break;
+            }
+            SessionEnd::Signal(_) => {
+                end = "signal";
+                break;
+            }
+            SessionEnd::NewSession(h) => pending = Some(h),
+            SessionEnd::PlantGone => {
+                if let Some(c) = child.as_mut() {
+                    if !c.alive() && !c.restart()? {
+                        end = "plant_gone";
+                        break;
+                    }
+                }
+            }
+        }
+    }
+
+    if end == "signal" {
+        if let Some(c) = child.as_mut() {
+            c.terminate();
+        }
+    }
+    let plant_exit = child.as_mut().map(|c| c.finish(Duration::from_secs(5)));
+    let plant_json: Option<Value> =
+        if child.is_some() { std::fs::read_to_string(&plant_report).ok().and_then(|t| serde_json::from_str(&t).ok()) } else { None };
+
+    // The report: the last session's rows are the run; earlier sessions are kept beside it.
+    let last_start = session_starts.last().copied().unwrap_or(0);
+    for (i, w) in session_starts.windows(2).enumerate() {
+        let part = Trace { rows: trace.rows[w[0]..w[1]].to_vec() };
+        std::fs::write(opts.out.join(format!("trace-session{}.csv", i + 1)), part.to_csv())?;
+    }
+    let last = Trace { rows: trace.rows[last_start..].to_vec() };
+    let metrics = madrpc::metrics::compute(&scenario, opts.controller.as_str(), &last);
+    crate::report::write_run(&opts.out, &last, &metrics)?;
+
+    let mut histograms = vec![
+        ("observer".to_owned(), Percentiles::of(&latency.observer)),
+        ("qp".to_owned(), Percentiles::of(&latency.qp)),
+        ("compute".to_owned(), Percentiles::of(&latency.compute)),
+        ("answer".to_owned(), Percentiles::of(&latency.answer)),
+    ];
+    if let Some(p) = plant_json.as_ref().and_then(|j| Percentiles::from_plant_json(&j["round_trip_ns"])) {
+        histograms.push(("round_trip".to_owned(), p));
+    }
+    let counts = trace.path_counts();
+    let path_counts: Vec<(StepPath, u64)> = StepPath::ALL.iter().map(|p| (*p, counts[*p as usize] as u64)).collect();
+    let event_lines: Vec<String> = events
+        .events
+        .iter()
+        .map(|e| match e {
+            LoopEvent::PlantLost { session, k, .. } => format!("plant lost (session {session:#x}) at sample {k}"),
+            LoopEvent::PlantRecovered { session, k, .. } => format!("plant recovered (session {session:#x}) at sample {k}"),
+        })
+        .collect();
+    let report = LatencyReport {
+        mode: opts.mode.as_str().to_owned(),
+        wait: opts.wait.as_str().to_owned(),
+        ts_wall_ns: first_hello.map_or(0, |h| h.ts_wall_ns),
+        histograms,
+        late_answers,
+        plant_misses: plant_json.as_ref().and_then(|j| j["actuations"]["missed"].as_u64()),
+        path_counts,
+        faults: json!({
+            "counters": faults,
+            "sessions": sessions,
+            "plant_restarts": child.as_ref().map_or(0, |c| c.restarts),
+            "plant_exits": child.as_ref().map(|c| c.exits.clone()).unwrap_or_default(),
+            "plant_exit_status": plant_exit.flatten().map(|s| s.to_string()),
+            "events": event_lines,
+            "events_dropped": events.dropped,
+            "end": end,
+            "plant_watchdog": plant_json.as_ref().map(|j| j["watchdog"].clone()),
+            "controller_rt": rt.as_ref().map(|r| r.to_string()),
+        }),
+    };
+    std::fs::write(opts.out.join("latency.json"), serde_json::to_string_pretty(&report.to_json()).map_err(std::io::Error::other)? + "\n")?;
+    latency::write_hgrms(&opts.out, &latency)?;
+    Ok(RunSummary {
+        out: opts.out.clone(),
+        time_unit: scenario.time_unit.clone(),
+        trace: last,
+        metrics,
+        latency: report,
+        faults,
+        sessions,
+        end,
+        events: event_lines,
+        histograms: latency,
+    })
+}

@@ -1,0 +1,220 @@
+//! The hot loop does not allocate, lock or print after start-up: a counting global allocator
+//! watches the controller thread while it runs a real session against a plant thread over real
+//! iceoryx2 services.
+//!
+//! What it pins down: the control step, the latency histograms, the trace buffer and the fault
+//! bookkeeping allocate nothing; in the steady state the only allocations are iceoryx2 0.10's own, one small block
+//! per sample sent (its sample's shared state, freed at send; the public API offers no way
+//! around it), so the count must equal the number of actuations sent and every block must be
+//! freed.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+struct Counting;
+static ALLOCS: AtomicU64 = AtomicU64::new(0);
+static FREES: AtomicU64 = AtomicU64::new(0);
+static MAX_SIZE: AtomicU64 = AtomicU64::new(0);
+thread_local! { static WATCH: Cell<bool> = const { Cell::new(false) }; }
+/// Set by the plant thread while the loop is in its steady state (after the first samples, in
+/// which iceoryx2 connects the new publisher's port; before the end of the run).
+static ARMED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+static SENDS: AtomicU64 = AtomicU64::new(0);
+
+fn counting() -> bool {
+    ARMED.load(Ordering::Relaxed) && WATCH.try_with(|w| w.get()).unwrap_or(false)
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        if counting() {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+            MAX_SIZE.fetch_max(l.size() as u64, Ordering::Relaxed);
+        }
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        if counting() {
+            FREES.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        if counting() {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+            MAX_SIZE.fetch_max(n as u64, Ordering::Relaxed);
+        }
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static A: Counting = Counting;
+
+use madrpc::trace::Trace;
+use madrpc::{Controller, ControllerKind, StepInput};
+use madrpc_cli::loops::build_controller;
+use madrpc_cli::runtime::latency::LatencySet;
+use madrpc_cli::runtime::session::{EventLog, FaultCounters, LoopSettings, Session, SessionEnd};
+use shared_types::clock::mono_ns;
+use shared_types::transport::{ControllerPorts, PlantPorts};
+use shared_types::{
+    encode_name, measurement_flags, ControllerHello, Header, LoopName, Measurement, MessageKind, Mode, PlantHello, WaitStrategy,
+};
+
+fn watch<R>(f: impl FnOnce() -> R) -> (R, u64, u64, u64) {
+    ALLOCS.store(0, Ordering::SeqCst);
+    FREES.store(0, Ordering::SeqCst);
+    MAX_SIZE.store(0, Ordering::SeqCst);
+    WATCH.with(|w| w.set(true));
+    let r = f();
+    WATCH.with(|w| w.set(false));
+    (r, ALLOCS.load(Ordering::SeqCst), FREES.load(Ordering::SeqCst), MAX_SIZE.load(Ordering::SeqCst))
+}
+
+/// The scenario the loop runs (default backend: the dense active set).
+const SCENARIO: &str = "gf";
+
+#[test]
+fn the_control_step_allocates_nothing() {
+    let s = madrpc_cli::loops::builtin(SCENARIO).unwrap();
+    let mut plant = madrpc_cli::loops::build_plant(&s).unwrap();
+    let (mut c, _) = build_controller(ControllerKind::Madrpc, &s, plant.output()).unwrap();
+    let mut u = s.u_ss;
+    let mut hist = LatencySet::default();
+    let mut step = |k: usize, c: &mut Box<dyn Controller>, plant: &mut Box<dyn plant_process::Plant>, u: &mut f64| {
+        let out = c.step(&StepInput {
+            y: Some(plant.output()),
+            r: s.reference_at(k, 0.0),
+            u_applied_prev: *u,
+            budget: madrpc::sim::DETERMINISTIC_BUDGET,
+        });
+        hist.compute.saturating_record(c.last_timing().qp_ns.max(1));
+        plant.advance(out.u);
+        *u = out.u;
+    };
+    for k in 0..20 {
+        step(k, &mut c, &mut plant, &mut u);
+    }
+    let (_, allocs, _, _) = watch(|| {
+        for k in 20..s.n_samples() {
+            step(k, &mut c, &mut plant, &mut u);
+        }
+    });
+    // The default backend (the dense active set) is allocation-free; clarabel is not (see
+    // tests/tests/step_allocation.rs).
+    assert_eq!(allocs, 0, "the control step allocated");
+}
+
+#[test]
+fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
+    let s = madrpc_cli::loops::builtin(SCENARIO).unwrap();
+    let name = LoopName::new(&format!("alloc-{}-{}", std::process::id(), mono_ns() % 1_000_000)).unwrap();
+    let n = s.n_samples() as u64;
+    let plant_name = name.clone();
+    let scen = s.clone();
+    let plant_thread = std::thread::spawn(move || {
+        let ports = PlantPorts::open(&plant_name, WaitStrategy::Spin).unwrap();
+        let mut plant = madrpc_cli::loops::build_plant(&scen).unwrap();
+        let session = 0xa110c_u64;
+        let inf = |v: Option<f64>, d: f64| v.unwrap_or(d);
+        let l = scen.limits;
+        let hello = PlantHello {
+            header: Header::new(MessageKind::PlantHello, session, 0, mono_ns()),
+            ts: scen.ts,
+            ts_wall_ns: 0,
+            n_samples: n,
+            u_min: inf(l.u_min, f64::NEG_INFINITY),
+            u_max: inf(l.u_max, f64::INFINITY),
+            du_min: inf(l.du_min, f64::NEG_INFINITY),
+            du_max: inf(l.du_max, f64::INFINITY),
+            u_ss: scen.u_ss,
+            y0: plant.output(),
+            safe_input: scen.u_ss,
+            mode: Mode::Lockstep as u32,
+            watchdog_misses: 0,
+            model: encode_name("gf"),
+            scenario: encode_name("gf"),
+        };
+        ports.hello.send(&hello).unwrap();
+        loop {
+            ports.hello.update_connections().unwrap();
+            if ports.controller_hello.try_receive().unwrap().is_some_and(|h| h.header.session == session) {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        let mut u = scen.u_ss;
+        const STEADY: std::ops::Range<u64> = 20..280;
+        ARMED.store(false, Ordering::SeqCst);
+        for k in 0..=n {
+            // Arm the count for the answers to samples STEADY (the plant waits for each answer,
+            // so the controller is idle when the flag flips).
+            ARMED.store(STEADY.contains(&k), Ordering::SeqCst);
+            if STEADY.contains(&k) {
+                SENDS.fetch_add(1, Ordering::SeqCst);
+            }
+            let mut m = Measurement {
+                header: Header::new(MessageKind::Measurement, session, k, mono_ns()),
+                y: plant.output(),
+                u_applied: u,
+                deadline_ns: 0,
+                u_applied_source: if k == 0 { 0 } else { 1 },
+                flags: 0,
+            };
+            if k == n {
+                m.flags = measurement_flags::END_OF_RUN;
+                ports.measurement.send(&m).unwrap();
+                break;
+            }
+            ports.measurement.send(&m).unwrap();
+            let a = ports.actuation.receive_until(mono_ns() + 10_000_000_000).unwrap().sample().expect("no answer");
+            u = a.u;
+            plant.advance(u);
+        }
+    });
+
+    let ports = ControllerPorts::open(&name, WaitStrategy::Spin).unwrap();
+    let hello = ports.plant_hello.poll_until(mono_ns() + 20_000_000_000, |_| true, || false).unwrap().sample().unwrap();
+    ports
+        .controller_hello
+        .send(&ControllerHello {
+            header: Header::new(MessageKind::ControllerHello, hello.header.session, 0, mono_ns()),
+            pid: std::process::id(),
+            wait: 0,
+            controller: encode_name("madrpc"),
+        })
+        .unwrap();
+    let (mut controller, _) = build_controller(ControllerKind::Madrpc, &s, hello.y0).unwrap();
+    // Everything the loop needs is allocated here, before it starts.
+    let mut trace = Trace { rows: Vec::with_capacity(s.n_samples() + 16) };
+    let mut latency = LatencySet::default();
+    let mut faults = FaultCounters::default();
+    let mut events = EventLog::with_capacity(16);
+    let mut late = 0;
+    let mut alive = || true;
+    let mut session = Session {
+        ports: &ports,
+        hello,
+        scenario: &s,
+        settings: LoopSettings::default(),
+        controller: controller.as_mut(),
+        trace: &mut trace,
+        latency: &mut latency,
+        faults: &mut faults,
+        events: &mut events,
+        late_answers: &mut late,
+        plant_alive: &mut alive,
+    };
+    let (end, allocs, frees, max_size) = watch(|| session.run().unwrap());
+    plant_thread.join().unwrap();
+    assert_eq!(end, SessionEnd::Completed);
+    assert_eq!(trace.rows.len() as u64, n);
+    ARMED.store(true, Ordering::SeqCst);
+    let sends = SENDS.load(Ordering::SeqCst);
+    eprintln!("session loop, steady state: {allocs} allocations, {frees} frees, largest {max_size} bytes, over {sends} samples");
+    assert!(allocs <= sends, "{allocs} allocations over {sends} samples: more than iceoryx2's one block per send");
+    assert!(max_size <= 64, "an allocation of {max_size} bytes is not iceoryx2's per-send block");
+    assert_eq!(allocs, frees, "every block allocated in the loop must be freed in the loop");
+}

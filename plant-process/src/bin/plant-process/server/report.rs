@@ -1,0 +1,275 @@
+//! Counters, latency histograms and the end-of-run report (`.hgrm` percentile distribution and
+//! a JSON summary).
+
+pub use shared_types::hgrm::latency_histogram;
+use shared_types::hgrm::{hgrm_path, write_hgrm};
+use std::path::{Path, PathBuf};
+
+use hdrhistogram::Histogram;
+use serde_json::{json, Value};
+use shared_types::ProtocolError;
+
+use super::actuator::ActuatorStats;
+
+/// Actuations refused by the plant, by reason. The first error of each protocol kind is kept
+/// (errors are `Copy`; nothing is printed in the loop).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Rejections {
+    /// `answers_seq < k`, for a sample never answered (arrived after its deadline).
+    pub stale: u64,
+    /// `answers_seq < k`, for a sample already answered.
+    pub duplicate: u64,
+    /// `answers_seq > k` (the controller answers a measurement not yet published).
+    pub future: u64,
+    pub wrong_session: u64,
+    pub bad_magic: u64,
+    pub bad_version: u64,
+    pub bad_fingerprint: u64,
+    pub wrong_kind: u64,
+    /// Non-finite `u`, unknown `path`, reserved bits set.
+    pub invalid: u64,
+    pub first_protocol_error: Option<ProtocolError>,
+    pub first_fingerprint_error: Option<ProtocolError>,
+}
+
+impl Rejections {
+    #[inline]
+    pub fn count(&mut self, e: &ProtocolError) {
+        match e {
+            ProtocolError::BadMagic { .. } => self.bad_magic += 1,
+            ProtocolError::BadVersion { .. } => self.bad_version += 1,
+            ProtocolError::BadFingerprint { .. } => {
+                self.bad_fingerprint += 1;
+                if self.first_fingerprint_error.is_none() {
+                    self.first_fingerprint_error = Some(*e);
+                }
+            }
+            ProtocolError::WrongKind { .. } => self.wrong_kind += 1,
+            ProtocolError::WrongSession { .. } => self.wrong_session += 1,
+            _ => self.invalid += 1,
+        }
+        if self.first_protocol_error.is_none() {
+            self.first_protocol_error = Some(*e);
+        }
+    }
+
+    pub fn total(&self) -> u64 {
+        self.stale
+            + self.duplicate
+            + self.future
+            + self.wrong_session
+            + self.bad_magic
+            + self.bad_version
+            + self.bad_fingerprint
+            + self.wrong_kind
+            + self.invalid
+    }
+}
+
+/// Why the run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StopReason {
+    /// All `n_samples` served.
+    Completed,
+    /// SIGINT/SIGTERM.
+    Signal(i32),
+    /// Lockstep: no valid actuation for sample `k` within the give-up time.
+    GaveUp { k: u64 },
+}
+
+impl StopReason {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            StopReason::Completed => "completed",
+            StopReason::Signal(_) => "signal",
+            StopReason::GaveUp { .. } => "gave_up",
+        }
+    }
+}
+
+/// Everything the plant reports at the end of a run.
+#[derive(Debug, Clone)]
+pub struct RunReport {
+    pub scenario: String,
+    pub model: String,
+    pub loop_name: String,
+    pub session: u64,
+    pub mode: &'static str,
+    pub wait: &'static str,
+    pub ts: f64,
+    pub ts_wall_ns: u64,
+    pub n_samples: u64,
+    /// Regular measurements published (`0 .. samples_published-1`).
+    pub samples_published: u64,
+    pub actuations_accepted: u64,
+    pub stop: StopReason,
+    pub rejections: Rejections,
+    pub actuator: ActuatorStats,
+    /// Realtime: measurements published more than `Ts_wall/4` after their schedule.
+    pub plant_late: u64,
+    /// Measurement publish → matching actuation received, ns.
+    pub round_trip: Histogram<u64>,
+    /// Realtime: measurement publish time − its schedule instant, ns.
+    pub publish_lateness: Histogram<u64>,
+    /// Dead nodes cleaned up at start-up.
+    pub dead_nodes_cleaned: u64,
+    pub controller: String,
+}
+
+fn hist_json(h: &Histogram<u64>, ts_wall_ns: u64) -> Value {
+    if h.is_empty() {
+        return json!({ "count": 0 });
+    }
+    let q = |p: f64| h.value_at_quantile(p);
+    let mut v = json!({
+        "count": h.len(),
+        "min": h.min(),
+        "mean": h.mean(),
+        "p50": q(0.5),
+        "p90": q(0.9),
+        "p99": q(0.99),
+        "p999": q(0.999),
+        "p9999": q(0.9999),
+        "max": h.max(),
+    });
+    if ts_wall_ns > 0 {
+        let f = |x: u64| x as f64 / ts_wall_ns as f64;
+        v["over_ts_wall"] = json!({
+            "p50": f(q(0.5)), "p99": f(q(0.99)), "max": f(h.max()),
+        });
+    }
+    v
+}
+
+impl RunReport {
+    pub fn to_json(&self) -> Value {
+        let r = &self.rejections;
+        let a = &self.actuator;
+        json!({
+            "scenario": self.scenario,
+            "model": self.model,
+            "loop": self.loop_name,
+            "session": format!("{:#018x}", self.session),
+            "controller": self.controller,
+            "mode": self.mode,
+            "wait": self.wait,
+            "ts": self.ts,
+            "ts_wall_ns": self.ts_wall_ns,
+            "n_samples": self.n_samples,
+            "samples_published": self.samples_published,
+            "completed": self.stop == StopReason::Completed,
+            "stop": self.stop.as_str(),
+            "gave_up_at_sample": match self.stop { StopReason::GaveUp { k } => json!(k), _ => Value::Null },
+            "actuations": {
+                "accepted": self.actuations_accepted,
+                "missed": a.misses,
+                "max_consecutive_misses": a.max_consecutive_misses,
+            },
+            "rejected": {
+                "total": r.total(),
+                "stale": r.stale,
+                "duplicate": r.duplicate,
+                "future": r.future,
+                "wrong_session": r.wrong_session,
+                "bad_magic": r.bad_magic,
+                "bad_version": r.bad_version,
+                "bad_fingerprint": r.bad_fingerprint,
+                "wrong_kind": r.wrong_kind,
+                "invalid": r.invalid,
+                "first_error": r.first_protocol_error.map(|e| e.to_string()),
+            },
+            "clamps": { "count": a.clamps, "max": a.max_clamp },
+            "watchdog": {
+                "activations": a.watchdog_activations,
+                "samples": a.watchdog_samples,
+                "first_sample": a.first_watchdog_sample,
+                "recoveries": a.watchdog_recoveries,
+            },
+            "plant_late": self.plant_late,
+            "round_trip_ns": hist_json(&self.round_trip, self.ts_wall_ns),
+            "publish_lateness_ns": hist_json(&self.publish_lateness, self.ts_wall_ns),
+            "dead_nodes_cleaned": self.dead_nodes_cleaned,
+        })
+    }
+
+    /// One or two lines for stderr.
+    pub fn summary(&self) -> String {
+        let a = &self.actuator;
+        let r = &self.rejections;
+        let mut s = format!(
+            "plant-process: loop `{}` session {:#x} {} ({}): {} / {} samples, {}; accepted {}, missed {}, clamps {}, rejected {}",
+            self.loop_name,
+            self.session,
+            self.mode,
+            self.wait,
+            self.samples_published,
+            self.n_samples,
+            self.stop.as_str(),
+            self.actuations_accepted,
+            a.misses,
+            a.clamps,
+            r.total(),
+        );
+        if r.total() > 0 {
+            s += &format!(
+                " (stale {}, duplicate {}, future {}, wrong session {}, bad magic {}, bad version {}, bad fingerprint {}, wrong kind {}, invalid {})",
+                r.stale, r.duplicate, r.future, r.wrong_session, r.bad_magic, r.bad_version,
+                r.bad_fingerprint, r.wrong_kind, r.invalid
+            );
+        }
+        if !self.round_trip.is_empty() {
+            let us = |v: u64| v as f64 * 1e-3;
+            s += &format!(
+                "; round trip p50 {:.1} us, p99 {:.1} us, max {:.1} us",
+                us(self.round_trip.value_at_quantile(0.5)),
+                us(self.round_trip.value_at_quantile(0.99)),
+                us(self.round_trip.max())
+            );
+        }
+        if a.watchdog_activations > 0 {
+            s += &format!(
+                "\nplant-process: WATCHDOG engaged {} time(s), first at sample {}, {} sample(s) under watchdog, {} recovery(ies)",
+                a.watchdog_activations,
+                a.first_watchdog_sample.unwrap_or(0),
+                a.watchdog_samples,
+                a.watchdog_recoveries
+            );
+        }
+        if let Some(e) = r.first_protocol_error {
+            s += &format!("\nplant-process: first rejected actuation: {e}");
+        }
+        s
+    }
+
+    /// Write the JSON summary to `path` and the round-trip distribution next to it (`path` with
+    /// the extension `.hgrm`). Returns the `.hgrm` path.
+    pub fn write(&self, path: &Path) -> std::io::Result<PathBuf> {
+        if let Some(dir) = path.parent() {
+            if !dir.as_os_str().is_empty() {
+                std::fs::create_dir_all(dir)?;
+            }
+        }
+        let mut text = serde_json::to_string_pretty(&self.to_json()).map_err(std::io::Error::other)?;
+        text.push('\n');
+        std::fs::write(path, text)?;
+        let hgrm = hgrm_path(path);
+        let mut f = std::fs::File::create(&hgrm)?;
+        write_hgrm(&mut f, &self.round_trip, 1000.0)?;
+        Ok(hgrm)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rejections_count_by_kind() {
+        let mut r = Rejections::default();
+        let e = ProtocolError::BadFingerprint { wire: shared_types::WireStruct::Actuation, expected: 1, got: 2 };
+        r.count(&e);
+        r.count(&ProtocolError::NonFinite { wire: shared_types::WireStruct::Actuation, field: "u", value: f64::NAN });
+        assert_eq!((r.bad_fingerprint, r.invalid, r.total()), (1, 1, 2));
+        assert_eq!(r.first_fingerprint_error, Some(e));
+    }
+}
