@@ -1,6 +1,6 @@
-//! Configuration of the MADRPC controller (spec §2) and its start-up validation.
+//! Configuration of the MADRPC controller (docs/method.md §2) and its start-up validation.
 //!
-//! Every rule of spec §2 and the paper's stability Conditions 1–5 is checked before anything
+//! Every rule of docs/method.md §2 and the paper's stability Conditions 1–5 is checked before anything
 //! runs; a violation is refused with a [`ConfigError`] naming the field, the value and the rule.
 
 use serde::{Deserialize, Serialize};
@@ -131,7 +131,7 @@ fn positive(field: &str, v: f64) -> Result<(), ConfigError> {
     }
 }
 
-/// Rules of spec §2 on the limits and the initial input, shared by every controller.
+/// Rules of docs/method.md §2 on the limits and the initial input, shared by every controller.
 pub fn validate_loop(setup: &LoopSetup) -> Result<(), ConfigError> {
     positive("ts", setup.ts)?;
     finite("u_ss", setup.u_ss)?;
@@ -181,7 +181,7 @@ impl MadrpcConfig {
             .map_err(|e| ConfigError::new("controller.madrpc", "(table)", e.to_string()))
     }
 
-    /// Check every rule of spec §2 and Conditions 1–5. Returns the warnings (rules of thumb
+    /// Check every rule of docs/method.md §2 and Conditions 1–5. Returns the warnings (rules of thumb
     /// that are not violated hard), or the first error.
     pub fn validate(&self, setup: &LoopSetup) -> Result<Vec<String>, ConfigError> {
         validate_loop(setup)?;
@@ -234,7 +234,7 @@ impl MadrpcConfig {
             return Err(ConfigError::new("controller.madrpc.max_iter", self.max_iter, "must be >= 1"));
         }
         // Condition 1 (observer poles inside the unit circle) and the numerical sanity check of
-        // spec §4: the characteristic polynomial of the error matrix.
+        // docs/method.md §4: the characteristic polynomial of the error matrix.
         let model = crate::rejector::ModifiedPlant::new(setup.ts, self.tau, self.b0);
         crate::rejector::CurrentEso::new(model, self.wo).map_err(|e| ConfigError::new("controller.madrpc.wo", self.wo, e.to_string()))?;
         Ok(warnings)

@@ -4,7 +4,7 @@
 
 use crate::predictive::backend::QpBudget;
 
-/// Which path produced the applied input of a step (spec §5, §5a, and the fault rules).
+/// Which path produced the applied input of a step (docs/method.md §5, §5a, and the fault rules).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 #[repr(u8)]
 pub enum StepPath {
@@ -137,7 +137,7 @@ pub trait Controller: Send {
     fn last_timing(&self) -> StepTiming {
         StepTiming::default()
     }
-    /// Whether the controller reads the plant's state (OF-MPC with `full_state`, spec §6). The
+    /// Whether the controller reads the plant's state (OF-MPC with `full_state`, docs/method.md §6). The
     /// in-process loop then calls [`Controller::set_plant_state`] before every `step`.
     fn wants_plant_state(&self) -> bool {
         false

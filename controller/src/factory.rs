@@ -12,11 +12,11 @@ use shared_types::Scenario;
 pub enum ControllerKind {
     /// Modified Active Disturbance Rejection Predictive Control (the method of this project).
     Madrpc,
-    /// Linear ADRC (comparison, spec §6).
+    /// Linear ADRC (comparison, docs/method.md §6).
     Ladrc,
-    /// Offset-free state-space MPC on the plant's own linear model (comparison, spec §6).
+    /// Offset-free state-space MPC on the plant's own linear model (comparison, docs/method.md §6).
     Ofmpc,
-    /// SIMC-tuned PID (comparison, DC motor only, spec §6).
+    /// SIMC-tuned PID (comparison, DC motor only, docs/method.md §6).
     Pid,
 }
 

@@ -1,12 +1,12 @@
-//! MADRPC: Modified Active Disturbance Rejection Predictive Control (spec `madrpc.md`).
+//! MADRPC: Modified Active Disturbance Rejection Predictive Control (docs/method.md).
 //!
 //! Layout mirrors the method:
-//! - [`rejector`]: the disturbance rejector (modified plant, current ESO, compensation), spec §3–§4;
+//! - [`rejector`]: the disturbance rejector (modified plant, current ESO, compensation), docs/method.md §3–§4;
 //! - [`predictive`]: the modified predictive controller (prediction matrices, QP assembly,
-//!   warm point, solver backends), spec §5, §5a;
+//!   warm point, solver backends), docs/method.md §5, §5a;
 //! - [`madrpc`]: both blocks behind one deterministic [`Controller::step`];
-//! - [`config`]: configuration and start-up validation, spec §2;
-//! - [`sim`], [`trace`], [`metrics`]: the in-process closed loop and what it reports (spec §8).
+//! - [`config`]: configuration and start-up validation, docs/method.md §2;
+//! - [`sim`], [`trace`], [`metrics`]: the in-process closed loop and what it reports (docs/method.md §8).
 // `!(a <= b)` is deliberate throughout: it is also true when a value is NaN, which must be refused.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 

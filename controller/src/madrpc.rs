@@ -1,5 +1,5 @@
-//! The MADRPC controller: disturbance rejector (spec §4) + modified predictive controller
-//! (spec §5) + the bounded-step rules of spec §5a, behind [`Controller::step`].
+//! The MADRPC controller: disturbance rejector (docs/method.md §4) + modified predictive controller
+//! (docs/method.md §5) + the bounded-step rules of docs/method.md §5a, behind [`Controller::step`].
 //!
 //! The MPC step itself (warm point, solve, slack fallback, hold, guard, re-basing) is the
 //! [`MpcCore`] shared with the OF-MPC comparison controller.
@@ -21,7 +21,7 @@ pub struct Madrpc {
 }
 
 impl Madrpc {
-    /// Validate the configuration (spec §2) and build everything the steps need: prediction
+    /// Validate the configuration (docs/method.md §2) and build everything the steps need: prediction
     /// matrices, both QP variants and their backends. Nothing is allocated after this.
     pub fn new(cfg: MadrpcConfig, setup: LoopSetup) -> Result<Self, ConfigError> {
         let warnings = cfg.validate(&setup)?;
@@ -103,7 +103,7 @@ impl Controller for Madrpc {
         let y = input.y.filter(|v| v.is_finite());
         let r = if input.r.is_finite() { input.r } else { self.rejector.eso().state()[0] };
 
-        // 1. Rejector: observer fed the applied input (spec §4), compensation ur_k.
+        // 1. Rejector: observer fed the applied input (docs/method.md §4), compensation ur_k.
         let xh = self.rejector.observe(y, u_prev);
         let ur = self.rejector.compensation();
         let t_observed = std::time::Instant::now();
@@ -302,7 +302,7 @@ mod tests {
     #[test]
     fn infeasible_terminal_equality_uses_the_slack_fallback() {
         // A perturbation far larger than the input range can compensate makes the shared
-        // terminal slack infeasible (spec §5); the per-row fallback must answer.
+        // terminal slack infeasible (docs/method.md §5); the per-row fallback must answer.
         let (cfg, mut setup) = dc_motor_config();
         setup.limits.u_min = Some(-1.0);
         setup.limits.u_max = Some(1.0);

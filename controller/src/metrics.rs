@@ -1,5 +1,5 @@
 //! Performance metrics per servo segment and regulatory window, and the constraint audit
-//! (spec §8), computed from the samples of a run.
+//! (docs/method.md §8), computed from the samples of a run.
 
 use crate::control::StepPath;
 use crate::trace::Trace;
@@ -83,7 +83,7 @@ fn total_variation(trace: &Trace, u_ss: f64, range: std::ops::Range<usize>) -> f
         .sum()
 }
 
-/// Compute the metrics of spec §8.
+/// Compute the metrics of docs/method.md §8.
 pub fn compute(scenario: &Scenario, controller: &str, trace: &Trace) -> Metrics {
     let n = trace.rows.len();
     let ts = scenario.ts;
@@ -160,7 +160,7 @@ fn start(s: &Segment) -> f64 {
     }
 }
 
-/// The constraint audit of spec §8.
+/// The constraint audit of docs/method.md §8.
 pub fn audit(limits: &Limits, u_ss: f64, trace: &Trace) -> Audit {
     let mut a = Audit::default();
     let over = |v: f64, lo: Option<f64>, hi: Option<f64>| {
@@ -210,7 +210,7 @@ mod tests {
 
     const BASE: &str = "name = \"t\"\nts = 1.0\nduration = 9.0\n[plant]\nmodel = \"gf\"\nk = 1.0\nb = 0.5\n";
 
-    /// A hand-made trace whose metrics are computed by hand from the definitions of spec §8.
+    /// A hand-made trace whose metrics are computed by hand from the definitions of docs/method.md §8.
     #[test]
     fn servo_metrics_follow_their_definitions() {
         let s = scenario(&format!("{BASE}[[setpoints]]\nt = 0.0\nr = 0.0\n[[setpoints]]\nt = 2.0\nr = 10.0\n"));

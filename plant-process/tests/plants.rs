@@ -281,7 +281,7 @@ fn cstr_steady_state_satisfies_the_ode() {
         "CSTR steady state at q = 103: CA = {:.10}, T = {:.10}, eigenvalues {:?}, stable: {}",
         ss.x[0], ss.x[1], ss.eigenvalues, ss.stable
     );
-    // The other two steady states exist as the spec says (near CA 0.48 and 0.96).
+    // The other two steady states exist as docs/method.md §7 says (near CA 0.48 and 0.96).
     let mid = plants::cstr::steady_state_from(&p, 103.0, [0.48, 400.0]).unwrap();
     let low = plants::cstr::steady_state_from(&p, 103.0, [0.96, 355.0]).unwrap();
     assert!((mid.x[0] - 0.48).abs() < 0.03 && (low.x[0] - 0.96).abs() < 0.03, "{mid:?} {low:?}");

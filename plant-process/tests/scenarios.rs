@@ -39,7 +39,7 @@ fn every_builtin_loads_and_validates() {
             assert_eq!(t["eps2"].as_float(), Some(1e5));
         }
         let src = scenarios::builtin_source(name).unwrap();
-        assert!(src.starts_with('#') && src.contains("spec §7"), "{name}: header comment");
+        assert!(src.starts_with('#') && src.contains("docs/method.md §7"), "{name}: header comment");
     }
 }
 

@@ -7,7 +7,7 @@ use thiserror::Error;
 /// A sampled plant: the input is held over one sample `Ts` (zero-order hold) and the output is
 /// read at the sample instants.
 ///
-/// The convention of spec §7: `y_k = output()` is sampled at `k Ts`, then `advance(u_k)` holds
+/// The convention of docs/method.md §7: `y_k = output()` is sampled at `k Ts`, then `advance(u_k)` holds
 /// `u_k` (plus any active input disturbance) over `[k Ts, (k+1) Ts)`.
 pub trait Plant: Send {
     /// Short name of the plant model (`dc_motor`, `gf`, `gr`, `cstr`).

@@ -1,4 +1,4 @@
-//! The comparison controllers (spec §6): observer poles as designed, OF-MPC offset-free on its
+//! The comparison controllers (docs/method.md §6): observer poles as designed, OF-MPC offset-free on its
 //! exact model and within its limits, PID's expected rate violations reported, and the paper's
 //! checks (rejector, stability, CSTR linearisation). Qualitative claims only.
 #![allow(clippy::needless_range_loop)]
@@ -124,7 +124,7 @@ fn comparison_controllers_respect_their_limits_on_every_scenario_they_run() {
                 continue; // covered by scenarios.rs
             }
             let (trace, m) = run(&sc, kind);
-            // The PID has no rate limiter by design (spec §6): its rate limit is not asserted.
+            // The PID has no rate limiter by design (docs/method.md §6): its rate limit is not asserted.
             assert_hard_limits(&m, kind != ControllerKind::Pid);
             let want_path = if kind == ControllerKind::Ofmpc { None } else { Some(StepPath::Law) };
             if let Some(p) = want_path {
@@ -193,7 +193,7 @@ fn cstr_linearisation_agrees_with_the_paper_and_is_selectable() {
         }
         assert!((own.b[i] / PAPER_CSTR_B[i] - 1.0).abs() < 0.03, "B[{i}]");
     }
-    // Positive gain dCA/dq (spec §7) in both.
+    // Positive gain dCA/dq (docs/method.md §7) in both.
     assert!(own.b[0] > 0.0 && PAPER_CSTR_B[0] > 0.0);
     // The paper's model is selectable in the table and the loop runs with it.
     let mut sc2 = madrpc_cli::reproduce::scenario("cstr", true).unwrap();

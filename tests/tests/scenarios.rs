@@ -1,5 +1,5 @@
 //! Every built-in scenario runs end to end in the in-process simulation, and the closed loop
-//! shows what the paper claims qualitatively (spec §7): hard limits hold exactly, tracking is
+//! shows what the paper claims qualitatively (docs/method.md §7): hard limits hold exactly, tracking is
 //! offset-free at the end of every segment, no overshoot where none is wanted, and the rate
 //! limit is active where the paper shows it active.
 

@@ -73,7 +73,7 @@ fn main() {
         let mut w = vec![0.0; p];
         let mut q_alt = vec![0.0; s.n()];
         let mut u_prev = sc.u_ss;
-        let mut u0_last = 0.0; // u0_{-1} = 0 (spec §7)
+        let mut u0_last = 0.0; // u0_{-1} = 0 (docs/method.md §7)
         for inp in &rec.inputs {
             let u0_prev = u0_last;
             u0_last = ctl.step(inp).u0;

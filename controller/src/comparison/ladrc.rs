@@ -1,4 +1,4 @@
-//! Linear ADRC (spec §6, [13]–[17]): the plant is taken as a second-order integrator chain
+//! Linear ADRC (docs/method.md §6, [13]–[17]): the plant is taken as a second-order integrator chain
 //! `y'' = b0 u + f`, a current ESO estimates `[y, y', f]` with a triple pole `zL = exp(-wo Ts)`,
 //! and the law [17] `u = (wc^2 (r - xh1) - 2 wc xh2 - xh3)/b0` is limited to the rate, then the
 //! magnitude bounds. The ESO is fed the input actually applied (after limiting), so the limits
@@ -46,7 +46,7 @@ pub struct Ladrc {
     warnings: Vec<String>,
 }
 
-/// ESO gains of spec §6 for the triple pole `zL`.
+/// ESO gains of docs/method.md §6 for the triple pole `zL`.
 pub fn ladrc_gains(ts: f64, zl: f64) -> Vector3<f64> {
     Vector3::new(1.0 - zl.powi(3), 3.0 * (1.0 - zl).powi(2) * (1.0 + zl) / (2.0 * ts), (1.0 - zl).powi(3) / (ts * ts))
 }

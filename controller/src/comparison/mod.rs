@@ -1,4 +1,4 @@
-//! The controllers the paper compares MADRPC with (spec §6), behind the same
+//! The controllers the paper compares MADRPC with (docs/method.md §6), behind the same
 //! [`Controller`](crate::Controller) interface, the same limits and the same audit:
 //!
 //! - [`ladrc`]: linear ADRC, second-order integrator-chain current ESO, law [17];
@@ -35,7 +35,7 @@ pub(crate) fn positive(table: &str, field: &str, v: f64) -> Result<(), ConfigErr
     }
 }
 
-/// An observer bandwidth: refused above `2 pi / Ts`, warned about above a fifth of it (spec §2).
+/// An observer bandwidth: refused above `2 pi / Ts`, warned about above a fifth of it (docs/method.md §2).
 pub(crate) fn observer_bandwidth(table: &str, wo: f64, ts: f64, warnings: &mut Vec<String>) -> Result<(), ConfigError> {
     positive(table, "wo", wo)?;
     let limit = 2.0 * std::f64::consts::PI / ts;

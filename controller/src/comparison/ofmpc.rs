@@ -1,4 +1,4 @@
-//! Offset-free state-space MPC, the "full model" reference of spec §6.
+//! Offset-free state-space MPC, the "full model" reference of docs/method.md §6.
 //!
 //! The controller's model is the plant's own linear model, discretised with an exact zero-order
 //! hold at `Ts` (linear plants), or the CSTR linearised at its operating point (our own exact-ZOH
@@ -48,7 +48,7 @@ pub enum Linearisation {
     /// Our exact-ZOH linearisation at the operating point (default).
     #[default]
     Own,
-    /// The matrices printed in the paper (spec §7).
+    /// The matrices printed in the paper (docs/method.md §7).
     Paper,
 }
 
@@ -86,7 +86,7 @@ pub struct OfmpcConfig {
     #[serde(default)]
     pub nominal_plant: Option<toml::Table>,
     /// Terminal slack of the nominal QP: `shared` (the paper's single `xi2`), `per_row` (one
-    /// slack per terminal row, the always-feasible form of spec §5), or `auto` (default: shared
+    /// slack per terminal row, the always-feasible form of docs/method.md §5), or `auto` (default: shared
     /// for `n <= 2`, per-row for `n >= 3`). With `n >= 3`
     /// terminal rows of a stable model far out on the horizon, a shared slack turns the `n - 1`
     /// row differences into hard, nearly degenerate equalities: the QP becomes ill-conditioned

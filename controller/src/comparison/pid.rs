@@ -1,4 +1,4 @@
-//! The SIMC-tuned PID of the DC motor experiment (spec §6).
+//! The SIMC-tuned PID of the DC motor experiment (docs/method.md §6).
 //!
 //! Series form `Kc (1 + 1/(TI s)) (TD s + 1)` converted to parallel gains
 //! `Kp = Kc (1 + TD/TI)`, `Ki = Kc/TI`, `Kd = Kc TD`; the derivative acts on the measurement

@@ -1,6 +1,6 @@
 //! The seam between the predictive controller and a QP solver.
 //!
-//! Every QP this controller solves has *constant* matrices and per-step vectors (spec §5, §5a):
+//! Every QP this controller solves has *constant* matrices and per-step vectors (docs/method.md §5, §5a):
 //!
 //! ```text
 //! minimise   1/2 z' H z + q' z
@@ -42,7 +42,7 @@ impl QpStructure {
 }
 
 /// How much work one solve may do. In `sim` and lockstep runs only `max_iter` is set, so runs
-/// are deterministic; in real-time runs `deadline` bounds the wall-clock time too (spec §5a).
+/// are deterministic; in real-time runs `deadline` bounds the wall-clock time too (docs/method.md §5a).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct QpBudget {
     pub max_iter: u32,
@@ -82,7 +82,7 @@ pub trait QpBackend: Send {
         false
     }
     /// Solve with new vectors. `warm`, when given, is a point that satisfies the hard rows (the
-    /// constraint-only warm point of spec §5a); backends may use or ignore it. On `Optimal` the
+    /// constraint-only warm point of docs/method.md §5a); backends may use or ignore it. On `Optimal` the
     /// solution is written to `z` (length `n`). Must not allocate.
     fn solve(&mut self, q: &[f64], b_ineq: &[f64], b_eq: &[f64], warm: Option<&[f64]>, budget: QpBudget, z: &mut [f64]) -> QpReport;
     /// Name of the solver that produced the last answer. Differs from [`QpBackend::name`] only

@@ -1,4 +1,4 @@
-//! The modified predictive controller (spec §5): prediction matrices, QP assembly, the
+//! The modified predictive controller (docs/method.md §5): prediction matrices, QP assembly, the
 //! constraint-only warm point, and solver backends behind [`backend::QpBackend`].
 pub mod active_set;
 pub mod backend;

@@ -1,5 +1,5 @@
-//! The step logic every constrained MPC of this crate shares (MADRPC, spec §5/§5a, and the
-//! OF-MPC comparison controller, spec §6): free responses, QP vectors, the constraint-only warm
+//! The step logic every constrained MPC of this crate shares (MADRPC, docs/method.md §5/§5a, and the
+//! OF-MPC comparison controller, docs/method.md §6): free responses, QP vectors, the constraint-only warm
 //! point, the solve within the budget, the slack-variable fallback, the hold plan, the final
 //! guard and the re-basing `u0 := u + ur`.
 //!
@@ -15,7 +15,7 @@ use crate::config::{BackendKind, ConfigError};
 use crate::control::StepPath;
 use shared_types::Limits;
 
-/// A clamp of the final guard larger than this is counted as a defect (spec §5).
+/// A clamp of the final guard larger than this is counted as a defect (docs/method.md §5).
 pub const GUARD_TOLERANCE: f64 = 1e-9;
 
 /// Per-variant solver state: the constant QP, its backend and its vector buffers.
@@ -49,7 +49,7 @@ pub struct SolverSettings {
     /// Terminal slack of the nominal QP (MADRPC: `Shared`, the paper's [52]).
     pub nominal_slack: TerminalSlack,
     /// Also try the per-row QP when the nominal solve fails numerically (not only when it is
-    /// infeasible). MADRPC: false (spec §5a: numerical failure gives the warm point).
+    /// infeasible). MADRPC: false (docs/method.md §5a: numerical failure gives the warm point).
     pub fallback_on_numerical_error: bool,
 }
 
@@ -127,7 +127,7 @@ impl MpcCore {
         }
     }
 
-    /// Fill the constraint-only warm point (spec §5a step 3) into `self.du0` and
+    /// Fill the constraint-only warm point (docs/method.md §5a step 3) into `self.du0` and
     /// `self.warm_applied`; returns false when there is no previous plan (it is then the hold
     /// plan).
     fn warm_point(&mut self, u_prev: f64, ur: f64) -> bool {
@@ -164,7 +164,7 @@ impl MpcCore {
         yt
     }
 
-    /// One MPC step (spec §5a steps 2–5). `measured = false` is a rejected or missing sample:
+    /// One MPC step (docs/method.md §5a steps 2–5). `measured = false` is a rejected or missing sample:
     /// the input is held. Allocation-free.
     #[allow(clippy::too_many_arguments)]
     pub fn step(

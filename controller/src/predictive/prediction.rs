@@ -1,4 +1,4 @@
-//! Prediction matrices of a linear SISO model (spec §5, [31], [49]), built once.
+//! Prediction matrices of a linear SISO model (docs/method.md §5, [31], [49]), built once.
 //!
 //! ```text
 //! y_f  = P x_k + V u0_{k-1} + G du0      samples k+1 .. k+p
@@ -13,7 +13,7 @@
 use crate::rejector::ModifiedPlant;
 use nalgebra::{DMatrix, DVector};
 
-/// Number of extra terminal samples of MADRPC (the order of the modified plant, spec §2).
+/// Number of extra terminal samples of MADRPC (the order of the modified plant, docs/method.md §2).
 pub const TERMINAL_SAMPLES: usize = 2;
 
 #[derive(Debug, Clone, PartialEq)]
@@ -37,7 +37,7 @@ pub struct PredictionMatrices {
 }
 
 impl PredictionMatrices {
-    /// The MADRPC predictions on the modified plant (spec §5): 2 states, 2 terminal samples.
+    /// The MADRPC predictions on the modified plant (docs/method.md §5): 2 states, 2 terminal samples.
     pub fn new(model: &ModifiedPlant, p: usize, c: usize) -> Self {
         let a = model.a_matrix();
         let b = model.b_vector();

@@ -1,4 +1,4 @@
-//! Assembly of the MADRPC QP (spec §5, [37], [40]–[44], [50]–[52]).
+//! Assembly of the MADRPC QP (docs/method.md §5, [37], [40]–[44], [50]–[52]).
 //!
 //! Decision vector `z = [du0_0 .. du0_{c-1}, xi1, xi2]` (nominal, one terminal slack shared by
 //! both terminal rows) or `z = [du0, xi1, xi2_1, xi2_2]` (the slack-variable fallback, one slack
@@ -20,7 +20,7 @@
 //! Equality rows (`n_t`, the number of terminal samples: 2 for MADRPC, the model order for
 //! OF-MPC): `Gt du0 - xi2 = yr - yt_free`.
 //!
-//! The comparison OF-MPC (spec §6) uses the same rows "without compensation": `ur = 0` and
+//! The comparison OF-MPC (docs/method.md §6) uses the same rows "without compensation": `ur = 0` and
 //! `u0_{k-1} = u_{k-1}`.
 
 use super::backend::QpStructure;
@@ -42,7 +42,7 @@ pub struct Weights {
 pub enum TerminalSlack {
     /// One slack `xi2` for both rows (the paper's [52]).
     Shared,
-    /// One slack per row: the always-feasible fallback of spec §5.
+    /// One slack per row: the always-feasible fallback of docs/method.md §5.
     PerRow,
 }
 
@@ -231,7 +231,7 @@ impl MpcQp {
             }
         }
         let l = &self.limits;
-        // Applied first increment = du0_0 + u0_{k-1} - ur_k - u_{k-1}  ([40]-[42], spec §5.2).
+        // Applied first increment = du0_0 + u0_{k-1} - ur_k - u_{k-1}  ([40]-[42], docs/method.md §5.2).
         let first_move_shift = s.u_applied_prev - s.u0_prev + s.ur;
         if let (Some(r0), Some(v)) = (self.layout.u_max, l.u_max) {
             b_ineq[r0..r0 + c].fill(v - s.u0_prev + s.ur);

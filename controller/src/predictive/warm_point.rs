@@ -1,4 +1,4 @@
-//! The constraint-only warm point of spec §5a, step 3: the previous plan's applied inputs,
+//! The constraint-only warm point of docs/method.md §5a, step 3: the previous plan's applied inputs,
 //! shifted by one (last repeated) and clamped forward so that every hard magnitude and rate row
 //! holds. A clamp, not a projection; O(c); never fails.
 

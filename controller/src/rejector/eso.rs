@@ -1,4 +1,4 @@
-//! Current-type extended state observer of the modified plant (spec §4, [21]–[25]).
+//! Current-type extended state observer of the modified plant (docs/method.md §4, [21]–[25]).
 //!
 //! Extended state `xh = [y, y', f]`: the modified plant's output, its rate, and the total
 //! perturbation `f` that lumps everything the real plant does differently.
@@ -45,7 +45,7 @@ pub fn characteristic_polynomial(m: &Matrix3<f64>) -> [f64; 3] {
 
 impl CurrentEso {
     /// Gains [23]–[25] for the triple pole `zo = exp(-wo Ts)`, verified against the
-    /// characteristic polynomial (spec §4).
+    /// characteristic polynomial (docs/method.md §4).
     pub fn new(model: ModifiedPlant, wo: f64) -> Result<Self, EsoError> {
         let ModifiedPlant { ts, tau, a, g1, g2, b0, .. } = model;
         let one_minus_a = model.one_minus_a();
@@ -60,7 +60,7 @@ impl CurrentEso {
         let ao = Matrix3::new(1.0, g2, g1, 0.0, a, g2, 0.0, 0.0, 1.0);
         let bo = Vector3::new(b0 * g1, b0 * g2, 0.0);
         let eso = CurrentEso { model, zo, l, ao, bo, xh: Vector3::zeros() };
-        // Start-up check of spec §4: the error matrix must have the designed triple pole.
+        // Start-up check of docs/method.md §4: the error matrix must have the designed triple pole.
         let got = characteristic_polynomial(&eso.error_matrix());
         let want = [-3.0 * zo, 3.0 * zo * zo, -zo.powi(3)];
         let deviation = got.iter().zip(want.iter()).map(|(g, w)| (g - w).abs()).fold(0.0, f64::max);
@@ -98,7 +98,7 @@ impl CurrentEso {
         &self.bo
     }
 
-    /// Set the estimate (start-up: `[y0, 0, -b0 u_ss]`, spec §7 conventions).
+    /// Set the estimate (start-up: `[y0, 0, -b0 u_ss]`, docs/method.md §7 conventions).
     pub fn reset(&mut self, xh: Vector3<f64>) {
         self.xh = xh;
     }

@@ -1,5 +1,5 @@
-//! The disturbance rejector (spec §4): the current ESO plus the compensation `ur = xh3/b0` that
-//! forces the unknown plant to behave like the modified plant of spec §3.
+//! The disturbance rejector (docs/method.md §4): the current ESO plus the compensation `ur = xh3/b0` that
+//! forces the unknown plant to behave like the modified plant of docs/method.md §3.
 
 pub mod eso;
 pub mod model;
@@ -20,7 +20,7 @@ impl DisturbanceRejector {
         Ok(DisturbanceRejector { eso: CurrentEso::new(model, wo)? })
     }
 
-    /// Start from `[y0, 0, -b0 u_ss]`: at rest under `u_ss` with `u0 = 0` (spec §7 conventions).
+    /// Start from `[y0, 0, -b0 u_ss]`: at rest under `u_ss` with `u0 = 0` (docs/method.md §7 conventions).
     pub fn reset(&mut self, y0: f64, u_ss: f64) {
         let b0 = self.eso.model().b0;
         self.eso.reset(Vector3::new(y0, 0.0, -b0 * u_ss));

@@ -1,4 +1,4 @@
-//! The modified plant (spec §3, [18]–[20], [28]): a first-order lag plus integrator with
+//! The modified plant (docs/method.md §3, [18]–[20], [28]): a first-order lag plus integrator with
 //! apparent time constant `tau` and nominal critical gain `b0`, discretised with zero-order
 //! hold at `Ts`.
 

@@ -1,4 +1,4 @@
-//! The CSTR benchmark of spec §7 ([56]–[57]), time in minutes, states `[CA, T]`, input the
+//! The CSTR benchmark of docs/method.md §7 ([56]–[57]), time in minutes, states `[CA, T]`, input the
 //! coolant flow `q`, output `CA`:
 //!
 //! ```text
@@ -15,7 +15,7 @@ use super::params::{self, def, ParamDef, Rule};
 use super::rk::{Dopri5, RkStats};
 use shared_types::{Plant, PlantError, PlantEvent};
 
-/// Parameters of the CSTR (spec §7), with the paper's values as defaults (so a scenario may just
+/// Parameters of the CSTR (docs/method.md §7), with the paper's values as defaults (so a scenario may just
 /// say `model = "cstr"`). Units: mol/L, L, 1/min, K, cal/mol, g/L, cal/(g K), cal/(min K), L/min.
 #[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
@@ -198,7 +198,7 @@ pub struct CstrSteadyState {
     pub iterations: usize,
 }
 
-/// Default Newton starting point: the high-temperature, high-conversion branch of spec §7.
+/// Default Newton starting point: the high-temperature, high-conversion branch of docs/method.md §7.
 pub const HIGH_TEMPERATURE_GUESS: [f64; 2] = [0.1, 439.0];
 
 /// Solve `rhs(x, q) = 0` by damped Newton from `guess`.
@@ -260,7 +260,7 @@ pub fn steady_state(p: &CstrParams, q: f64) -> Result<CstrSteadyState, String> {
 
 /// Exact-ZOH discretisation at sample time `ts` of the CSTR linearised at `(x, q)` (deviation
 /// variables, states `[CA, T]`, input `q`): returns `(Ad, Bd)` with `Ad` row-major. For comparison
-/// with the OF-MPC model printed in spec §7.
+/// with the OF-MPC model printed in docs/method.md §7.
 pub fn linearise_zoh(p: &CstrParams, x: &[f64; 2], q: f64, ts: f64) -> Result<([[f64; 2]; 2], [f64; 2]), String> {
     use nalgebra::{DMatrix, DVector};
     let (j, jq) = p.jacobian(x, q);

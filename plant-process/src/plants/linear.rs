@@ -1,5 +1,5 @@
 //! Generic linear SISO plant `x' = A x + B (u + d)`, `y = C x` (strictly proper), sampled with an
-//! exact zero-order hold: `exp([[A, B], [0, 0]] Ts) = [[Ad, Bd], [0, 1]]` (spec §7).
+//! exact zero-order hold: `exp([[A, B], [0, 0]] Ts) = [[Ad, Bd], [0, 1]]` (docs/method.md §7).
 //!
 //! The plant is re-discretised whenever a parameter changes; the continuous state is kept, so the
 //! realisation of a named plant should have physically meaningful states (see `models.rs`).

@@ -1,4 +1,4 @@
-//! The linear benchmark plants of spec §7, as physically meaningful realisations (so that a
+//! The linear benchmark plants of docs/method.md §7, as physically meaningful realisations (so that a
 //! parameter change keeps the physical state):
 //!
 //! * DC motor `K/(s (T s + 1))`: `x = [angle, speed]`, `angle' = speed`, `T speed' = K u - speed`.

@@ -1,5 +1,5 @@
 //! `madrpc run`: the controller and the plant as separate processes over iceoryx2 (the
-//! product's shape). The controller side: hand-shake, the deadline-aware loop of spec §5a with
+//! product's shape). The controller side: hand-shake, the deadline-aware loop of docs/method.md §5a with
 //! latency histograms, fault handling (lost, late, bad or duplicate samples; a plant that dies
 //! and comes back), supervision of the plant child, and the run's report.
 
@@ -164,7 +164,7 @@ fn fmt_duration_arg(d: Duration) -> String {
 
 /// Run the two-process loop to its end and write the report files into `opts.out`.
 pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
-    // Everything that can be refused is refused before any process starts (spec §2).
+    // Everything that can be refused is refused before any process starts (docs/method.md §2).
     let scenario = crate::loops::load(&opts.scenario_arg)?;
     if scenario.is_external() && !opts.external_plant {
         return Err(RunError::ExternalModel { scenario: scenario.name.clone() });

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 /// Knobs of the loop (the command line of `madrpc run`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopSettings {
-    /// Share of `Ts_wall` the QP may use in real-time mode (spec §5a), e.g. 0.5.
+    /// Share of `Ts_wall` the QP may use in real-time mode (docs/method.md §5a), e.g. 0.5.
     pub qp_budget_share: f64,
     /// Safety margin before the measurement's deadline, ns.
     pub deadline_margin_ns: u64,
@@ -141,7 +141,7 @@ pub struct Session<'a> {
 
 /// The budget of one step: deterministic (iterations only) in lockstep; in real time also a
 /// wall-clock deadline, the earlier of `recv + share Ts_wall` and the plant's deadline minus a
-/// margin (spec §5a).
+/// margin (docs/method.md §5a).
 fn budget(realtime: bool, settings: &LoopSettings, ts_wall_ns: u64, recv_ns: u64, plant_deadline_ns: u64) -> QpBudget {
     if !realtime {
         return madrpc::sim::DETERMINISTIC_BUDGET;

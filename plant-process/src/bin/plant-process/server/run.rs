@@ -21,7 +21,7 @@ use shared_types::{Plant, PlantError, PlantEvent};
 pub struct RunSpec {
     pub scenario: String,
     pub ts: f64,
-    /// Samples `k = 0 .. n_samples-1` (spec §7: `round(duration/Ts) + 1`).
+    /// Samples `k = 0 .. n_samples-1` (docs/method.md §7: `round(duration/Ts) + 1`).
     pub n_samples: u64,
     pub u_ss: f64,
     pub limits: Limits,
@@ -32,7 +32,7 @@ pub struct RunSpec {
 }
 
 impl RunSpec {
-    /// The run of a (validated) scenario: spec §7's sample conventions come from
+    /// The run of a (validated) scenario: docs/method.md §7's sample conventions come from
     /// `Scenario::n_samples()` and `Scenario::event_schedule()`.
     pub fn from_scenario(s: &Scenario) -> Result<RunSpec, ServerError> {
         s.validate().map_err(|e| ServerError::Config(e.to_string()))?;
