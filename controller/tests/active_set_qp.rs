@@ -302,7 +302,9 @@ fn objective(p: &Problem, z: &[f64]) -> f64 {
 }
 
 /// Solve with Clarabel. `None` when Clarabel does not report `Solved`.
-fn clarabel_solve(p: &Problem) -> Option<(SolverStatus, Vec<f64>)> {
+/// Clarabel's answer: status, primal `z`, and the bound on how far its objective may be from the
+/// true optimum given its own accuracy (see [`clarabel_objective_bound`]).
+fn clarabel_solve(p: &Problem) -> Option<(SolverStatus, Vec<f64>, f64)> {
     let n = p.s.n();
     let (mi, me) = (p.s.m_ineq(), p.s.m_eq());
     let mut pu = p.s.h.clone();
@@ -340,7 +342,29 @@ fn clarabel_solve(p: &Problem) -> Option<(SolverStatus, Vec<f64>)> {
         .unwrap();
     let mut solver = DefaultSolver::new(&pcsc, &p.q, &acsc, &b, &cones, settings).ok()?;
     solver.solve();
-    Some((solver.solution.status, solver.solution.x.clone()))
+    let bound = clarabel_objective_bound(p, &solver.solution.x, &solver.solution.z, 1e-10, 1e-10);
+    Some((solver.solution.status, solver.solution.x.clone(), bound))
+}
+
+/// How far the objective of an interior-point answer may lie from the optimum, from the
+/// solver's documented termination rule: a duality gap within `gap_abs + gap_rel |f|`, and a
+/// primal point that may violate rows by the residual it reports; each violation moves the
+/// objective by at most its multiplier times the violation (first-order Lagrangian bound). The
+/// sum is the bound, with a factor 10 for the second-order terms and round-off. `y` is
+/// clarabel's dual vector in its row order (equalities first).
+fn clarabel_objective_bound(p: &Problem, zc: &[f64], y: &[f64], gap_abs: f64, gap_rel: f64) -> f64 {
+    let me = p.s.m_eq();
+    let mut weighted_violation = 0.0;
+    for e in 0..me {
+        let r: f64 = p.s.a_eq.row(e).iter().zip(zc).map(|(a, z)| a * z).sum::<f64>() - p.b_eq[e];
+        weighted_violation += y[e].abs() * r.abs();
+    }
+    for i in 0..p.s.m_ineq() {
+        let r: f64 = p.s.a_ineq.row(i).iter().zip(zc).map(|(a, z)| a * z).sum::<f64>() - p.b_ineq[i];
+        weighted_violation += y[me + i].abs() * r.max(0.0);
+    }
+    let f = objective(p, zc);
+    10.0 * (gap_abs + gap_rel * f.abs() + weighted_violation) + 1e-12 * (1.0 + f.abs())
 }
 
 fn solve(solver: &mut DenseActiveSet, p: &Problem) -> (QpReport, Vec<f64>) {
@@ -383,19 +407,25 @@ fn solve_and_verify(p: &Problem, settings: ActiveSetSettings, compare: Option<Co
     }
     if let Some(cmp) = compare {
         match clarabel_solve(p) {
-            Some((SolverStatus::Solved, zc)) => {
+            Some((SolverStatus::Solved, zc, f_bound)) => {
                 let diff = z.iter().zip(&zc).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
                 let scale = 1.0 + inf_norm(&zc);
                 let fc = objective(p, &zc);
+                // The objectives may differ by clarabel's own accuracy (its bound), or by the
+                // fixed relative tolerance of the comparison, whichever is larger.
+                let f_allowed = f_bound.max(cmp.f_tol * (1.0 + f.abs()));
                 // A z difference only counts when our objective is not the better one: on
                 // ill-conditioned random problems clarabel's z is off by ~1e-6 along flat
                 // directions while its objective is the higher (seeds 1915, 3472, 3742).
                 let z_off = diff > cmp.z_tol * scale && f > fc - 1e-12 * (1.0 + f.abs());
-                if z_off || (f - fc).abs() > cmp.f_tol * (1.0 + f.abs()) {
-                    return Err(format!("differs from clarabel: |dz| = {diff:e}, f {f} vs {fc} (rel {:e})", (f - fc) / (1.0 + f.abs())));
+                if z_off || (f - fc).abs() > f_allowed {
+                    return Err(format!(
+                        "differs from clarabel: |dz| = {diff:e}, f {f} vs {fc} (|df| = {:e}, clarabel's bound {f_bound:e})",
+                        (f - fc).abs()
+                    ));
                 }
             }
-            Some((st, _)) if !cmp.require_solved => {
+            Some((st, _, _)) if !cmp.require_solved => {
                 eprintln!("note: clarabel status {st:?}; only KKT checked");
             }
             other => return Err(format!("clarabel did not solve a feasible problem: {:?}", other.map(|o| o.0))),
@@ -785,7 +815,9 @@ fn timing_report() {
 // ---------------------------------------------------------------------------------------------
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 96, .. ProptestConfig::default() })]
+    // No failure persistence: a test never writes into the source tree; cases found once are
+    // kept as explicit regressions below.
+    #![proptest_config(ProptestConfig { cases: 96, failure_persistence: None, .. ProptestConfig::default() })]
 
     #[test]
     fn random_feasible_kkt_and_clarabel(
@@ -834,9 +866,16 @@ proptest! {
 /// tolerance that clarabel's equality residual allows.
 #[test]
 fn recorded_regressions() {
-    let p = mpc_problem(20, 4213111347198677571);
-    let r = solve_and_verify(&p, ActiveSetSettings::default(), LOOSE);
-    assert!(r.is_ok(), "{}", r.unwrap_err());
+    for (c, seed) in [(20usize, 4213111347198677571u64), (5, 4619034332472163789), (20, 17864347525727034959), (20, 4213111347198677571)] {
+        let p = mpc_problem(c, seed);
+        let r = solve_and_verify(&p, ActiveSetSettings::default(), LOOSE);
+        assert!(r.is_ok(), "mpc c = {c}, seed {seed}: {}", r.unwrap_err());
+    }
+    for degenerate in [false, true] {
+        let p = random_problem(14496979133888464311, 4, 41, 3, degenerate);
+        let r = solve_and_verify(&p, ActiveSetSettings::default(), STRICT);
+        assert!(r.is_ok(), "seed 14496979133888464311 (degenerate {degenerate}): {}", r.unwrap_err());
+    }
     for (seed, n, mi, me) in [(1915u64, 21usize, 76usize, 3usize), (3472, 18, 59, 2), (3742, 24, 119, 2)] {
         let p = random_problem(seed, n, mi, me, false);
         let r = solve_and_verify(&p, ActiveSetSettings::default(), STRICT);

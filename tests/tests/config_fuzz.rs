@@ -25,7 +25,7 @@ fn mutate(text: &str, cuts: &[(usize, u8, u8)]) -> String {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 200, .. ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 200, failure_persistence: None, .. ProptestConfig::default() })]
     #[test]
     fn mutated_scenarios_never_panic(which in 0usize..8, cuts in prop::collection::vec((0usize..5000, 0u8..4, 0u8..21), 1..6)) {
         let name = plant_process::scenarios::builtin_names()[which % plant_process::scenarios::builtin_names().len()];

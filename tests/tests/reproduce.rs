@@ -33,6 +33,15 @@ fn quick_reproduce_writes_every_row_and_figure() {
     ] {
         assert!(report.contains(section), "missing {section}");
     }
+    // Every parameter block is real TOML with the loop file's tables, and the report names the
+    // default QP backend.
+    let blocks: Vec<&str> = report.split("```toml\n").skip(1).map(|b| b.split("```").next().unwrap()).collect();
+    assert_eq!(blocks.len(), exps.len(), "one parameter block per scenario");
+    for b in &blocks {
+        let t: toml::Table = toml::from_str(b).unwrap_or_else(|e| panic!("not TOML: {e}\n{b}"));
+        assert!(t["plant"]["model"].is_str() && t["controller"].is_table(), "{b}");
+    }
+    assert!(report.contains("default `active_set`"), "report names the default backend");
     let all: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
     let arr = all.as_array().unwrap();
     assert_eq!(arr.len(), n);

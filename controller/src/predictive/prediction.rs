@@ -116,6 +116,7 @@ mod tests {
     }
 
     proptest! {
+        #![proptest_config(ProptestConfig { failure_persistence: None, .. ProptestConfig::default() })]
         #[test]
         fn predictions_equal_step_by_step_simulation(
             ts in 0.01f64..0.2, tau in 0.3f64..3.0, b0 in -5.0f64..5.0,
@@ -142,7 +143,7 @@ mod tests {
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig { cases: 32, .. ProptestConfig::default() })]
+        #![proptest_config(ProptestConfig { cases: 32, failure_persistence: None, .. ProptestConfig::default() })]
         /// The n-state constructor agrees with a step-by-step simulation of a random model.
         #[test]
         fn general_order_predictions_equal_simulation(

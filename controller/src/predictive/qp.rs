@@ -324,6 +324,7 @@ mod tests {
     use proptest::prelude::*;
 
     proptest! {
+        #![proptest_config(ProptestConfig { failure_persistence: None, .. ProptestConfig::default() })]
         /// The precomputed map of `(r, x, u_in)` gives the same `q` as `-2 gamma G'(r - y_free)`
         /// with the free response computed from the same state.
         #[test]

@@ -47,6 +47,7 @@ mod tests {
     use proptest::prelude::*;
 
     proptest! {
+        #![proptest_config(ProptestConfig { failure_persistence: None, .. ProptestConfig::default() })]
         #[test]
         fn clamped_plan_satisfies_every_hard_row(
             u_min in -10.0f64..0.0, width in 0.1f64..20.0, du in 0.01f64..3.0,

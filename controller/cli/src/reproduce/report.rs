@@ -275,7 +275,8 @@ fn parameters(s: &mut String, runs: &[Run]) {
         "- Plants: linear plants simulated with an exact ZOH (matrix exponential); the CSTR with adaptive Dormand–Prince \
          5(4) (tolerances in the scenario file), input held over each sample.\n\
          - MADRPC: modified plant and ESO as docs/method.md §3–§4 (exact ZOH, current ESO, triple pole exp(−wo Ts)); QP solved by \
-         clarabel with `max_iter = 200` (default); slack-variable fallback, warm point and hold as docs/method.md §5a.\n\
+         the backend named in `[controller.madrpc] backend` (default `active_set`: the dense Goldfarb–Idnani dual active set, \
+         with clarabel as its fallback on numerical failure), `max_iter = 200` (default); slack-variable fallback, warm point and hold as docs/method.md §5a.\n\
          - LADRC: integrator chain discretised with exact ZOH, current ESO with the triple pole zL = exp(−wo Ts), law [17], \
          rate then magnitude limiting, ESO fed the applied input; start `[y0, 0, −b0 u_ss]`.\n\
          - OF-MPC: the *nominal* plant model (`[controller.ofmpc.nominal_plant]`, or the scenario plant) with exact ZOH \
@@ -293,13 +294,21 @@ fn parameters(s: &mut String, runs: &[Run]) {
         let sc = &r.scenario;
         let _ = writeln!(s, "### {name}\n");
         let _ = writeln!(s, "{} Ts = {} {}, duration {} {}.\n", sc.description, sc.ts, sc.time_unit, sc.duration, sc.time_unit);
-        let _ = writeln!(s, "```toml\nplant = {:?}\nlimits = {:?}", sc.plant, sc.limits);
-        for (k, t) in &sc.controller {
-            if runs.iter().any(|x| x.scenario.name == name && x.controller.as_str() == k) {
-                let _ = writeln!(s, "[controller.{k}]\n{}", toml::to_string(t).unwrap_or_default().trim_end());
-            }
+        // The loop file's own keys as a TOML document (the tables of the controllers this
+        // report ran), so that it can be pasted into a loop file.
+        let mut doc = toml::Table::new();
+        doc.insert("plant".into(), toml::Value::Table(sc.plant.clone()));
+        if let Ok(limits) = toml::Value::try_from(sc.limits) {
+            doc.insert("limits".into(), limits);
         }
-        let _ = writeln!(s, "```\n");
+        let used: toml::Table = sc
+            .controller
+            .iter()
+            .filter(|(k, _)| runs.iter().any(|x| x.scenario.name == name && x.controller.as_str() == k.as_str()))
+            .map(|(k, t)| (k.clone(), toml::Value::Table(t.clone())))
+            .collect();
+        doc.insert("controller".into(), toml::Value::Table(used));
+        let _ = writeln!(s, "```toml\n{}\n```\n", toml::to_string(&doc).unwrap_or_default().trim_end());
         if let Some(t) = sc.controller.get("ofmpc") {
             if let Ok(cfg) = OfmpcConfig::from_table(t) {
                 let is_cstr = matches!(crate::loops::plant_spec(sc), Ok(PlantSpec::Cstr(_))) && cfg.nominal_plant.is_none();
