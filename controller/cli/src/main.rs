@@ -117,12 +117,26 @@ struct RunArgs {
 }
 
 fn main() -> ExitCode {
+    use madrpc_cli::runtime::cli::{exit, exit_code};
     let cli = Cli::parse();
+    if let Command::Run(a) = cli.command {
+        let code = match a.into_options() {
+            Ok(opts) => madrpc_cli::runtime::cli::run(opts).unwrap_or_else(|e| {
+                eprintln!("error: {e}");
+                exit_code(&e)
+            }),
+            Err(e) => {
+                eprintln!("error: {e}");
+                exit::ERROR
+            }
+        };
+        return ExitCode::from(code);
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");
-            ExitCode::FAILURE
+            ExitCode::from(exit::ERROR)
         }
     }
 }
@@ -136,7 +150,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             }
             Ok(())
         }
-        Command::Run(a) => madrpc_cli::runtime::cli::run(a.into_options()?),
+        Command::Run(_) => unreachable!("handled in main"),
         Command::Reproduce { out, quick } => madrpc_cli::reproduce::main(out, quick),
         Command::Bench { which } => bench::run(which),
         Command::Sim { scenario, controller, out, backend } => {

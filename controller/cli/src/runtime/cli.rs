@@ -1,8 +1,36 @@
-//! The terminal side of `madrpc run`: run, print the metrics and the latency report.
+//! The terminal side of `madrpc run`: run, print the metrics and the latency report, and the
+//! process exit code of the outcome.
 
-use super::{run as run_loop, RunOptions};
+use super::{run as run_loop, RunError, RunOptions};
 
-pub fn run(opts: RunOptions) -> Result<(), Box<dyn std::error::Error>> {
+/// Exit codes of `madrpc` (the README lists them).
+pub mod exit {
+    /// The job was done: the run completed, or was stopped by SIGINT/SIGTERM (report written).
+    pub const OK: u8 = 0;
+    /// Refused before anything ran (invalid loop file, configuration or option) or an I/O error.
+    pub const ERROR: u8 = 1;
+    /// Command-line usage error (clap's own code).
+    pub const USAGE: u8 = 2;
+    /// The plant speaks another protocol version or layout, or runs another loop file.
+    pub const INCOMPATIBLE_PLANT: u8 = 3;
+    /// No plant announced itself within the connect time-out.
+    pub const NO_PLANT: u8 = 4;
+    /// The plant went away (or ended its run early) and did not come back: the run did not
+    /// complete (the report of what ran is written).
+    pub const PLANT_LOST: u8 = 5;
+}
+
+/// The exit code of an error that ended `madrpc run`.
+pub fn exit_code(e: &RunError) -> u8 {
+    match e {
+        RunError::IncompatiblePlant(_) | RunError::ScenarioMismatch { .. } => exit::INCOMPATIBLE_PLANT,
+        RunError::NoPlant { .. } => exit::NO_PLANT,
+        _ => exit::ERROR,
+    }
+}
+
+/// Run, print the reports, and return the exit code of the outcome.
+pub fn run(opts: RunOptions) -> Result<u8, RunError> {
     let s = run_loop(&opts)?;
     for e in &s.events {
         eprintln!("event: {e}");
@@ -10,5 +38,11 @@ pub fn run(opts: RunOptions) -> Result<(), Box<dyn std::error::Error>> {
     print!("{}", crate::report::metrics_table(&s.metrics, &s.time_unit));
     print!("{}", s.latency.table());
     println!("sessions: {} · end: {} · wrote {}", s.sessions, s.end, s.out.display());
-    Ok(())
+    Ok(match s.end {
+        "completed" | "signal" => exit::OK,
+        _ => {
+            eprintln!("error: the run did not complete (end: {}); the report holds what ran", s.end);
+            exit::PLANT_LOST
+        }
+    })
 }
