@@ -75,8 +75,10 @@ fn assert_trace_within_limits(path: &Path, scenario: &str) {
 #[test]
 fn lockstep_trace_equals_the_in_process_simulation() {
     let _s = serial();
-    for scenario in ["dcmotor", "gf", "gr-uncertain"] {
-        let dir = tmpdir(&format!("lock-{scenario}"));
+    // The built-in plants, and a transfer_function plant of one's own served by plant-process.
+    let two_lags = concat!(env!("CARGO_MANIFEST_DIR"), "/../examples/two_lags.toml");
+    for scenario in ["dcmotor", "gf", "gr-uncertain", two_lags] {
+        let dir = tmpdir(&format!("lock-{}", scenario.rsplit('/').next().unwrap().replace('.', "_")));
         let sim = Command::new(madrpc_exe()).args(["sim", "--scenario", scenario, "--out"]).arg(dir.join("sim")).output().unwrap();
         assert!(sim.status.success(), "{}", String::from_utf8_lossy(&sim.stderr));
         let l = loop_name("lock");
