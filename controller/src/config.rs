@@ -6,16 +6,24 @@
 use serde::{Deserialize, Serialize};
 use shared_types::Limits;
 
-/// A refused configuration value.
+/// A refused configuration value: which key, what value, which rule (docs/method.md §2).
+///
+/// Displays as ``invalid configuration: `controller.madrpc.p` = 8: must be >= c = 9 (Condition: p >= c)``.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("invalid configuration: `{field}` = {value}: {rule}")]
 pub struct ConfigError {
+    /// The refused key, spelled as in the loop file: `ts`, `u_ss`, `limits.du_min`,
+    /// `controller.madrpc.p`, … (a whole table, e.g. `controller.ofmpc`, when it does not parse).
     pub field: String,
+    /// The refused value as text; `(table)`, `(missing)` or `(model)` when a whole table or the
+    /// OF-MPC's model is at fault rather than one number.
     pub value: String,
+    /// The rule the value breaks, e.g. `must be >= c = 9 (Condition: p >= c)`.
     pub rule: String,
 }
 
 impl ConfigError {
+    /// A refusal of `value` for `field` because it breaks `rule`.
     pub fn new(field: impl Into<String>, value: impl std::fmt::Display, rule: impl Into<String>) -> Self {
         ConfigError { field: field.into(), value: value.to_string(), rule: rule.into() }
     }
@@ -46,6 +54,8 @@ impl std::str::FromStr for BackendKind {
 }
 
 impl BackendKind {
+    /// The name used in `[controller.madrpc] backend = …`, by `--backend` and in reports:
+    /// `clarabel` or `active_set` (the inverse of [`str::parse`]).
     pub fn as_str(self) -> &'static str {
         match self {
             BackendKind::Clarabel => "clarabel",
@@ -69,29 +79,38 @@ impl BackendKind {
     }
 }
 
-/// The `[controller.madrpc]` table of a scenario.
+/// The `[controller.madrpc]` table of a scenario: the MADRPC tuning of docs/method.md §2.
+///
+/// Unknown keys and missing required keys are refused by [`MadrpcConfig::from_table`]; the
+/// values are checked against the loop by [`MadrpcConfig::validate`] (and by [`Madrpc::new`](crate::Madrpc::new)).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MadrpcConfig {
-    /// Apparent time constant of the modified plant.
+    /// Apparent time constant `tau` of the modified plant `y'' = -y'/tau + b0 u0` (time unit of
+    /// the scenario); finite, `> 0` (docs/method.md §1, §3).
     pub tau: f64,
-    /// Nominal critical gain `K/tau`.
+    /// Nominal critical gain `b0 = K/tau`, `K` the ramp slope per unit input; its sign is the
+    /// plant gain's; finite, `!= 0` (docs/method.md §9.4 on finding it).
     pub b0: f64,
-    /// ESO bandwidth (rad per time unit).
+    /// ESO bandwidth `wo` (rad per time unit): the observer's triple pole is `zo = exp(-wo Ts)`.
+    /// Refused above `2π/Ts`, warned about above a fifth of it (docs/method.md §2, §9.5).
     pub wo: f64,
-    /// Prediction horizon (samples).
+    /// Prediction horizon `p` (samples): outputs `y_{k+1} .. y_{k+p}` enter the cost, and the
+    /// terminal equality acts at `k+p+1, k+p+2`; `p >= c`.
     pub p: usize,
-    /// Control horizon (samples).
+    /// Control horizon `c` (samples): the free moves `du0_0 .. du0_{c-1}`; `c >= n = 2`.
     pub c: usize,
-    /// Weight on the tracking error.
+    /// Weight `gamma` on the tracking error `||yr - y_f||^2` of the cost \[51\]/\[52\]; `>= 0`.
     pub gamma: f64,
-    /// Weight on the input increments.
+    /// Weight `lambda` on the increments `||du0||^2` of the MPC output; `>= 0`, and not both
+    /// `gamma` and `lambda` 0.
     pub lambda: f64,
-    /// Weight of the output-constraint slack.
+    /// Weight `eps1` of the output-limit slack `xi1` (cost term `p eps1 xi1^2`); `> 0`.
     pub eps1: f64,
-    /// Weight of the terminal-equality slack.
+    /// Weight `eps2` of the terminal-equality slack `xi2` (cost term `2 eps2 xi2^2`); `> 0`.
     pub eps2: f64,
-    /// Iteration budget of one QP solve (default 200).
+    /// Iteration cap of one QP solve (default 200, `>= 1`); a step's [`QpBudget`](crate::predictive::QpBudget)
+    /// may lower it further.
     #[serde(default = "default_max_iter")]
     pub max_iter: u32,
     /// QP backend: `active_set` (default) or `clarabel`.
@@ -103,10 +122,13 @@ fn default_max_iter() -> u32 {
     200
 }
 
-/// The loop-level facts a controller is validated against.
+/// The loop-level facts a controller is validated against (top-level keys of the loop file).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopSetup {
+    /// Sample time `Ts`, in the scenario's time unit (s or min); finite, `> 0`.
     pub ts: f64,
+    /// Hard limits of the applied input (`u_min, u_max`; rate `du_min, du_max` on
+    /// `u_k - u_{k-1}`) and soft output limits (`y_min, y_max`); an absent limit is unbounded.
     pub limits: Limits,
     /// Input applied before the first sample (the plant is at rest under it).
     pub u_ss: f64,
@@ -136,41 +158,11 @@ pub fn validate_loop(setup: &LoopSetup) -> Result<(), ConfigError> {
     positive("ts", setup.ts)?;
     finite("u_ss", setup.u_ss)?;
     finite("y0", setup.y0)?;
-    let l = &setup.limits;
-    for (name, v) in
-        [("u_min", l.u_min), ("u_max", l.u_max), ("du_min", l.du_min), ("du_max", l.du_max), ("y_min", l.y_min), ("y_max", l.y_max)]
-    {
-        if let Some(v) = v {
-            finite(&format!("limits.{name}"), v)?;
-        }
-    }
-    for (lo, hi, name) in [(l.u_min, l.u_max, "u"), (l.du_min, l.du_max, "du"), (l.y_min, l.y_max, "y")] {
-        if let (Some(lo), Some(hi)) = (lo, hi) {
-            if !(lo < hi) {
-                return Err(ConfigError::new(format!("limits.{name}_min"), lo, format!("must be < {name}_max = {hi}")));
-            }
-        }
-    }
-    if let Some(v) = l.du_min {
-        if v > 0.0 {
-            return Err(ConfigError::new("limits.du_min", v, "must be <= 0 (holding the input must be allowed)"));
-        }
-    }
-    if let Some(v) = l.du_max {
-        if v < 0.0 {
-            return Err(ConfigError::new("limits.du_max", v, "must be >= 0 (holding the input must be allowed)"));
-        }
-    }
-    if let Some(v) = l.u_min {
-        if setup.u_ss < v {
-            return Err(ConfigError::new("u_ss", setup.u_ss, format!("initial input must be >= limits.u_min = {v}")));
-        }
-    }
-    if let Some(v) = l.u_max {
-        if setup.u_ss > v {
-            return Err(ConfigError::new("u_ss", setup.u_ss, format!("initial input must be <= limits.u_max = {v}")));
-        }
-    }
+    // The limits' rules are shared_types::limits' (one place for the loop file, the
+    // controllers and the plant's actuator).
+    let limit = |e: shared_types::LimitError| ConfigError { field: e.field, value: e.value, rule: e.rule };
+    setup.limits.validate().map_err(limit)?;
+    setup.limits.validate_initial_input(setup.u_ss).map_err(limit)?;
     Ok(())
 }
 
@@ -183,6 +175,31 @@ impl MadrpcConfig {
 
     /// Check every rule of docs/method.md §2 and Conditions 1–5. Returns the warnings (rules of thumb
     /// that are not violated hard), or the first error.
+    ///
+    /// The error names the field, so a refused loop file points at the key to change:
+    ///
+    /// ```
+    /// use madrpc::prelude::*;
+    ///
+    /// let mut cfg = MadrpcConfig {
+    ///     tau: 0.9, b0: 2.8, wo: 20.0, p: 40, c: 9, gamma: 1.0, lambda: 0.1,
+    ///     eps1: 1e5, eps2: 1e5, max_iter: 200, backend: BackendKind::ActiveSet,
+    /// };
+    /// let setup = LoopSetup { ts: 0.05, limits: Limits::default(), u_ss: 0.0, y0: 0.0 };
+    /// assert!(cfg.validate(&setup)?.is_empty());
+    ///
+    /// // Condition p >= c: a prediction horizon shorter than the control horizon is refused.
+    /// cfg.p = 8;
+    /// let err = cfg.validate(&setup).unwrap_err();
+    /// assert_eq!(err.field, "controller.madrpc.p");
+    /// assert_eq!(err.to_string(), "invalid configuration: `controller.madrpc.p` = 8: must be >= c = 9 (Condition: p >= c)");
+    ///
+    /// // An observer above a fifth of 2π/Ts still starts, with a warning.
+    /// cfg.p = 40;
+    /// cfg.wo = 40.0;
+    /// assert_eq!(cfg.validate(&setup)?.len(), 1);
+    /// # Ok::<(), ConfigError>(())
+    /// ```
     pub fn validate(&self, setup: &LoopSetup) -> Result<Vec<String>, ConfigError> {
         validate_loop(setup)?;
         let mut warnings = Vec::new();

@@ -89,8 +89,9 @@ pub struct StepOutput {
     pub cost: f64,
     /// Predicted terminal outputs `y_{k+p+1}, y_{k+p+2}` of the applied plan (NaN if none).
     pub terminal: [f64; 2],
-    /// First planned move `du0_0` and the number of planned moves valid in the controller's
-    /// plan buffer (see `planned_moves`).
+    /// First move `du0_0` of the plan actually applied, after re-basing (so
+    /// `u0_k = u0_{k-1} + du0_first`); the whole plan is [`Controller::planned_moves`]. NaN for
+    /// controllers without a plan.
     pub du0_first: f64,
     /// Whether the final guard had to clamp `u` by more than 1e-9 (a defect signal).
     pub guard_clamped: bool,

@@ -41,6 +41,7 @@
 //! - [`sim`], [`trace`], [`metrics`]: the in-process closed loop and what it reports (docs/method.md §8).
 // `!(a <= b)` is deliberate throughout: it is also true when a value is NaN, which must be refused.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
+#![deny(missing_docs)]
 
 pub mod comparison;
 pub mod config;

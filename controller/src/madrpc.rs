@@ -2,7 +2,7 @@
 //! (docs/method.md §5) + the bounded-step rules of docs/method.md §5a, behind [`Controller::step`].
 //!
 //! The MPC step itself (warm point, solve, slack fallback, hold, guard, re-basing) is the
-//! [`MpcCore`] shared with the OF-MPC comparison controller.
+//! [`mpc_core`](crate::predictive::mpc_core) shared with the OF-MPC comparison controller.
 
 use crate::config::{ConfigError, LoopSetup, MadrpcConfig};
 use crate::control::{Controller, StepInput, StepOutput, StepTiming};
@@ -11,7 +11,13 @@ use crate::predictive::mpc_core::{MpcCore, SolverSettings};
 use crate::predictive::{MpcQp, PredictionMatrices, TerminalSlack, Weights};
 use crate::rejector::{DisturbanceRejector, ModifiedPlant};
 
-/// The MADRPC controller.
+/// The MADRPC controller: a [`DisturbanceRejector`] that makes the plant look like the
+/// modified plant, and a constrained MPC of that modified plant (nominal QP with a shared
+/// terminal slack, per-row slack-variable fallback), stepped by [`Controller::step`].
+///
+/// Built once by [`Madrpc::new`]; a step then only fills vectors and solves (no allocation).
+/// The accessors below expose the constant data and the last step's vectors, for checks,
+/// replay and benchmarks.
 pub struct Madrpc {
     cfg: MadrpcConfig,
     rejector: DisturbanceRejector,
@@ -38,11 +44,12 @@ impl Madrpc {
             nominal_slack: TerminalSlack::Shared,
             fallback_on_numerical_error: false,
         };
-        // Spec §7 conventions: u0_{-1} = 0, u_{-1} = u_ss, and ur_{-1} = -u_ss.
+        // docs/method.md §7 conventions: u0_{-1} = 0, u_{-1} = u_ss, and ur_{-1} = -u_ss.
         let core = MpcCore::new(pred, &w, setup.limits, solver, setup.u_ss, 0.0)?;
         Ok(Madrpc { rejector, core, warnings, cfg, timing: StepTiming::default() })
     }
 
+    /// The validated configuration the controller was built from.
     pub fn config(&self) -> &MadrpcConfig {
         &self.cfg
     }
@@ -50,9 +57,13 @@ impl Madrpc {
     pub fn warnings(&self) -> &[String] {
         &self.warnings
     }
+    /// The disturbance rejector (current ESO and compensation `ur = xh3/b0`, docs/method.md §4)
+    /// in its state after the last step.
     pub fn rejector(&self) -> &DisturbanceRejector {
         &self.rejector
     }
+    /// The constant prediction matrices `P, V, G, Pt, Vt, Gt` of the modified plant
+    /// (docs/method.md §5), built at start-up.
     pub fn prediction(&self) -> &PredictionMatrices {
         &self.core.pred
     }
@@ -78,6 +89,8 @@ impl Madrpc {
     pub fn last_free_response(&self) -> &[f64] {
         &self.core.y_free
     }
+    /// Name of the nominal QP's backend, as in [`BackendKind::as_str`](crate::config::BackendKind::as_str):
+    /// `active_set` or `clarabel`.
     pub fn backend_name(&self) -> &'static str {
         self.core.nominal.backend.name()
     }

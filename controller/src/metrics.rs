@@ -6,26 +6,48 @@ use crate::trace::Trace;
 use serde::Serialize;
 use shared_types::{Limits, Scenario};
 
-/// One reported segment.
+/// One reported segment (docs/method.md §8). Times are in the scenario's time unit; `t_end`
+/// is exclusive (the time of the first sample after the segment).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Segment {
+    /// A setpoint step: from the sample where the reference changes (or sample 0 if a setpoint
+    /// is scheduled there) up to, excluding, the next event of any kind, or the end of the run.
+    /// Steps of size 0 are not reported.
     Servo {
+        /// Time `k_s Ts` of the step's sample.
         t_start: f64,
+        /// Time of the next event's sample (or of the end of the run): the segment is `[t_start, t_end)`.
         t_end: f64,
+        /// Reference before the step (`y_0` for a setpoint scheduled at sample 0).
         r_from: f64,
+        /// Reference after the step.
         r_to: f64,
         /// Settling time to 2 % of the step; `None` (JSON `null`) if it never settles.
         t98: Option<f64>,
+        /// Overshoot, `100 · max(0, max_k dir·(y_k − r_to)) / |step|` (percent of the step, `dir`
+        /// its sign).
         os_pct: f64,
+        /// Undershoot (inverse response), `max(0, max_k −dir·(y_k − r_from))`, in output units.
         us: f64,
+        /// Total variation of the applied input, `Σ |u_k − u_{k−1}|` over the segment, the jump
+        /// into its first sample included (`u_{-1} = u_ss`).
         tv: f64,
     },
+    /// A regulatory window: from the sample where a plant event or a marker takes effect up to,
+    /// excluding, the next setpoint step, or the end of the run. Events at the same sample share
+    /// one window.
     Regulatory {
+        /// Time `t_d` of the event's sample.
         t_start: f64,
+        /// Time of the next setpoint step's sample (or of the end of the run), exclusive.
         t_end: f64,
+        /// Maximum deviation `100 · max |y_k − r_k| / |r|`, with `r` the reference at the
+        /// window's first sample (percent; NaN if `r = 0`).
         md_pct: f64,
+        /// `Σ (t_k − t_d) |y_k − r_k| Ts` over the window.
         itae: f64,
+        /// Total variation of the applied input over the window, as for [`Segment::Servo`].
         tv: f64,
     },
 }
@@ -34,23 +56,38 @@ pub enum Segment {
 /// every defect signal and fallback.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct Audit {
+    /// Largest amount by which an applied input left `[u_min, u_max]` (0 if never; must be 0
+    /// up to 1e-9 for every controller).
     pub u_violation_max: f64,
+    /// Largest amount by which an applied increment `u_k − u_{k−1}` (from `u_{-1} = u_ss`) left
+    /// `[du_min, du_max]` (must be 0 up to 1e-9, except for the PID, which has no rate limiter).
     pub du_violation_max: f64,
+    /// Largest amount by which the output left `[y_min, y_max]` (the output limits are soft).
     pub y_violation_max: f64,
+    /// Steps whose final guard clamped `u` by more than 1e-9 (a defect signal; 0 in every built-in run).
     pub guard_clamps: usize,
+    /// Steps on the [`StepPath::SlackFallback`] path.
     pub slack_fallbacks: usize,
+    /// Steps on the [`StepPath::WarmPoint`] path.
     pub warm_point_uses: usize,
+    /// Steps on the [`StepPath::Hold`] path.
     pub hold_uses: usize,
+    /// Steps on the [`StepPath::RejectedSample`] path.
     pub rejected_samples: usize,
+    /// Steps on the [`StepPath::PlantLost`] path.
     pub plant_lost_steps: usize,
 }
 
 /// The content of `metrics.json`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Metrics {
+    /// Name of the scenario the run came from.
     pub scenario: String,
+    /// Name of the controller (as [`Controller::name`](crate::Controller::name): `madrpc`, `ofmpc`, …).
     pub controller: String,
+    /// Servo segments and regulatory windows, in order of their start time.
     pub segments: Vec<Segment>,
+    /// The whole-run constraint audit.
     pub audit: Audit,
 }
 
@@ -83,7 +120,49 @@ fn total_variation(trace: &Trace, u_ss: f64, range: std::ops::Range<usize>) -> f
         .sum()
 }
 
-/// Compute the metrics of docs/method.md §8.
+/// Compute the metrics of docs/method.md §8 from the samples of `trace`, with the segment
+/// boundaries taken from `scenario`'s setpoints and events; `controller` is only recorded.
+///
+/// A unit step at `t = 2` on a hand-made trace (`Ts = 1`):
+///
+/// ```
+/// use madrpc::metrics::Segment;
+/// use madrpc::prelude::*;
+/// use madrpc::trace::TraceRow;
+///
+/// let scenario = Scenario::from_toml_str(
+///     r#"
+///     name = "doc"
+///     ts = 1.0
+///     duration = 5.0
+///     [plant]
+///     model = "gf"
+///     k = 1.0
+///     b = 0.5
+///     [[setpoints]]
+///     t = 2.0
+///     r = 1.0
+///     "#,
+///     "doc",
+/// )?;
+/// let (r, y, u) = ([0.0, 0.0, 1.0, 1.0, 1.0, 1.0], [0.0, 0.0, 0.5, 1.1, 1.0, 1.0], [0.0, 0.0, 2.0, 1.0, 1.0, 1.0]);
+/// let rows = (0..6).map(|k| TraceRow {
+///     k,
+///     t: k as f64,
+///     r: r[k],
+///     y: y[k],
+///     step: StepOutput::law(u[k], StepPath::Law, [f64::NAN; 3]),
+/// });
+/// let m = compute_metrics(&scenario, "example", &Trace { rows: rows.collect() });
+///
+/// let Segment::Servo { t_start, t_end, t98, os_pct, tv, .. } = m.segments[0] else { unreachable!() };
+/// assert_eq!((t_start, t_end), (2.0, 6.0));
+/// assert_eq!(t98, Some(2.0)); // inside ±0.02 from k = 4 on
+/// assert!((os_pct - 10.0).abs() < 1e-9); // y = 1.1 on a unit step
+/// assert_eq!(tv, 3.0); // |2 - 0| + |1 - 2|
+/// assert_eq!(m.audit.u_violation_max, 0.0); // the scenario has no limits
+/// # Ok::<(), ScenarioError>(())
+/// ```
 pub fn compute(scenario: &Scenario, controller: &str, trace: &Trace) -> Metrics {
     let n = trace.rows.len();
     let ts = scenario.ts;

@@ -8,10 +8,15 @@ use crate::predictive::QpBudget;
 use crate::trace::{Trace, TraceRow};
 use shared_types::{Plant, PlantError, Scenario};
 
+/// Why a simulated run could not be set up or completed.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
+    /// A configuration was refused (for callers that build the controller before the loop;
+    /// [`run_with`] itself takes a built one).
     #[error(transparent)]
     Config(#[from] ConfigError),
+    /// A plant error: an event of the schedule the plant refuses (e.g. an unknown parameter),
+    /// or, for callers that build the plant, a plant that could not be built.
     #[error("plant: {0}")]
     Plant(#[from] PlantError),
 }

@@ -6,10 +6,15 @@ use std::fmt::Write as _;
 /// One sample of a closed-loop run.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TraceRow {
+    /// Sample index `k` (0 is the first sample).
     pub k: usize,
+    /// Time `t_k = k Ts` (time unit of the scenario); the `t` column.
     pub t: f64,
+    /// Reference `r_k` given to the step.
     pub r: f64,
+    /// Measured output `y_k`.
     pub y: f64,
+    /// What the controller's step reported (`u_k`, `u0_k`, observer state, path, QP data, guard).
     pub step: StepOutput,
 }
 
@@ -20,6 +25,7 @@ pub const TRACE_COLUMNS: &[&str] =
 /// A whole run.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Trace {
+    /// One row per sample, in order of `k`.
     pub rows: Vec<TraceRow>,
 }
 
@@ -32,6 +38,10 @@ fn num(out: &mut String, v: f64) {
 }
 
 impl Trace {
+    /// The text of `trace.csv`: a header of [`TRACE_COLUMNS`], then one line per row. Numbers are
+    /// written at full precision (they round-trip); a NaN (a column the controller does not
+    /// have) is an empty field, `qp_iterations` is empty on the `law` path, `path` is
+    /// [`StepPath::as_str`] and `guard_clamped` is `0` or `1`.
     pub fn to_csv(&self) -> String {
         let mut s = String::with_capacity(self.rows.len() * 160 + 128);
         s.push_str(&TRACE_COLUMNS.join(","));

@@ -1,6 +1,6 @@
-//! Linear ADRC (docs/method.md §6, [13]–[17]): the plant is taken as a second-order integrator chain
+//! Linear ADRC (docs/method.md §6, \[13\]–\[17\]): the plant is taken as a second-order integrator chain
 //! `y'' = b0 u + f`, a current ESO estimates `[y, y', f]` with a triple pole `zL = exp(-wo Ts)`,
-//! and the law [17] `u = (wc^2 (r - xh1) - 2 wc xh2 - xh3)/b0` is limited to the rate, then the
+//! and the law \[17\] `u = (wc^2 (r - xh1) - 2 wc xh2 - xh3)/b0` is limited to the rate, then the
 //! magnitude bounds. The ESO is fed the input actually applied (after limiting), so the limits
 //! cause no windup.
 //!
@@ -28,6 +28,7 @@ pub struct LadrcConfig {
 }
 
 impl LadrcConfig {
+    /// Parse a `[controller.ladrc]` table; unknown and missing keys are refused.
     pub fn from_table(t: &toml::Table) -> Result<Self, ConfigError> {
         parse_table("ladrc", t)
     }
@@ -52,6 +53,9 @@ pub fn ladrc_gains(ts: f64, zl: f64) -> Vector3<f64> {
 }
 
 impl Ladrc {
+    /// Validate (the loop rules, `b0` finite and `!= 0`, the `wo` band of docs/method.md §2,
+    /// `wc > 0`) and build the ESO, starting at `[y0, 0, -b0 u_ss]`. Refused, naming
+    /// `controller.ladrc.wo`, when the error polynomial is not `(z - zL)^3` to 1e-9.
     pub fn new(cfg: LadrcConfig, setup: LoopSetup) -> Result<Self, ConfigError> {
         validate_loop(&setup)?;
         let mut warnings = Vec::new();
@@ -87,12 +91,15 @@ impl Ladrc {
         let e = self.a - self.l * ca;
         DMatrix::from_fn(3, 3, |i, j| e[(i, j)])
     }
+    /// The ESO gains `[l1, l2, l3]` of docs/method.md §6.
     pub fn gains(&self) -> Vector3<f64> {
         self.l
     }
+    /// Rules of thumb the configuration breaks (not errors), e.g. a fast `wo`.
     pub fn warnings(&self) -> &[String] {
         &self.warnings
     }
+    /// The ESO estimate `[xh1, xh2, xh3]` of `[y, y', f]` after the last step.
     pub fn state(&self) -> Vector3<f64> {
         self.xh
     }

@@ -1,5 +1,5 @@
 //! Pole-placement helpers for single-output observers: characteristic polynomials, polynomials
-//! from (complex) roots, the pole pattern of [54]–[55], and Ackermann's formula for a current
+//! from (complex) roots, the pole pattern of \[54\]–\[55\], and Ackermann's formula for a current
 //! (predictor–corrector) observer.
 
 use nalgebra::{Complex, DMatrix, DVector};
@@ -33,7 +33,7 @@ pub fn polynomial_from_roots(roots: &[Complex<f64>]) -> Vec<f64> {
     c.into_iter().map(|v| v.re).collect()
 }
 
-/// The `m` stable roots of `(s/wo)^(2m) = (-1)^(m+1)` ([54]): a Butterworth pattern of radius
+/// The `m` stable roots of `(s/wo)^(2m) = (-1)^(m+1)` (\[54\]): a Butterworth pattern of radius
 /// `wo` (with a real root `-wo` when `m` is odd), in order of increasing angle.
 pub fn butterworth_poles(m: usize, wo: f64) -> Vec<Complex<f64>> {
     let sign_phase = if (m + 1).is_multiple_of(2) { 0.0 } else { std::f64::consts::PI };
@@ -44,7 +44,7 @@ pub fn butterworth_poles(m: usize, wo: f64) -> Vec<Complex<f64>> {
         .collect()
 }
 
-/// `z = exp(s Ts)` ([55]).
+/// `z = exp(s Ts)` (\[55\]).
 pub fn discretise_poles(s: &[Complex<f64>], ts: f64) -> Vec<Complex<f64>> {
     s.iter().map(|&s| (s * ts).exp()).collect()
 }

@@ -1,9 +1,9 @@
 //! The controllers the paper compares MADRPC with (docs/method.md §6), behind the same
 //! [`Controller`](crate::Controller) interface, the same limits and the same audit:
 //!
-//! - [`ladrc`]: linear ADRC, second-order integrator-chain current ESO, law [17];
+//! - [`ladrc`]: linear ADRC, second-order integrator-chain current ESO, law \[17\];
 //! - [`ofmpc`]: offset-free state-space MPC on the plant's own discretised linear model, with
-//!   the same QP structure and step logic as MADRPC ([`MpcCore`](crate::predictive::mpc_core::MpcCore));
+//!   the same QP structure and step logic as MADRPC ([`mpc_core`](crate::predictive::mpc_core));
 //! - [`pid`]: the SIMC-tuned PID of the DC motor experiment.
 //!
 //! [`linalg`] holds the small pole-placement helpers (characteristic polynomials, Ackermann's

@@ -15,7 +15,7 @@
 //! ```
 //!
 //! estimated by a current Luenberger observer on `[x; d]` with its `n + 1` poles the stable
-//! roots of `(s/wo)^(2m) = (-1)^(m+1)`, `m = n + 1` ([54]), mapped by `z = exp(s Ts)` ([55]);
+//! roots of `(s/wo)^(2m) = (-1)^(m+1)`, `m = n + 1` (\[54\]), mapped by `z = exp(s Ts)` (\[55\]);
 //! gains by Ackermann's formula, verified at start-up on the characteristic polynomial.
 //! With `full_state = true` (the DC motor: "full access to the states") the model state is the
 //! plant's state, and `d` is estimated from the one-step state residual
@@ -27,7 +27,7 @@
 //! extra samples; by default one shared slack for `n <= 2` and one slack per terminal row for `n >= 3`: see [`OfmpcConfig::terminal_slack`]) with the rate/magnitude rows "without compensation": `ur = 0`,
 //! `u0_{k-1} = u_{k-1}`; the free response holds the estimated `d` constant over the horizon.
 //! The step logic (warm point, slack fallback, hold, guard) is the shared
-//! [`MpcCore`](crate::predictive::mpc_core::MpcCore).
+//! [`mpc_core`](crate::predictive::mpc_core).
 
 use super::linalg::{
     ackermann_current, butterworth_poles, characteristic_polynomial, discretise_poles, polynomial_distance, polynomial_from_roots,
@@ -56,10 +56,12 @@ pub enum Linearisation {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TerminalSlackChoice {
-    /// `shared` for `n <= 2` terminal rows (exactly MADRPC's [52]), `per_row` for `n >= 3`.
+    /// `shared` for `n <= 2` terminal rows (exactly MADRPC's \[52\]), `per_row` for `n >= 3`.
     #[default]
     Auto,
+    /// One slack `xi2` for all `n` terminal rows (the paper's \[52\]).
     Shared,
+    /// One slack per terminal row (the always-feasible form of docs/method.md §5).
     PerRow,
 }
 
@@ -67,13 +69,20 @@ pub enum TerminalSlackChoice {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OfmpcConfig {
+    /// Prediction horizon `p` (samples): outputs `y_{k+1} .. y_{k+p}` enter the cost; `p >= c`.
     pub p: usize,
+    /// Control horizon `c` (samples), at least the model order `n`.
     pub c: usize,
+    /// Weight on the tracking error, as MADRPC's `gamma`; `>= 0`.
     pub gamma: f64,
+    /// Weight on the input increments, as MADRPC's `lambda`; `>= 0`, not both 0.
     pub lambda: f64,
-    /// Observer bandwidth of the pole pattern [54].
+    /// Observer bandwidth of the pole pattern \[54\] (rad per time unit), with the `wo` band of
+    /// docs/method.md §2.
     pub wo: f64,
+    /// Weight of the output-limit slack `xi1`; `> 0`.
     pub eps1: f64,
+    /// Weight of the terminal slack(s); `> 0`.
     pub eps2: f64,
     /// Take the model state from the plant (DC motor experiment).
     #[serde(default)]
@@ -93,8 +102,10 @@ pub struct OfmpcConfig {
     /// and, with model mismatch, the controller bang-bangs (see the README).
     #[serde(default)]
     pub terminal_slack: TerminalSlackChoice,
+    /// Iteration cap of one QP solve (default 200, `>= 1`).
     #[serde(default = "default_max_iter")]
     pub max_iter: u32,
+    /// QP backend: `active_set` (default) or `clarabel`.
     #[serde(default)]
     pub backend: BackendKind,
 }
@@ -138,11 +149,17 @@ impl OfmpcConfig {
 /// The controller's discrete linear model with its operating point.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LinearModel {
+    /// State matrix `A` (`n x n`) of the discrete model at the loop's `Ts`, in deviation variables.
     pub a: DMatrix<f64>,
+    /// Input vector `B` (length `n`).
     pub b: DVector<f64>,
+    /// Output vector `C` (length `n`): `y - y_op = C'(x - x_op)`.
     pub c: DVector<f64>,
+    /// Operating-point state `x_op` (absolute units).
     pub x_op: DVector<f64>,
+    /// Operating-point input `u_op` (the loop's `u_ss`).
     pub u_op: f64,
+    /// Operating-point output `y_op = C' x_op`.
     pub y_op: f64,
     /// Where the model came from (for reports).
     pub source: String,
@@ -155,15 +172,22 @@ pub fn model_error(e: impl std::fmt::Display) -> ConfigError {
 
 /// The augmented model `[x; d]` and its current-observer gain for bandwidth `wo`.
 pub struct AugmentedObserver {
+    /// `Aa = [[A, B], [0, 1]]`, `(n+1) x (n+1)`: the model with the input disturbance `d` held constant.
     pub aa: DMatrix<f64>,
+    /// `Ba = [B; 0]`.
     pub ba: DVector<f64>,
+    /// `Ca = [C; 0]`: `y = Ca' [x; d]`.
     pub ca: DVector<f64>,
+    /// The current-observer gain `L` (Ackermann's formula).
     pub l: DVector<f64>,
     /// Designed characteristic polynomial of the error matrix (descending, monic).
     pub desired: Vec<f64>,
 }
 
 impl AugmentedObserver {
+    /// Augment `m` with `d`, place the `n + 1` poles of \[54\]–\[55\] for `wo` at `ts`, and compute
+    /// the gain. Refused, naming `controller.ofmpc.wo`, when `[x; d]` is not observable from `y`
+    /// or the error polynomial misses the design by more than 1e-6.
     pub fn new(m: &LinearModel, wo: f64, ts: f64) -> Result<Self, ConfigError> {
         let n = m.a.nrows();
         let mut aa = DMatrix::zeros(n + 1, n + 1);
@@ -293,15 +317,19 @@ impl OfMpc {
         })
     }
 
+    /// The nominal linear model the controller was built on.
     pub fn model(&self) -> &LinearModel {
         &self.model
     }
+    /// The augmented observer on `[x; d]`.
     pub fn observer(&self) -> &AugmentedObserver {
         &self.obs
     }
+    /// Rules of thumb the configuration breaks (not errors), e.g. a fast `wo`.
     pub fn warnings(&self) -> &[String] {
         &self.warnings
     }
+    /// The configuration the controller was built from.
     pub fn config(&self) -> &OfmpcConfig {
         &self.cfg
     }

@@ -25,14 +25,18 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PidConfig {
+    /// Controller gain `Kc` of the series form; finite, `!= 0`.
     pub kc: f64,
+    /// Integral time `TI` (time unit of the scenario); `> 0`.
     pub ti: f64,
+    /// Derivative time `TD` (time unit of the scenario); `>= 0`.
     pub td: f64,
     /// Derivative filter ratio: `Tf = TD / N`.
     pub n: f64,
 }
 
 impl PidConfig {
+    /// Parse a `[controller.pid]` table; unknown and missing keys are refused.
     pub fn from_table(t: &toml::Table) -> Result<Self, ConfigError> {
         parse_table("pid", t)
     }
@@ -57,6 +61,8 @@ pub struct Pid {
 }
 
 impl Pid {
+    /// Validate (the loop rules, `kc != 0`, `ti > 0`, `td >= 0`, `n > 0`) and convert to the
+    /// parallel gains; the integral starts at `u_ss` (bumpless start).
     pub fn new(cfg: PidConfig, setup: LoopSetup) -> Result<Self, ConfigError> {
         validate_loop(&setup)?;
         if !(cfg.kc.is_finite() && cfg.kc != 0.0) {
@@ -72,6 +78,7 @@ impl Pid {
         // Bumpless start: the integral carries the initial input.
         Ok(Pid { kp, ki, kd, tf, integral: setup.u_ss, deriv: 0.0, y_prev: setup.y0, setup, cfg })
     }
+    /// The configuration the controller was built from.
     pub fn config(&self) -> &PidConfig {
         &self.cfg
     }
@@ -84,7 +91,7 @@ impl Controller for Pid {
 
     fn step(&mut self, input: &StepInput) -> StepOutput {
         let l = &self.setup.limits;
-        let (u_min, u_max) = (l.u_min.unwrap_or(f64::NEG_INFINITY), l.u_max.unwrap_or(f64::INFINITY));
+        let (u_min, u_max) = (l.bounds().u_min, l.bounds().u_max);
         let u_hold = if input.u_applied_prev.is_finite() { input.u_applied_prev } else { self.integral };
         let Some(y) = input.y.filter(|v| v.is_finite()) else {
             return out(u_hold.clamp(u_min, u_max), StepPath::RejectedSample);

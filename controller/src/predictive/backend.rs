@@ -45,7 +45,10 @@ impl QpStructure {
 /// are deterministic; in real-time runs `deadline` bounds the wall-clock time too (docs/method.md §5a).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct QpBudget {
+    /// Iteration cap of this solve; the backend stops at the smaller of this and its own cap
+    /// (the configuration's `max_iter`), so `u32::MAX` leaves only the latter.
     pub max_iter: u32,
+    /// Wall-clock deadline of this solve ([`QpStatus::TimeLimit`] past it); `None` means no clock.
     pub deadline: Option<Instant>,
 }
 
@@ -67,7 +70,10 @@ pub enum QpStatus {
 /// What one solve reports.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct QpReport {
+    /// How the solve ended.
     pub status: QpStatus,
+    /// Iterations spent, in the backend's own unit (active set: one row added or dropped,
+    /// equalities included; clarabel: interior-point iterations).
     pub iterations: u32,
     /// Objective `1/2 z'Hz + q'z` at `z` (meaningful when `Optimal`).
     pub objective: f64,
@@ -95,6 +101,13 @@ pub trait QpBackend: Send {
 /// A backend could not be built for a structure.
 #[derive(Debug, thiserror::Error)]
 pub enum QpSetupError {
+    /// The backend refused the structure or its settings (e.g. a Hessian that is not positive
+    /// definite, or data the solver does not accept).
     #[error("QP backend `{backend}`: {message}")]
-    Setup { backend: &'static str, message: String },
+    Setup {
+        /// Name of the backend ([`QpBackend::name`]).
+        backend: &'static str,
+        /// The backend's reason.
+        message: String,
+    },
 }

@@ -36,6 +36,9 @@ struct BudgetCell {
     hit_deadline: AtomicBool,
 }
 
+/// The clarabel (interior-point) backend: the reference solver, and the numerical fallback of
+/// the active set (docs/method.md §5a). Its solver object is built once for a [`QpStructure`];
+/// [`QpBackend::solve`] then only updates `q` and `b` in place.
 pub struct ClarabelBackend {
     solver: DefaultSolver<f64>,
     n: usize,
@@ -68,6 +71,8 @@ fn to_csc(m: &DMatrix<f64>, upper: bool) -> CscMatrix<f64> {
 }
 
 impl ClarabelBackend {
+    /// Build the solver for `structure` with `settings` (equality rows as a zero cone, then the
+    /// inequality rows as a nonnegative cone); fails when clarabel refuses the settings or the data.
     pub fn new(structure: &QpStructure, settings: &ClarabelSettings) -> Result<Self, QpSetupError> {
         let (n, m_eq, m_in) = (structure.n(), structure.m_eq(), structure.m_ineq());
         let p = to_csc(&structure.h, true);

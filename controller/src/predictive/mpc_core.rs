@@ -6,6 +6,9 @@
 //! A controller gives the model state `x_k`, the compensation `ur_k` (MADRPC: `xh3/b0`; OF-MPC:
 //! 0, its rows are "without compensation") and an offset added to `u0_{k-1}` in the free response
 //! only (OF-MPC: the estimated input disturbance `dh`, held constant over the horizon; MADRPC: 0).
+//!
+//! The machinery itself is internal to the crate; its one public item is [`GUARD_TOLERANCE`],
+//! the threshold above which a clamp of the final guard is counted (`guard_clamped`).
 
 use super::prediction::PredictionMatrices;
 use super::qp::free_response;
@@ -19,7 +22,7 @@ use shared_types::Limits;
 pub const GUARD_TOLERANCE: f64 = 1e-9;
 
 /// Per-variant solver state: the constant QP, its backend and its vector buffers.
-pub struct Variant {
+pub(crate) struct Variant {
     pub qp: MpcQp,
     pub backend: Box<dyn QpBackend>,
     pub q: Vec<f64>,
@@ -42,7 +45,7 @@ impl Variant {
 /// Which solver, with which iteration limit, and the scenario table that configured it (for
 /// error messages, e.g. `controller.ofmpc`).
 #[derive(Debug, Clone, Copy)]
-pub struct SolverSettings {
+pub(crate) struct SolverSettings {
     pub backend: BackendKind,
     pub max_iter: u32,
     pub table: &'static str,
@@ -55,7 +58,7 @@ pub struct SolverSettings {
 
 /// What one MPC step produced.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CoreOutput {
+pub(crate) struct CoreOutput {
     pub u: f64,
     pub u0: f64,
     pub path: StepPath,
@@ -66,7 +69,7 @@ pub struct CoreOutput {
 }
 
 /// Shared MPC machinery; see the module documentation.
-pub struct MpcCore {
+pub(crate) struct MpcCore {
     pub pred: PredictionMatrices,
     pub nominal: Variant,
     pub fallback: Variant,

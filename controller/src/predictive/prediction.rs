@@ -1,4 +1,4 @@
-//! Prediction matrices of a linear SISO model (docs/method.md §5, [31], [49]), built once.
+//! Prediction matrices of a linear SISO model (docs/method.md §5, \[31\], \[49\]), built once.
 //!
 //! ```text
 //! y_f  = P x_k + V u0_{k-1} + G du0      samples k+1 .. k+p
@@ -16,23 +16,28 @@ use nalgebra::{DMatrix, DVector};
 /// Number of extra terminal samples of MADRPC (the order of the modified plant, docs/method.md §2).
 pub const TERMINAL_SAMPLES: usize = 2;
 
+/// The constant prediction matrices of a model of order `n` (see the module documentation):
+/// the outputs over the horizon and at the terminal samples as affine functions of the state
+/// `x_k`, the last MPC output `u0_{k-1}` and the moves `du0`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PredictionMatrices {
+    /// Prediction horizon `p` (samples): rows of `P, V, G` are the outputs `y_{k+1} .. y_{k+p}`.
     pub p: usize,
+    /// Control horizon `c`: columns of `G` and `Gt` are the moves `du0_0 .. du0_{c-1}`.
     pub c: usize,
     /// Number of extra terminal samples `n_t`.
     pub n_terminal: usize,
-    /// `p x n`.
+    /// `P`, `p x n`: row `i` is `C A^i` (`i = 1..p`), the free response to the state.
     pub p_mat: DMatrix<f64>,
-    /// `p`.
+    /// `V`, length `p`: the step response `s_i`, the free response to holding `u0_{k-1}`.
     pub v: DVector<f64>,
-    /// `p x c`.
+    /// `G`, `p x c`: the dynamic matrix, `G_{ij} = s_{i-j}` for `j < i`, else 0.
     pub g: DMatrix<f64>,
-    /// `n_t x n`.
+    /// `Pt`, `n_t x n`: as `P` for the terminal samples `k+p+1 .. k+p+n_t`.
     pub pt: DMatrix<f64>,
-    /// `n_t`.
+    /// `Vt`, length `n_t`: as `V` for the terminal samples.
     pub vt: DVector<f64>,
-    /// `n_t x c`.
+    /// `Gt`, `n_t x c`: as `G` for the terminal samples.
     pub gt: DMatrix<f64>,
 }
 

@@ -1,4 +1,4 @@
-//! Assembly of the MADRPC QP (docs/method.md §5, [37], [40]–[44], [50]–[52]).
+//! Assembly of the MADRPC QP (docs/method.md §5, \[37\], \[40\]–\[44\], \[50\]–\[52\]).
 //!
 //! Decision vector `z = [du0_0 .. du0_{c-1}, xi1, xi2]` (nominal, one terminal slack shared by
 //! both terminal rows) or `z = [du0, xi1, xi2_1, xi2_2]` (the slack-variable fallback, one slack
@@ -28,19 +28,23 @@ use super::prediction::PredictionMatrices;
 use nalgebra::{DMatrix, DVector};
 use shared_types::Limits;
 
-/// Cost weights of [51]/[52].
+/// Cost weights of \[51\]/\[52\].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Weights {
+    /// Weight `gamma` on the tracking error `||yr - y_f||^2`.
     pub gamma: f64,
+    /// Weight `lambda` on the moves `||du0||^2`.
     pub lambda: f64,
+    /// Weight `eps1` of the output-limit slack `xi1` (cost term `p eps1 xi1^2`).
     pub eps1: f64,
+    /// Weight `eps2` of the terminal slack (`2 eps2 xi2^2` shared, `eps2 sum xi2_i^2` per row).
     pub eps2: f64,
 }
 
 /// How the terminal equality is softened.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TerminalSlack {
-    /// One slack `xi2` for both rows (the paper's [52]).
+    /// One slack `xi2` for both rows (the paper's \[52\]).
     Shared,
     /// One slack per row: the always-feasible fallback of docs/method.md §5.
     PerRow,
@@ -81,9 +85,13 @@ pub struct StepVectors<'a> {
 /// The constant QP of one variant plus what is needed to fill its vectors.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MpcQp {
+    /// The constant `H`, `A_ineq`, `A_eq` a backend is built from.
     pub structure: QpStructure,
+    /// Whether the terminal rows share one slack (nominal) or have one each (fallback).
     pub slack: TerminalSlack,
+    /// Prediction horizon `p` (samples).
     pub p: usize,
+    /// Control horizon `c`: the first `c` entries of `z` are the moves `du0`.
     pub c: usize,
     limits: Limits,
     layout: RowLayout,
@@ -95,6 +103,9 @@ pub struct MpcQp {
 }
 
 impl MpcQp {
+    /// Build the constant QP of one variant (docs/method.md §5): `H`, the inequality blocks of
+    /// the limits present (in the order of the module documentation), the `n_t` terminal
+    /// equality rows, and the precomputed maps that fill `q` per step.
     pub fn new(pred: &PredictionMatrices, w: &Weights, limits: &Limits, slack: TerminalSlack) -> Self {
         let (p, c) = (pred.p, pred.c);
         let n_slack2 = match slack {
@@ -200,11 +211,12 @@ impl MpcQp {
         }
     }
 
+    /// Number of decision variables: `c + 2` (shared terminal slack) or `c + 1 + n_t` (per row).
     pub fn n(&self) -> usize {
         self.structure.n()
     }
 
-    /// Fill `q` (length n), `b_ineq` (m_ineq) and `b_eq` (2) for one step. Allocation-free.
+    /// Fill `q` (length n), `b_ineq` (m_ineq) and `b_eq` (`n_t`) for one step. Allocation-free.
     pub fn fill_vectors(&self, s: &StepVectors<'_>, q: &mut [f64], b_ineq: &mut [f64], b_eq: &mut [f64]) {
         let (c, p) = (self.c, self.p);
         q.fill(0.0);
@@ -263,7 +275,7 @@ impl MpcQp {
         }
     }
 
-    /// The constant that turns the QP objective into the cost `J` of [51]:
+    /// The constant that turns the QP objective into the cost `J` of \[51\]:
     /// `J = 1/2 z'Hz + q'z + gamma ||yr - y_free||^2`.
     pub fn cost_offset(&self, s: &StepVectors<'_>) -> f64 {
         self.gamma * s.y_free.iter().map(|y| (s.r - y) * (s.r - y)).sum::<f64>()

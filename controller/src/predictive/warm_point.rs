@@ -21,10 +21,10 @@ pub fn clamp_forward(v: &mut [f64], u_applied_prev: f64, limits: &Limits) {
 
 /// The interval of inputs allowed after `prev` by the magnitude and rate limits.
 pub fn admissible_interval(prev: f64, limits: &Limits) -> (f64, f64) {
-    let u_min = limits.u_min.unwrap_or(f64::NEG_INFINITY);
-    let u_max = limits.u_max.unwrap_or(f64::INFINITY);
-    let lo = u_min.max(prev + limits.du_min.unwrap_or(f64::NEG_INFINITY));
-    let hi = u_max.min(prev + limits.du_max.unwrap_or(f64::INFINITY));
+    let b = limits.bounds();
+    let (u_min, u_max) = (b.u_min, b.u_max);
+    let lo = u_min.max(prev + b.du_min);
+    let hi = u_max.min(prev + b.du_max);
     if lo <= hi {
         (lo, hi)
     } else if prev > u_max {

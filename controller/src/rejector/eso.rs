@@ -1,4 +1,4 @@
-//! Current-type extended state observer of the modified plant (docs/method.md §4, [21]–[25]).
+//! Current-type extended state observer of the modified plant (docs/method.md §4, \[21\]–\[25\]).
 //!
 //! Extended state `xh = [y, y', f]`: the modified plant's output, its rate, and the total
 //! perturbation `f` that lumps everything the real plant does differently.
@@ -9,14 +9,35 @@ use nalgebra::{Matrix3, Vector3};
 /// Why observer gains were refused at start-up.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum EsoError {
+    /// The characteristic polynomial of the error matrix `Ao - l Co Ao` deviates from the
+    /// designed `(z - zo)^3` by more than the tolerance (docs/method.md §2, §4).
     #[error(
         "observer gains are numerically unreliable for Ts = {ts}, tau = {tau}, wo = {wo}: \
          the characteristic polynomial of Ao - l Co Ao deviates from (z - zo)^3 by {deviation:e} \
          (tolerance {tolerance:e}); Ts/tau or wo*Ts is too small or too large"
     )]
-    PolynomialMismatch { ts: f64, tau: f64, wo: f64, deviation: f64, tolerance: f64 },
+    PolynomialMismatch {
+        /// Sample time `Ts`.
+        ts: f64,
+        /// Apparent time constant `tau` of the modified plant.
+        tau: f64,
+        /// ESO bandwidth `wo` (rad per time unit).
+        wo: f64,
+        /// Largest deviation of a coefficient from the design.
+        deviation: f64,
+        /// The tolerance `1e-9 (1 + max|l_i| (|g1| + |g2| + 1))`, scaled with the gains.
+        tolerance: f64,
+    },
+    /// A gain \[23\]–\[25\] is not finite (`tau (1 - a)` underflows).
     #[error("observer gains are not finite for Ts = {ts}, tau = {tau}, wo = {wo} (tau*(1-a) underflows)")]
-    NonFinite { ts: f64, tau: f64, wo: f64 },
+    NonFinite {
+        /// Sample time `Ts`.
+        ts: f64,
+        /// Apparent time constant `tau` of the modified plant.
+        tau: f64,
+        /// ESO bandwidth `wo` (rad per time unit).
+        wo: f64,
+    },
 }
 
 /// The current ESO with all three error poles at `zo = exp(-wo Ts)`.
@@ -44,7 +65,7 @@ pub fn characteristic_polynomial(m: &Matrix3<f64>) -> [f64; 3] {
 }
 
 impl CurrentEso {
-    /// Gains [23]–[25] for the triple pole `zo = exp(-wo Ts)`, verified against the
+    /// Gains \[23\]–\[25\] for the triple pole `zo = exp(-wo Ts)`, verified against the
     /// characteristic polynomial (docs/method.md §4).
     pub fn new(model: ModifiedPlant, wo: f64) -> Result<Self, EsoError> {
         let ModifiedPlant { ts, tau, a, g1, g2, b0, .. } = model;
@@ -73,27 +94,33 @@ impl CurrentEso {
         Ok(eso)
     }
 
-    /// The observer error matrix `Ao - l Co Ao` of the current form [21].
+    /// The observer error matrix `Ao - l Co Ao` of the current form \[21\].
     pub fn error_matrix(&self) -> Matrix3<f64> {
         let co_ao = self.ao.row(0).into_owned();
         self.ao - self.l * co_ao
     }
 
+    /// The observer gains `l = [l1, l2, l3]` of \[23\]–\[25\].
     pub fn gains(&self) -> Vector3<f64> {
         self.l
     }
+    /// The triple error pole `zo = exp(-wo Ts)`.
     pub fn pole(&self) -> f64 {
         self.zo
     }
+    /// The modified plant the observer is built on.
     pub fn model(&self) -> &ModifiedPlant {
         &self.model
     }
+    /// The current estimate `xh = [xh1, xh2, xh3]` of `[y, y', f]`.
     pub fn state(&self) -> Vector3<f64> {
         self.xh
     }
+    /// `Ao`, the modified plant's `A` extended with the constant perturbation `f` (docs/method.md §4).
     pub fn ao(&self) -> &Matrix3<f64> {
         &self.ao
     }
+    /// `Bo = b0 [g1, g2, 0]'` (docs/method.md §4).
     pub fn bo(&self) -> &Vector3<f64> {
         &self.bo
     }
@@ -108,7 +135,7 @@ impl CurrentEso {
         self.ao * self.xh + self.bo * u_applied_prev
     }
 
-    /// One update of [21] in its two-stage form: predict, then correct with the innovation
+    /// One update of \[21\] in its two-stage form: predict, then correct with the innovation
     /// `y_k - xp[0]`.
     pub fn update(&mut self, y: f64, u_applied_prev: f64) -> Vector3<f64> {
         let xp = self.predict(u_applied_prev);

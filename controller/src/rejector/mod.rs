@@ -9,13 +9,16 @@ pub use model::ModifiedPlant;
 
 use nalgebra::Vector3;
 
-/// ESO + compensation [26]: `u_k = u0_k - ur_k`, `ur_k = xh3_k / b0`.
+/// ESO + compensation \[26\]: `u_k = u0_k - ur_k`, `ur_k = xh3_k / b0`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DisturbanceRejector {
     eso: CurrentEso,
 }
 
 impl DisturbanceRejector {
+    /// The current ESO of `model` with bandwidth `wo` (rad per time unit), refused when its
+    /// gains fail the start-up check of docs/method.md §4. The estimate starts at zero; call
+    /// [`DisturbanceRejector::reset`] before the first sample.
     pub fn new(model: ModifiedPlant, wo: f64) -> Result<Self, EsoError> {
         Ok(DisturbanceRejector { eso: CurrentEso::new(model, wo)? })
     }
@@ -40,10 +43,12 @@ impl DisturbanceRejector {
         self.eso.state()[2] / self.eso.model().b0
     }
 
+    /// The current ESO (gains, pole, estimate).
     pub fn eso(&self) -> &CurrentEso {
         &self.eso
     }
 
+    /// The modified plant (`Ts`, `tau`, `b0`) the rejector enforces.
     pub fn model(&self) -> &ModifiedPlant {
         self.eso.model()
     }

@@ -1,4 +1,4 @@
-//! The modified plant (docs/method.md §3, [18]–[20], [28]): a first-order lag plus integrator with
+//! The modified plant (docs/method.md §3, \[18\]–\[20\], \[28\]): a first-order lag plus integrator with
 //! apparent time constant `tau` and nominal critical gain `b0`, discretised with zero-order
 //! hold at `Ts`.
 
@@ -7,8 +7,11 @@ use nalgebra::{Matrix2, Vector2};
 /// ZOH discretisation of `x1' = x2`, `x2' = -x2/tau + b0 u0`, `y = x1`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ModifiedPlant {
+    /// Sample time `Ts` (time unit of the scenario).
     pub ts: f64,
+    /// Apparent time constant `tau` of the lag.
     pub tau: f64,
+    /// Critical gain `b0 = K/tau`; its sign is the plant gain's.
     pub b0: f64,
     /// `a = exp(-Ts/tau)`.
     pub a: f64,
@@ -19,6 +22,8 @@ pub struct ModifiedPlant {
 }
 
 impl ModifiedPlant {
+    /// Discretise at `ts` with the closed forms of docs/method.md §3 (`1 - a` from `expm1`).
+    /// Nothing is validated here: [`MadrpcConfig::validate`](crate::MadrpcConfig::validate) checks the values.
     pub fn new(ts: f64, tau: f64, b0: f64) -> Self {
         let a = (-ts / tau).exp();
         // `1 - a` via exp_m1 keeps its relative accuracy when Ts << tau.
@@ -33,7 +38,7 @@ impl ModifiedPlant {
         -(-self.ts / self.tau).exp_m1()
     }
 
-    /// State matrix `A` of [28].
+    /// State matrix `A` of \[28\].
     pub fn a_matrix(&self) -> Matrix2<f64> {
         Matrix2::new(1.0, self.g2, 0.0, self.a)
     }

@@ -99,15 +99,14 @@ fn same(a: f64, b: f64) -> bool {
 
 /// The plant must run the scenario the controller was configured for.
 fn check_hello_matches(h: &PlantHello, s: &Scenario) -> Result<(), RunError> {
-    let inf = |v: Option<f64>, d: f64| v.unwrap_or(d);
-    let l = &s.limits;
+    let l = s.limits.bounds();
     let checks: [(&'static str, f64, f64); 7] = [
         ("ts", h.ts, s.ts),
         ("u_ss", h.u_ss, s.u_ss),
-        ("u_min", h.u_min, inf(l.u_min, f64::NEG_INFINITY)),
-        ("u_max", h.u_max, inf(l.u_max, f64::INFINITY)),
-        ("du_min", h.du_min, inf(l.du_min, f64::NEG_INFINITY)),
-        ("du_max", h.du_max, inf(l.du_max, f64::INFINITY)),
+        ("u_min", h.u_min, l.u_min),
+        ("u_max", h.u_max, l.u_max),
+        ("du_min", h.du_min, l.du_min),
+        ("du_max", h.du_max, l.du_max),
         ("n_samples", h.n_samples as f64, s.n_samples() as f64),
     ];
     for (field, plant, ours) in checks {
