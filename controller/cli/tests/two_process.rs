@@ -354,7 +354,10 @@ fn bad_samples_are_rejected_counted_and_answered_with_the_input_held() {
     end.flags = measurement_flags::END_OF_RUN | measurement_flags::INTERRUPTED;
     ports.measurement.send(&end).unwrap();
     let (code, out, err) = wait_exit(&mut run, Duration::from_secs(30));
-    assert_eq!(code, 0, "{out}\n{err}");
+    // The plant ended its run early (interrupted): the report is written, and the exit code
+    // says that the run did not complete.
+    assert_eq!(code, 5, "{out}\n{err}");
+    assert!(out.contains("end: plant_interrupted"), "{out}");
     let c = &json(&dir.join("latency.json"))["faults"]["counters"];
     assert_eq!(c["rejected_nan"], 1, "{c}");
     assert_eq!(c["rejected_inf"], 1, "{c}");
