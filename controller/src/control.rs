@@ -146,6 +146,11 @@ pub trait Controller: Send {
     fn set_plant_state(&mut self, x: &[f64]) {
         let _ = x;
     }
+    /// Whether the controller has nothing more to do (the identification experiment after
+    /// its input is back at `u_ss`): the loop then ends the session. Controllers never finish.
+    fn finished(&self) -> bool {
+        false
+    }
 }
 
 #[cfg(test)]

@@ -6,7 +6,8 @@
 //!   warm point, solver backends), docs/method.md §5, §5a;
 //! - [`madrpc`]: both blocks behind one deterministic [`Controller::step`];
 //! - [`config`]: configuration and start-up validation, docs/method.md §2;
-//! - [`sim`], [`trace`], [`metrics`]: the in-process closed loop and what it reports (docs/method.md §8).
+//! - [`sim`], [`trace`], [`metrics`]: the in-process closed loop and what it reports (docs/method.md §8);
+//! - [`identify`]: open-loop experiment, fit and tuning of a plant (docs/method.md §10).
 // `!(a <= b)` is deliberate throughout: it is also true when a value is NaN, which must be refused.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
@@ -14,6 +15,7 @@ pub mod comparison;
 pub mod config;
 pub mod control;
 pub mod factory;
+pub mod identify;
 pub mod madrpc;
 pub mod metrics;
 pub mod predictive;

@@ -1,0 +1,290 @@
+//! The open-loop experiment (docs/method.md §10.1) as a [`Controller`]: it plays the test
+//! signal from `u_ss`, respecting the input magnitude and rate limits at every sample, watches
+//! the output guard, follows the response to decide when the test is long enough, and ramps the
+//! input back to `u_ss` at the rate limit at the end or on an abort. Because it is a
+//! `Controller`, the in-process loop and `madrpc run`'s two-process loop (lockstep or real time,
+//! with its fault handling) drive it unchanged.
+
+use crate::control::{Controller, StepInput, StepOutput, StepPath};
+use serde::Serialize;
+use shared_types::Limits;
+
+/// The test signal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Signal {
+    /// `u_ss + du` until the response has settled.
+    Step,
+    /// `u_ss + du` until settled, then `u_ss - du` for as long, then back.
+    Doublet,
+    /// A pseudo-random binary sequence `u_ss ± du` (7-bit LFSR), each bit held `hold` samples,
+    /// for the maximum duration.
+    Prbs,
+}
+
+impl std::str::FromStr for Signal {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "step" => Ok(Signal::Step),
+            "doublet" => Ok(Signal::Doublet),
+            "prbs" => Ok(Signal::Prbs),
+            _ => Err(format!("unknown signal {s:?} (expected `step`, `doublet` or `prbs`)")),
+        }
+    }
+}
+
+/// What the experiment is told.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ExperimentConfig {
+    pub ts: f64,
+    pub u_ss: f64,
+    pub limits: Limits,
+    pub signal: Signal,
+    /// Amplitude of the test (signed); the target `u_ss + du` is clamped to the magnitude limits.
+    pub du: f64,
+    /// The output guard: leaving `[y_min, y_max]` aborts the test.
+    pub y_min: Option<f64>,
+    pub y_max: Option<f64>,
+    /// Samples at rest before the test (the noise estimate and the operating point).
+    pub baseline_samples: usize,
+    /// The test never lasts longer than this many samples (the return ramp comes after).
+    pub max_samples: usize,
+    /// PRBS: samples per bit.
+    pub prbs_hold: usize,
+}
+
+impl ExperimentConfig {
+    /// The default amplitude: 10 % of the input range, towards the side with more room;
+    /// without magnitude limits 10 % of `|u_ss|`, or 1.
+    pub fn default_du(u_ss: f64, limits: &Limits) -> f64 {
+        match (limits.u_min, limits.u_max) {
+            (Some(lo), Some(hi)) => {
+                let a = 0.1 * (hi - lo);
+                if hi - u_ss >= u_ss - lo {
+                    a.min(hi - u_ss)
+                } else {
+                    -a.min(u_ss - lo)
+                }
+            }
+            (None, Some(hi)) if hi <= u_ss => -(0.1 * u_ss.abs()).max(1.0),
+            _ => {
+                let a = 0.1 * u_ss.abs();
+                if a > 0.0 {
+                    a
+                } else {
+                    1.0
+                }
+            }
+        }
+    }
+}
+
+/// Phase of the experiment.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Phase {
+    Baseline,
+    Test,
+    /// The second half of a doublet.
+    Reverse,
+    Returning,
+    Done,
+}
+
+/// How the test ended.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(tag = "reason", rename_all = "snake_case")]
+pub enum TestEnd {
+    /// The response settled (level or slope steady) at this sample.
+    Settled { k: usize },
+    /// The maximum duration was reached.
+    MaxDuration { k: usize },
+    /// The output left the guard band at sample `k` with value `y`.
+    GuardAbort { k: usize, y: f64 },
+}
+
+/// The experiment controller.
+pub struct Experiment {
+    cfg: ExperimentConfig,
+    k: usize,
+    phase: Phase,
+    test_start: usize,
+    reverse_len: usize,
+    reverse_start: usize,
+    end: Option<TestEnd>,
+    ys: Vec<f64>,
+    lfsr: u8,
+    bit: bool,
+}
+
+impl Experiment {
+    pub fn new(cfg: ExperimentConfig) -> Experiment {
+        Experiment {
+            cfg,
+            k: 0,
+            phase: Phase::Baseline,
+            test_start: cfg.baseline_samples,
+            reverse_len: 0,
+            reverse_start: 0,
+            end: None,
+            ys: Vec::with_capacity(cfg.baseline_samples + cfg.max_samples + 64),
+            lfsr: 0x5a,
+            bit: true,
+        }
+    }
+
+    pub fn phase(&self) -> Phase {
+        self.phase
+    }
+    /// How the test ended (`None` while it runs).
+    pub fn end(&self) -> Option<TestEnd> {
+        self.end
+    }
+    pub fn config(&self) -> &ExperimentConfig {
+        &self.cfg
+    }
+
+    fn target(&self) -> f64 {
+        let raw = match self.phase {
+            Phase::Baseline | Phase::Returning | Phase::Done => self.cfg.u_ss,
+            Phase::Test => match self.cfg.signal {
+                Signal::Prbs => self.cfg.u_ss + if self.bit { self.cfg.du } else { -self.cfg.du },
+                _ => self.cfg.u_ss + self.cfg.du,
+            },
+            Phase::Reverse => self.cfg.u_ss - self.cfg.du,
+        };
+        let l = &self.cfg.limits;
+        raw.max(l.u_min.unwrap_or(f64::NEG_INFINITY)).min(l.u_max.unwrap_or(f64::INFINITY))
+    }
+
+    /// Whether the response of the current phase has settled: after at least 20 samples since
+    /// the phase's first clear response, either the level changed by less than 1 % of the
+    /// phase's largest deviation over the last quarter of the phase (self-regulating), or the
+    /// slopes over three consecutive windows of that length agree within 2 % (integrating).
+    fn settled(&self, from: usize) -> bool {
+        let ys = &self.ys[from.min(self.ys.len())..];
+        if ys.is_empty() {
+            return false;
+        }
+        let y_ref = self.ys[..self.test_start.min(self.ys.len())].iter().copied().filter(|v| v.is_finite()).last().unwrap_or(ys[0]);
+        // Held-over NaN samples count as the reference (no allocation: this runs every sample).
+        let dev = |i: usize| if ys[i].is_finite() { ys[i] - y_ref } else { 0.0 };
+        let big = (0..ys.len()).fold(0.0f64, |m, i| m.max(dev(i).abs()));
+        if !(big > 0.0) {
+            return false;
+        }
+        let Some(first) = (0..ys.len()).position(|i| dev(i).abs() > 0.05 * big) else { return false };
+        let n = ys.len();
+        let len = n - first;
+        if len < 24 {
+            return false;
+        }
+        let w = (len / 4).max(6);
+        let (lo, hi) = (n - w..n).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), i| (a.min(dev(i)), b.max(dev(i))));
+        if hi - lo <= 0.01 * big {
+            return true;
+        }
+        if len >= 3 * w + 6 {
+            let slope = |i: usize| (dev(n - 1 - i * w) - dev(n - 1 - (i + 1) * w)) / w as f64;
+            let (s0, s1, s2) = (slope(0), slope(1), slope(2));
+            let agree = |a: f64, b: f64| (a - b).abs() <= 0.02 * a.abs().max(b.abs());
+            return s0.abs() * w as f64 > 0.05 * big && agree(s0, s1) && agree(s1, s2);
+        }
+        false
+    }
+
+    fn guard_violated(&self, y: f64) -> bool {
+        self.cfg.y_max.is_some_and(|m| y > m) || self.cfg.y_min.is_some_and(|m| y < m)
+    }
+}
+
+impl Controller for Experiment {
+    fn name(&self) -> &'static str {
+        "identify"
+    }
+
+    fn finished(&self) -> bool {
+        self.phase == Phase::Done
+    }
+
+    fn step(&mut self, input: &StepInput) -> StepOutput {
+        let k = self.k;
+        self.k += 1;
+        let y = input.y.unwrap_or(f64::NAN);
+        if self.ys.len() < self.ys.capacity() {
+            self.ys.push(y);
+        }
+        let u_prev = if input.u_applied_prev.is_finite() { input.u_applied_prev } else { self.cfg.u_ss };
+        // Phase transitions on this sample's measurement.
+        if matches!(self.phase, Phase::Test | Phase::Reverse | Phase::Baseline) && y.is_finite() && self.guard_violated(y) {
+            self.end = Some(TestEnd::GuardAbort { k, y });
+            self.phase = Phase::Returning;
+        }
+        match self.phase {
+            Phase::Baseline if k >= self.cfg.baseline_samples => {
+                self.phase = Phase::Test;
+                self.test_start = k;
+            }
+            Phase::Test => {
+                let elapsed = k - self.test_start;
+                if self.cfg.signal == Signal::Prbs && elapsed % self.cfg.prbs_hold.max(1) == 0 {
+                    // x^7 + x^6 + 1.
+                    let b = ((self.lfsr >> 6) ^ (self.lfsr >> 5)) & 1;
+                    self.lfsr = ((self.lfsr << 1) | b) & 0x7f;
+                    self.bit = b == 1;
+                }
+                let long_enough = elapsed >= self.cfg.max_samples / if self.cfg.signal == Signal::Doublet { 2 } else { 1 };
+                let settled = self.cfg.signal != Signal::Prbs && self.ys.len() == self.k && self.settled(self.test_start);
+                if long_enough || settled {
+                    if self.cfg.signal == Signal::Doublet {
+                        self.phase = Phase::Reverse;
+                        self.reverse_start = k;
+                        self.reverse_len = elapsed;
+                    } else {
+                        self.end = Some(if settled { TestEnd::Settled { k } } else { TestEnd::MaxDuration { k } });
+                        self.phase = Phase::Returning;
+                    }
+                }
+            }
+            Phase::Reverse if k - self.reverse_start >= self.reverse_len => {
+                self.end = Some(TestEnd::Settled { k });
+                self.phase = Phase::Returning;
+            }
+            _ => {}
+        }
+        let l = &self.cfg.limits;
+        let lo = l.u_min.unwrap_or(f64::NEG_INFINITY).max(u_prev + l.du_min.unwrap_or(f64::NEG_INFINITY));
+        let hi = l.u_max.unwrap_or(f64::INFINITY).min(u_prev + l.du_max.unwrap_or(f64::INFINITY));
+        let target = self.target();
+        let u = if lo <= hi {
+            target.max(lo).min(hi)
+        } else {
+            target.max(l.u_min.unwrap_or(f64::NEG_INFINITY)).min(l.u_max.unwrap_or(f64::INFINITY))
+        };
+        if self.phase == Phase::Returning && (u - self.cfg.u_ss).abs() <= 1e-12 {
+            self.phase = Phase::Done;
+        }
+        StepOutput::law(u, StepPath::Law, [f64::NAN; 3])
+    }
+}
+
+/// Run the experiment against a plant in this process, until it is done or `max_total`
+/// samples; returns the applied inputs and the measured outputs (the [`super::Record`]).
+pub fn run_in_process(plant: &mut dyn shared_types::Plant, exp: &mut Experiment, max_total: usize) -> super::Record {
+    let cfg = *exp.config();
+    let mut u_prev = cfg.u_ss;
+    let (mut us, mut ys) = (Vec::new(), Vec::new());
+    for _ in 0..max_total {
+        let y = plant.output();
+        let out = exp.step(&StepInput { y: Some(y), r: f64::NAN, u_applied_prev: u_prev, budget: crate::sim::DETERMINISTIC_BUDGET });
+        ys.push(y);
+        us.push(out.u);
+        plant.advance(out.u);
+        u_prev = out.u;
+        if exp.finished() {
+            break;
+        }
+    }
+    super::Record { ts: cfg.ts, u_ss: cfg.u_ss, u: us, y: ys }
+}
