@@ -7,12 +7,14 @@
 //!   simulation of a simulatable plant;
 //! - [`runtime`]: `madrpc run`, controller and plant as two processes over iceoryx2;
 //! - [`reproduce`]: the paper's comparison, report and figures;
+//! - [`identify`]: `madrpc identify`, open-loop test, fit and tuning of a plant over the protocol;
 //! - [`bench`]: latency benchmarks;
 //! - [`report`]: run folders, `trace.csv`, `metrics.json`, the metrics table.
 // `!(a <= b)` is deliberate throughout: it is also true when a value is NaN, which must be refused.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod bench;
+pub mod identify;
 pub mod loops;
 pub mod report;
 pub mod reproduce;

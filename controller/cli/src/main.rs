@@ -52,8 +52,82 @@ enum Command {
         #[arg(long)]
         quick: bool,
     },
+    /// Identify the plant of a loop file by a safe open-loop test over the sample protocol (or
+    /// from a recorded CSV), fit the modified plant, choose and check a tuning, and write
+    /// DIR/tuned.toml, DIR/identification.json and DIR/identification.png.
+    Identify(IdentifyArgs),
     /// List the built-in scenarios.
     Scenarios,
+}
+
+#[derive(clap::Args)]
+struct IdentifyArgs {
+    /// Built-in scenario name or path to the loop file (its plant, Ts, u_ss and limits).
+    #[arg(long)]
+    scenario: String,
+    /// Do not spawn `plant-process`: drive a plant (any language) speaking the protocol.
+    #[arg(long)]
+    external_plant: bool,
+    /// Loop name: namespaces the iceoryx2 services.
+    #[arg(long = "loop", default_value = shared_types::DEFAULT_LOOP_NAME)]
+    loop_name: String,
+    /// Output folder (default: a fresh folder under ./runs/).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// `lockstep` or `realtime` (for the test and the check run).
+    #[arg(long, default_value = "lockstep")]
+    mode: shared_types::Mode,
+    /// Real-time sample period (default: the loop's Ts).
+    #[arg(long, value_parser = shared_types::duration::parse_duration)]
+    ts_wall: Option<std::time::Duration>,
+    /// Wake-up strategy: `spin` or `event`.
+    #[arg(long, default_value = "event")]
+    wait: shared_types::WaitStrategy,
+    /// Test signal: `step`, `doublet` or `prbs`.
+    #[arg(long, default_value = "step")]
+    signal: madrpc::identify::Signal,
+    /// Test amplitude (input units; default 10 % of the input range).
+    #[arg(long, allow_hyphen_values = true)]
+    du: Option<f64>,
+    /// Output guard `MIN:MAX` (either side may be empty; default the loop file's y_min, y_max).
+    #[arg(long, allow_hyphen_values = true)]
+    y_guard: Option<String>,
+    /// Longest test, in the loop's time unit (default: the loop file's duration).
+    #[arg(long)]
+    max_duration: Option<f64>,
+    /// Target closed-loop settling time (2 %), in the loop's time unit (default: from the fit).
+    #[arg(long)]
+    settle: Option<f64>,
+    /// Skip the closed-loop check on the real plant.
+    #[arg(long)]
+    no_verify: bool,
+    /// Fit a recorded experiment (CSV with `u` and `y` columns) instead of running a test.
+    #[arg(long, requires = "ts")]
+    from_csv: Option<PathBuf>,
+    /// Sample time of the CSV rows.
+    #[arg(long)]
+    ts: Option<f64>,
+    /// How long to wait for the plant's hello.
+    #[arg(long, default_value = "60s", value_parser = shared_types::duration::parse_duration)]
+    connect_timeout: std::time::Duration,
+}
+
+fn parse_guard(s: &str) -> Result<(Option<f64>, Option<f64>), String> {
+    let (a, b) = s.split_once(':').ok_or_else(|| format!("--y-guard {s:?}: expected MIN:MAX (either may be empty)"))?;
+    let p = |v: &str| -> Result<Option<f64>, String> {
+        if v.trim().is_empty() {
+            Ok(None)
+        } else {
+            v.trim().parse::<f64>().map(Some).map_err(|_| format!("--y-guard: {v:?} is not a number"))
+        }
+    };
+    let (lo, hi) = (p(a)?, p(b)?);
+    if let (Some(l), Some(h)) = (lo, hi) {
+        if l >= h {
+            return Err(format!("--y-guard {s:?}: MIN must be < MAX"));
+        }
+    }
+    Ok((lo, hi))
 }
 
 #[derive(clap::Args)]
@@ -137,6 +211,38 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             Ok(())
         }
         Command::Run(a) => madrpc_cli::runtime::cli::run(a.into_options()?),
+        Command::Identify(a) => {
+            let loop_name = shared_types::LoopName::new(&a.loop_name).map_err(|e| format!("--loop: {e}"))?;
+            if a.from_csv.is_some() && a.external_plant {
+                return Err("--from-csv and --external-plant exclude each other".into());
+            }
+            if let Some(ts) = a.ts {
+                if !(ts > 0.0 && ts.is_finite()) {
+                    return Err(format!("--ts = {ts}: must be a finite number > 0").into());
+                }
+            }
+            let out = match a.out {
+                Some(d) => d,
+                None => report::fresh_run_dir(&format!("identify-{}", a.scenario.replace(['/', '.'], "_")))?,
+            };
+            madrpc_cli::identify::main(madrpc_cli::identify::IdentifyOptions {
+                scenario_arg: a.scenario,
+                external_plant: a.external_plant,
+                loop_name,
+                out,
+                mode: a.mode,
+                ts_wall: a.ts_wall,
+                wait: a.wait,
+                signal: a.signal,
+                du: a.du,
+                y_guard: a.y_guard.as_deref().map(parse_guard).transpose()?.unwrap_or((None, None)),
+                max_duration: a.max_duration,
+                settle: a.settle,
+                verify: !a.no_verify,
+                from_csv: a.from_csv.map(|p| (p, a.ts.unwrap_or(f64::NAN))),
+                connect_timeout: a.connect_timeout,
+            })
+        }
         Command::Reproduce { out, quick } => madrpc_cli::reproduce::main(out, quick),
         Command::Bench { which } => bench::run(which),
         Command::Sim { scenario, controller, out, backend } => {

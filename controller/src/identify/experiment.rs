@@ -167,7 +167,7 @@ impl Experiment {
         if ys.is_empty() {
             return false;
         }
-        let y_ref = self.ys[..self.test_start.min(self.ys.len())].iter().copied().filter(|v| v.is_finite()).last().unwrap_or(ys[0]);
+        let y_ref = self.ys[..self.test_start.min(self.ys.len())].iter().copied().rfind(|v| v.is_finite()).unwrap_or(ys[0]);
         // Held-over NaN samples count as the reference (no allocation: this runs every sample).
         let dev = |i: usize| if ys[i].is_finite() { ys[i] - y_ref } else { 0.0 };
         let big = (0..ys.len()).fold(0.0f64, |m, i| m.max(dev(i).abs()));
@@ -228,7 +228,7 @@ impl Controller for Experiment {
             }
             Phase::Test => {
                 let elapsed = k - self.test_start;
-                if self.cfg.signal == Signal::Prbs && elapsed % self.cfg.prbs_hold.max(1) == 0 {
+                if self.cfg.signal == Signal::Prbs && elapsed.is_multiple_of(self.cfg.prbs_hold.max(1)) {
                     // x^7 + x^6 + 1.
                     let b = ((self.lfsr >> 6) ^ (self.lfsr >> 5)) & 1;
                     self.lfsr = ((self.lfsr << 1) | b) & 0x7f;

@@ -168,6 +168,7 @@ fn minimise_log(f: &mut dyn FnMut(f64) -> f64, lo: f64, hi: f64, n: usize) -> (f
 
 /// Fit one shape family over `0..=end`, the dead time scanned over `0..=dmax` for each shape.
 /// `shape(t1, t2)` builds the unit-gain model. Returns the best fitted model and its SSE.
+#[allow(clippy::too_many_arguments)]
 fn fit_family(
     two: bool,
     shape: &dyn Fn(f64, f64) -> ModelKind,
@@ -272,7 +273,8 @@ pub fn fit(rec: &Record) -> Result<Fit, IdentifyError> {
     let length = (n - test_start) as f64 * ts;
     let t_range = (ts / 4.0, 20.0 * length);
 
-    let families: [(&str, bool, &dyn Fn(f64, f64) -> ModelKind); 3] = [
+    type Shape<'a> = &'a dyn Fn(f64, f64) -> ModelKind;
+    let families: [(&str, bool, Shape); 3] = [
         ("fopdt", false, &|t1, _| ModelKind::Fopdt { k: 1.0, t1 }),
         ("sopdt", true, &|t1, t2| ModelKind::Sopdt { k: 1.0, t1, t2, z: 0.0 }),
         ("ipdt", false, &|t1, _| ModelKind::Ipdt { k: 1.0, t1 }),

@@ -124,7 +124,8 @@ fn check_hello_matches(h: &PlantHello, s: &Scenario) -> Result<(), RunError> {
 fn handshake(
     ports: &ControllerPorts,
     scenario: &Scenario,
-    kind: ControllerKind,
+    controller_name: &str,
+    any_length: bool,
     wait: WaitStrategy,
     previous: Option<u64>,
     pending: Option<PlantHello>,
@@ -147,12 +148,17 @@ fn handshake(
         }
     };
     hello.check().map_err(RunError::IncompatiblePlant)?;
-    check_hello_matches(&hello, scenario)?;
+    if any_length {
+        let s = Scenario { duration: (hello.n_samples.max(1) - 1) as f64 * scenario.ts, ..scenario.clone() };
+        check_hello_matches(&hello, &s)?;
+    } else {
+        check_hello_matches(&hello, scenario)?;
+    }
     let ch = ControllerHello {
         header: Header::new(MessageKind::ControllerHello, hello.header.session, 0, mono_ns()),
         pid: std::process::id(),
         wait: wait.code(),
-        controller: encode_name(kind.as_str()),
+        controller: encode_name(controller_name),
     };
     ports.controller_hello.send(&ch)?;
     Ok(Some(hello))
@@ -162,27 +168,48 @@ fn fmt_duration_arg(d: Duration) -> String {
     format!("{}ns", d.as_nanos())
 }
 
+/// A controller other than the loop file's (the identification experiment of `madrpc
+/// identify`), driven by the same two-process loop.
+pub struct CustomController<'a> {
+    /// The name announced in the ControllerHello.
+    pub name: &'static str,
+    /// Builds the controller of a session from the plant's hello.
+    pub build: &'a mut dyn FnMut(&PlantHello) -> Box<dyn madrpc::Controller>,
+    /// Accept a plant of any run length (an external plant started with its own loop file):
+    /// the experiment ends itself ([`madrpc::Controller::finished`]).
+    pub any_length: bool,
+}
+
 /// Run the two-process loop to its end and write the report files into `opts.out`.
 pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
+    run_with(opts, None)
+}
+
+/// [`run`], with the loop file's controller or a [`CustomController`].
+pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> Result<RunSummary, RunError> {
     // Everything that can be refused is refused before any process starts (docs/method.md §2).
     let scenario = crate::loops::load(&opts.scenario_arg)?;
     if scenario.is_external() && !opts.external_plant {
         return Err(RunError::ExternalModel { scenario: scenario.name.clone() });
     }
-    // The probe controller only checks the tuning; an external plant's first output is not
-    // known before its hello (the session's controller is built from the hello's y0).
-    let y0 = if scenario.is_external() { 0.0 } else { crate::loops::build_plant(&scenario)?.output() };
-    let (probe, warnings) = build_controller(opts.controller, &scenario, y0)?;
-    if probe.wants_plant_state() {
-        return Err(RunError::Config(madrpc::config::ConfigError::new(
-            format!("controller.{}.full_state", opts.controller.as_str()),
-            true,
-            "needs the plant's internal state, which the sample protocol does not carry: use `madrpc sim` for this controller, or set full_state = false",
-        )));
+    if custom.is_none() {
+        // The probe controller only checks the tuning; an external plant's first output is not
+        // known before its hello (the session's controller is built from the hello's y0).
+        let y0 = if scenario.is_external() { 0.0 } else { crate::loops::build_plant(&scenario)?.output() };
+        let (probe, warnings) = build_controller(opts.controller, &scenario, y0)?;
+        if probe.wants_plant_state() {
+            return Err(RunError::Config(madrpc::config::ConfigError::new(
+                format!("controller.{}.full_state", opts.controller.as_str()),
+                true,
+                "needs the plant's internal state, which the sample protocol does not carry: use `madrpc sim` for this controller, or set full_state = false",
+            )));
+        }
+        for w in &warnings {
+            eprintln!("warning: {w}");
+        }
     }
-    for w in &warnings {
-        eprintln!("warning: {w}");
-    }
+    let controller_name = custom.as_ref().map_or(opts.controller.as_str(), |c| c.name);
+    let any_length = custom.as_ref().is_some_and(|c| c.any_length);
     std::fs::create_dir_all(&opts.out)?;
     shared_types::signal::install_termination_handler()?;
     let rt = (opts.cpu.is_some() || opts.fifo.is_some() || opts.mlock).then(|| shared_types::rt::setup(opts.cpu, opts.fifo, opts.mlock));
@@ -241,7 +268,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
     loop {
         let mut alive = || child.as_mut().is_none_or(|c| c.alive());
         let timeout = if sessions == 0 || opts.external_plant { opts.connect_timeout } else { Duration::from_secs(10) };
-        let hello = handshake(&ports, &scenario, opts.controller, opts.wait, previous, pending.take(), timeout, &mut alive)?;
+        let hello = handshake(&ports, &scenario, controller_name, any_length, opts.wait, previous, pending.take(), timeout, &mut alive)?;
         let Some(hello) = hello else {
             if shared_types::signal::termination_requested().is_some() {
                 end = "signal";
@@ -276,7 +303,10 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
         first_hello.get_or_insert(hello);
         session_starts.push(trace.rows.len());
         // A fresh controller per plant run: the new plant starts from its initial state.
-        let (mut controller, _) = build_controller(opts.controller, &scenario, hello.y0)?;
+        let mut controller = match custom.as_mut() {
+            Some(c) => (c.build)(&hello),
+            None => build_controller(opts.controller, &scenario, hello.y0)?.0,
+        };
         let mut alive = || child.as_mut().is_none_or(|c| c.alive());
         let mut session = Session {
             ports: &ports,
@@ -304,6 +334,10 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
                 end = "signal";
                 break;
             }
+            SessionEnd::ControllerDone => {
+                end = "controller_done";
+                break;
+            }
             SessionEnd::NewSession(h) => pending = Some(h),
             SessionEnd::PlantGone => {
                 if let Some(c) = child.as_mut() {
@@ -316,7 +350,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
         }
     }
 
-    if end == "signal" {
+    if end == "signal" || end == "controller_done" {
         if let Some(c) = child.as_mut() {
             c.terminate();
         }

@@ -120,6 +120,9 @@ pub enum SessionEnd {
     NewSession(PlantHello),
     /// The plant went silent (or its process died) and did not come back in time.
     PlantGone,
+    /// The controller has nothing more to do ([`Controller::finished`], the identification
+    /// experiment): the loop stops answering.
+    ControllerDone,
 }
 
 /// What a session works with.
@@ -320,6 +323,9 @@ impl Session<'_> {
             u_last = out.u;
             expected = k + 1;
             last_progress = sent_ns;
+            if self.controller.finished() {
+                return Ok(SessionEnd::ControllerDone);
+            }
         }
     }
 

@@ -1,0 +1,369 @@
+//! `madrpc identify`: a safe open-loop test of the plant over the sample protocol (or a
+//! recorded CSV), the fit, the tuning, an optional closed-loop check on the real plant, and
+//! `DIR/identification.json`, `DIR/identification.png`, `DIR/tuned.toml` (docs/method.md §10).
+
+pub mod figure;
+pub mod tuned_file;
+
+use crate::runtime::{self, CustomController, RunOptions};
+use madrpc::config::LoopSetup;
+use madrpc::control::{Controller, StepInput};
+use madrpc::identify::{self, Experiment, ExperimentConfig, Fit, Record, Signal, TestEnd, TuneOptions, Tuning};
+use madrpc::metrics::{Metrics, Segment};
+use madrpc::ControllerKind;
+use serde_json::json;
+use shared_types::{LoopName, Mode, Scenario, WaitStrategy};
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// Everything `madrpc identify` is told.
+#[derive(Debug, Clone)]
+pub struct IdentifyOptions {
+    /// Built-in scenario name or path of the loop file.
+    pub scenario_arg: String,
+    pub external_plant: bool,
+    pub loop_name: LoopName,
+    pub out: PathBuf,
+    pub mode: Mode,
+    pub ts_wall: Option<Duration>,
+    pub wait: WaitStrategy,
+    pub signal: Signal,
+    /// Test amplitude (default: 10 % of the input range).
+    pub du: Option<f64>,
+    /// Output guard (default: the loop file's `y_min`, `y_max`).
+    pub y_guard: (Option<f64>, Option<f64>),
+    /// Longest test (default: the loop file's `duration`).
+    pub max_duration: Option<f64>,
+    /// Target closed-loop settling time.
+    pub settle: Option<f64>,
+    /// Run the tuned loop on the real plant afterwards.
+    pub verify: bool,
+    /// Fit a recorded experiment instead (`u`, `y` columns) at this sample time.
+    pub from_csv: Option<(PathBuf, f64)>,
+    pub connect_timeout: Duration,
+}
+
+/// What `madrpc identify` found.
+pub struct IdentifySummary {
+    pub out: PathBuf,
+    pub fit: Fit,
+    pub tuning: Tuning,
+    pub predicted: Metrics,
+    pub measured: Option<Metrics>,
+    pub test_end: Option<TestEnd>,
+}
+
+type DynError = Box<dyn std::error::Error>;
+
+fn loop_text(arg: &str) -> Result<(String, String), DynError> {
+    if let Some(t) = plant_process::scenarios::builtin_source(arg) {
+        return Ok((t.to_owned(), format!("builtin `{arg}`")));
+    }
+    Ok((std::fs::read_to_string(arg).map_err(|e| format!("--scenario {arg}: {e}"))?, format!("`{arg}`")))
+}
+
+/// The loop file of the experiment: the loop's plant, limits and `Ts`, no setpoints or events,
+/// long enough for the baseline, the test and the ramp back.
+fn experiment_file(text: &str, samples: usize, ts: f64) -> Result<String, DynError> {
+    let mut t: toml::Table = text.parse()?;
+    t.insert("duration".into(), toml::Value::Float(samples as f64 * ts));
+    t.remove("setpoints");
+    t.remove("events");
+    if let Some(toml::Value::String(n)) = t.get("name").cloned() {
+        t.insert("name".into(), toml::Value::String(format!("{n}-identify")));
+    }
+    Ok(toml::to_string(&t)?)
+}
+
+/// Replay the record through a fresh experiment to learn how the test ended (the experiment
+/// itself ran inside the loop; it is deterministic given its inputs).
+fn replay_end(cfg: ExperimentConfig, rec: &Record) -> Option<TestEnd> {
+    let mut e = Experiment::new(cfg);
+    let mut u_prev = cfg.u_ss;
+    for (k, y) in rec.y.iter().enumerate() {
+        e.step(&StepInput {
+            y: y.is_finite().then_some(*y),
+            r: f64::NAN,
+            u_applied_prev: u_prev,
+            budget: madrpc::sim::DETERMINISTIC_BUDGET,
+        });
+        u_prev = rec.u[k];
+    }
+    e.end()
+}
+
+fn servo(m: &Metrics) -> Vec<(f64, Option<f64>, f64)> {
+    m.segments
+        .iter()
+        .filter_map(|s| match s {
+            Segment::Servo { t_start, t98, os_pct, .. } => Some((*t_start, *t98, *os_pct)),
+            _ => None,
+        })
+        .collect()
+}
+
+fn fmt_opt(v: Option<f64>) -> String {
+    v.map_or("never".into(), |v| format!("{v:.3}"))
+}
+
+/// Run `madrpc identify`.
+pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
+    let (text, origin) = loop_text(&opts.scenario_arg)?;
+    let scenario: Scenario = crate::loops::from_toml_str(&text, &origin)?;
+    std::fs::create_dir_all(&opts.out)?;
+    let ts = scenario.ts;
+    let limits = scenario.limits;
+    let du = opts.du.unwrap_or_else(|| ExperimentConfig::default_du(scenario.u_ss, &limits));
+    if !(du.is_finite() && du != 0.0) {
+        return Err(format!("--du = {du}: must be a finite number != 0").into());
+    }
+    let max_duration = opts.max_duration.unwrap_or(scenario.duration);
+    if !(max_duration > 0.0) {
+        return Err(format!("--max-duration = {max_duration}: must be > 0").into());
+    }
+    let max_samples = (max_duration / ts).round().max(10.0) as usize;
+    let y_min = opts.y_guard.0.or(limits.y_min);
+    let y_max = opts.y_guard.1.or(limits.y_max);
+    let exp_cfg = ExperimentConfig {
+        ts,
+        u_ss: scenario.u_ss,
+        limits,
+        signal: opts.signal,
+        du,
+        y_min,
+        y_max,
+        baseline_samples: 20,
+        max_samples,
+        prbs_hold: 5,
+    };
+
+    // 1. The experiment (or the recorded one).
+    let (record, test_end) = match &opts.from_csv {
+        Some((path, csv_ts)) => {
+            let t = std::fs::read_to_string(path).map_err(|e| format!("--from-csv {}: {e}", path.display()))?;
+            (Record::from_csv(&t, *csv_ts, Some(scenario.u_ss))?, None)
+        }
+        None => {
+            let rate = limits.du_max.unwrap_or(f64::INFINITY).min(-limits.du_min.unwrap_or(f64::NEG_INFINITY));
+            let ramp = if rate.is_finite() && rate > 0.0 { (2.0 * du.abs() / rate).ceil() as usize } else { 1 };
+            let samples = exp_cfg.baseline_samples + max_samples * if opts.signal == Signal::Doublet { 2 } else { 1 } + 2 * ramp + 16;
+            let file = opts.out.join("experiment.toml");
+            std::fs::write(&file, experiment_file(&text, samples, ts)?)?;
+            eprintln!(
+                "identify: {} test of amplitude du = {du} from u_ss = {} on loop `{}` ({}), output guard [{}, {}], at most {max_duration} {}",
+                match opts.signal {
+                    Signal::Step => "step",
+                    Signal::Doublet => "doublet",
+                    Signal::Prbs => "PRBS",
+                },
+                scenario.u_ss,
+                opts.loop_name,
+                opts.mode.as_str(),
+                y_min.map_or("-inf".into(), |v| v.to_string()),
+                y_max.map_or("+inf".into(), |v| v.to_string()),
+                scenario.time_unit
+            );
+            let run_opts = RunOptions {
+                scenario_arg: file.display().to_string(),
+                controller: ControllerKind::Madrpc,
+                mode: opts.mode,
+                ts_wall: opts.ts_wall,
+                wait: opts.wait,
+                out: opts.out.join("experiment"),
+                external_plant: opts.external_plant,
+                loop_name: opts.loop_name.clone(),
+                settings: Default::default(),
+                connect_timeout: opts.connect_timeout,
+                max_restarts: 0,
+                plant_args: Vec::new(),
+                cpu: None,
+                plant_cpu: None,
+                fifo: None,
+                mlock: false,
+            };
+            let mut build = |_: &shared_types::PlantHello| -> Box<dyn Controller> { Box::new(Experiment::new(exp_cfg)) };
+            let s = runtime::run_with(
+                &run_opts,
+                Some(CustomController { name: "identify", build: &mut build, any_length: opts.external_plant }),
+            )?;
+            if s.trace.rows.is_empty() {
+                return Err(format!("the experiment recorded no sample (end: {})", s.end).into());
+            }
+            let rec = Record {
+                ts,
+                u_ss: scenario.u_ss,
+                u: s.trace.rows.iter().map(|r| r.step.u).collect(),
+                y: s.trace.rows.iter().map(|r| r.y).collect(),
+            };
+            let end = replay_end(exp_cfg, &rec);
+            eprintln!(
+                "identify: test ended ({}) after {} samples: {}",
+                s.end,
+                rec.y.len(),
+                match end {
+                    Some(TestEnd::Settled { k }) => format!("response settled at t = {:.4}", k as f64 * ts),
+                    Some(TestEnd::MaxDuration { k }) => format!("maximum duration reached at t = {:.4}", k as f64 * ts),
+                    Some(TestEnd::GuardAbort { k, y }) =>
+                        format!("ABORTED by the output guard at t = {:.4} (y = {y}); input ramped back to u_ss", k as f64 * ts),
+                    None => "before its end (the plant stopped)".into(),
+                }
+            );
+            (rec, end)
+        }
+    };
+
+    // 2. The fit.
+    let fit = identify::fit(&record)?;
+    eprintln!(
+        "identify: {} plant; modified plant b0 = {:.6}, tau = {:.6} (early-response fit, RMS {:.3e}); model {:?}, dead time {}, noise std {:.3e}",
+        if fit.integrating { "integrating" } else { "self-regulating" },
+        fit.modified.b0,
+        fit.modified.tau,
+        fit.modified.rms_residual,
+        fit.model.model,
+        fit.dead_time,
+        fit.noise_std
+    );
+
+    // 3. The tuning, and its prediction on the loop file's own schedule.
+    let setup = LoopSetup { ts, limits, u_ss: scenario.u_ss, y0: fit.y0 };
+    let first_step = scenario.setpoints.iter().map(|s| s.r - fit.y0).find(|d| d.abs() > 0.0);
+    let tuning = identify::tune(&fit, &setup, &TuneOptions { settle: opts.settle, step: first_step, ..Default::default() });
+    let t98 = tuning.predicted.t98.unwrap_or(tuning.settle_target);
+    let note = format!(
+        "Tuned by `madrpc identify` from {}: b0 = {:.4} x the early-response fit, target t98 {:.4} {};\npredicted on a step of {:.4} against the fitted {} model: t98 {}, overshoot {:.2} %.",
+        if opts.from_csv.is_some() { "a recorded experiment" } else { "an open-loop test" },
+        tuning.b0_factor,
+        tuning.settle_target,
+        scenario.time_unit,
+        tuning.step,
+        fit.model.model.name(),
+        fmt_opt(tuning.predicted.t98),
+        tuning.predicted.os_pct
+    );
+    let tuned_text = tuned_file::write(&text, &tuning.madrpc, 5.8 / t98, &note);
+    let tuned_sc = crate::loops::from_toml_str(&tuned_text, "tuned.toml")?;
+    let tuned_path = opts.out.join("tuned.toml");
+    std::fs::write(&tuned_path, &tuned_text)?;
+    let predicted = identify::tune::predict(&fit, &tuned_sc, &tuning.madrpc)?;
+
+    // 4. The figure.
+    figure::draw(&opts.out.join("identification.png"), &scenario, &record, &fit)?;
+
+    // 5. The check on the real plant.
+    let mut measured = None;
+    if opts.verify && opts.from_csv.is_some() && scenario.is_external() {
+        eprintln!(
+            "identify: no closed-loop check: the loop's plant is external (run `madrpc run --external-plant --scenario {}`)",
+            tuned_path.display()
+        );
+    } else if opts.verify {
+        if opts.external_plant {
+            eprintln!("identify: closed-loop check with {}: start the plant again on loop `{}`", tuned_path.display(), opts.loop_name);
+        }
+        let run_opts = RunOptions {
+            scenario_arg: tuned_path.display().to_string(),
+            controller: ControllerKind::Madrpc,
+            mode: opts.mode,
+            ts_wall: opts.ts_wall,
+            wait: opts.wait,
+            out: opts.out.join("verify"),
+            external_plant: opts.external_plant,
+            loop_name: opts.loop_name.clone(),
+            settings: Default::default(),
+            connect_timeout: opts.connect_timeout,
+            max_restarts: 0,
+            plant_args: Vec::new(),
+            cpu: None,
+            plant_cpu: None,
+            fifo: None,
+            mlock: false,
+        };
+        let s = runtime::run(&run_opts)?;
+        measured = Some(s.metrics);
+    }
+
+    let compare: Vec<serde_json::Value> = {
+        let p = servo(&predicted);
+        let m = measured.as_ref().map(servo);
+        p.iter()
+            .enumerate()
+            .map(|(i, (t0, t98, os))| {
+                let mm = m.as_ref().and_then(|m| m.get(i));
+                json!({ "t_start": t0, "predicted_t98": t98, "predicted_os_pct": os,
+                        "measured_t98": mm.map(|x| x.1), "measured_os_pct": mm.map(|x| x.2) })
+            })
+            .collect()
+    };
+    let j = json!({
+        "loop": scenario.name,
+        "source": if opts.from_csv.is_some() { "csv" } else if opts.external_plant { "external_plant" } else { "spawned_plant" },
+        "experiment": {
+            "config": exp_cfg,
+            "end": test_end,
+            "samples": record.y.len(),
+        },
+        "fit": fit,
+        "tuning": {
+            "madrpc": tuning.madrpc,
+            "b0_factor": tuning.b0_factor,
+            "settle_target": tuning.settle_target,
+            "settle_source": tuning.settle_source,
+            "check_step": tuning.step,
+            "predicted_check": tuning.predicted,
+            "input_jitter": tuning.input_jitter,
+            "jitter_limit": tuning.jitter_limit,
+            "rules": tuning.rules,
+            "candidates_tried": tuning.tried.len(),
+            "tried": tuning.tried,
+        },
+        "prediction": predicted,
+        "verification": measured,
+        "servo_predicted_vs_measured": compare,
+    });
+    std::fs::write(opts.out.join("identification.json"), serde_json::to_string_pretty(&j)? + "\n")?;
+    Ok(IdentifySummary { out: opts.out.clone(), fit, tuning, predicted, measured, test_end })
+}
+
+/// The terminal side: run and print the result.
+pub fn main(opts: IdentifyOptions) -> Result<(), DynError> {
+    let s = run(&opts)?;
+    let c = &s.tuning.madrpc;
+    println!(
+        "identified: {} plant, b0 = {:.6}, tau = {:.6} (fit), model {} (dead time {}), noise std {:.3e}",
+        if s.fit.integrating { "integrating" } else { "self-regulating" },
+        s.fit.modified.b0,
+        s.fit.modified.tau,
+        s.fit.model.model.name(),
+        s.fit.dead_time,
+        s.fit.noise_std
+    );
+    println!(
+        "tuning: tau {:.6}, b0 {:.6} ({:.2} x fit), wo {:.4}, p {}, c {}, gamma {}, lambda {:.4e}",
+        c.tau, c.b0, s.tuning.b0_factor, c.wo, c.p, c.c, c.gamma, c.lambda
+    );
+    if !s.tuning.predicted.admissible {
+        println!("warning: no candidate met every rule; the best one found is written (see identification.json, tuning.tried)");
+    }
+    println!("servo segment   predicted t98   OS %   measured t98   OS %");
+    let p = servo(&s.predicted);
+    let m = s.measured.as_ref().map(servo);
+    for (i, (t0, t98, os)) in p.iter().enumerate() {
+        let mm = m.as_ref().and_then(|m| m.get(i));
+        println!(
+            "{t0:>13.3}   {:>13}   {os:>4.2}   {:>12}   {}",
+            fmt_opt(*t98),
+            mm.map_or("-".into(), |x| fmt_opt(x.1)),
+            mm.map_or("-".into(), |x| format!("{:.2}", x.2))
+        );
+    }
+    if let Some(m) = &s.measured {
+        let a = &m.audit;
+        println!(
+            "measured audit: u violation {:.2e}, du violation {:.2e}, guard clamps {}, slack fallbacks {}, warm points {}",
+            a.u_violation_max, a.du_violation_max, a.guard_clamps, a.slack_fallbacks, a.warm_point_uses
+        );
+    }
+    println!("wrote {}/{{tuned.toml, identification.json, identification.png}}", s.out.display());
+    Ok(())
+}
