@@ -55,13 +55,13 @@ pub struct ExperimentConfig {
 }
 
 impl ExperimentConfig {
-    /// The default amplitude: 10 % of the input range, towards the side with more room;
-    /// without magnitude limits 10 % of `|u_ss|`, or 1.
+    /// The default amplitude: 10 % of the input range, upwards when there is room for it
+    /// (else downwards); without magnitude limits 10 % of `|u_ss|`, or 1.
     pub fn default_du(u_ss: f64, limits: &Limits) -> f64 {
         match (limits.u_min, limits.u_max) {
             (Some(lo), Some(hi)) => {
                 let a = 0.1 * (hi - lo);
-                if hi - u_ss >= u_ss - lo {
+                if hi - u_ss >= a || hi - u_ss >= u_ss - lo {
                     a.min(hi - u_ss)
                 } else {
                     -a.min(u_ss - lo)
@@ -116,6 +116,8 @@ pub struct Experiment {
     ys: Vec<f64>,
     lfsr: u8,
     bit: bool,
+    level_steady: usize,
+    slope_steady: usize,
 }
 
 impl Experiment {
@@ -131,6 +133,8 @@ impl Experiment {
             ys: Vec::with_capacity(cfg.baseline_samples + cfg.max_samples + 64),
             lfsr: 0x5a,
             bit: true,
+            level_steady: 0,
+            slope_steady: 0,
         }
     }
 
@@ -158,40 +162,48 @@ impl Experiment {
         raw.max(l.u_min.unwrap_or(f64::NEG_INFINITY)).min(l.u_max.unwrap_or(f64::INFINITY))
     }
 
-    /// Whether the response of the current phase has settled: after at least 20 samples since
-    /// the phase's first clear response, either the level changed by less than 1 % of the
-    /// phase's largest deviation over the last quarter of the phase (self-regulating), or the
-    /// slopes over three consecutive windows of that length agree within 2 % (integrating).
-    fn settled(&self, from: usize) -> bool {
+    /// Whether the response of the current phase has settled. After at least 24 samples since
+    /// the phase's first clear response (5 % of its largest deviation), with `w` = a quarter of
+    /// them and `m0, m1, m2, m3` the means of the last four windows of `w` samples (newest
+    /// first), and `e = 1 % of the largest deviation + 3 sigma/sqrt(w)` (sigma: the noise of the
+    /// baseline): the level is steady when `|m0 - m1| <= e` (self-regulating), the slope when
+    /// the three differences `m0 - m1`, `m1 - m2`, `m2 - m3` agree within `2 % + e` and are
+    /// clearly non-zero (integrating). The test ends when the level has been steady for 5
+    /// samples in a row, or the slope for a third of the response so far (an inflection point
+    /// passes quickly, an integrator's ramp does not).
+    fn settled(&self, from: usize) -> (bool, bool, usize) {
         let ys = &self.ys[from.min(self.ys.len())..];
         if ys.is_empty() {
-            return false;
+            return (false, false, 0);
         }
-        let y_ref = self.ys[..self.test_start.min(self.ys.len())].iter().copied().rfind(|v| v.is_finite()).unwrap_or(ys[0]);
-        // Held-over NaN samples count as the reference (no allocation: this runs every sample).
+        let base = &self.ys[..self.test_start.min(self.ys.len())];
+        let nb = base.iter().filter(|v| v.is_finite()).count();
+        let y_ref = if nb > 0 { base.iter().filter(|v| v.is_finite()).sum::<f64>() / nb as f64 } else { ys[0] };
+        let sigma = if nb >= 5 {
+            (base.iter().filter(|v| v.is_finite()).map(|v| (v - y_ref).powi(2)).sum::<f64>() / (nb - 1) as f64).sqrt()
+        } else {
+            0.0
+        };
+        // Missing samples count as the reference (no allocation: this runs every sample).
         let dev = |i: usize| if ys[i].is_finite() { ys[i] - y_ref } else { 0.0 };
         let big = (0..ys.len()).fold(0.0f64, |m, i| m.max(dev(i).abs()));
-        if !(big > 0.0) {
-            return false;
+        if !(big > 6.0 * sigma) {
+            return (false, false, 0);
         }
-        let Some(first) = (0..ys.len()).position(|i| dev(i).abs() > 0.05 * big) else { return false };
+        let Some(first) = (0..ys.len()).position(|i| dev(i).abs() > 0.05 * big) else { return (false, false, 0) };
         let n = ys.len();
         let len = n - first;
         if len < 24 {
-            return false;
+            return (false, false, len);
         }
-        let w = (len / 4).max(6);
-        let (lo, hi) = (n - w..n).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), i| (a.min(dev(i)), b.max(dev(i))));
-        if hi - lo <= 0.01 * big {
-            return true;
-        }
-        if len >= 3 * w + 6 {
-            let slope = |i: usize| (dev(n - 1 - i * w) - dev(n - 1 - (i + 1) * w)) / w as f64;
-            let (s0, s1, s2) = (slope(0), slope(1), slope(2));
-            let agree = |a: f64, b: f64| (a - b).abs() <= 0.02 * a.abs().max(b.abs());
-            return s0.abs() * w as f64 > 0.05 * big && agree(s0, s1) && agree(s1, s2);
-        }
-        false
+        let w = len / 4;
+        let mean = |j: usize| (n - (j + 1) * w..n - j * w).map(dev).sum::<f64>() / w as f64;
+        let e = 0.01 * big + 3.0 * sigma / (w as f64).sqrt();
+        let (m0, m1, m2, m3) = (mean(0), mean(1), mean(2), mean(3));
+        let level = (m0 - m1).abs() <= e;
+        let (s0, s1, s2) = (m0 - m1, m1 - m2, m2 - m3);
+        let agree = |a: f64, b: f64| (a - b).abs() <= 0.02 * a.abs().max(b.abs()) + e;
+        (level, s0.abs() > 0.05 * big && agree(s0, s1) && agree(s1, s2), len)
     }
 
     fn guard_violated(&self, y: f64) -> bool {
@@ -235,7 +247,12 @@ impl Controller for Experiment {
                     self.bit = b == 1;
                 }
                 let long_enough = elapsed >= self.cfg.max_samples / if self.cfg.signal == Signal::Doublet { 2 } else { 1 };
-                let settled = self.cfg.signal != Signal::Prbs && self.ys.len() == self.k && self.settled(self.test_start);
+                let from = if self.phase == Phase::Reverse { self.reverse_start } else { self.test_start };
+                let (level, slope, len) =
+                    if self.cfg.signal != Signal::Prbs && self.ys.len() == self.k { self.settled(from) } else { (false, false, 0) };
+                self.level_steady = if level { self.level_steady + 1 } else { 0 };
+                self.slope_steady = if slope { self.slope_steady + 1 } else { 0 };
+                let settled = self.level_steady >= 5 || (len > 0 && self.slope_steady >= (len / 3).max(8));
                 if long_enough || settled {
                     if self.cfg.signal == Signal::Doublet {
                         self.phase = Phase::Reverse;
