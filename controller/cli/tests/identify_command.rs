@@ -1,0 +1,126 @@
+//! `madrpc identify` over the sample protocol: a spawned built-in plant (identify, then the
+//! tuned loop on the real plant), an external plant in lockstep (the same fit as in process),
+//! and the same experiment fitted from its recorded CSV. Real processes, real iceoryx2
+//! services; serialised with the other two-process tests.
+
+use madrpc::control::Controller;
+use madrpc::identify::{self, experiment, Experiment, ExperimentConfig, Signal};
+use serde_json::Value;
+use shared_types::clock::mono_ns;
+use shared_types::testing::{process_test_lock as serial, wait_exit};
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+fn tmp(tag: &str) -> (PathBuf, String) {
+    let dir = std::env::temp_dir().join(format!("madrpc-identify-{tag}-{}-{}", std::process::id(), mono_ns()));
+    (dir, format!("id-{tag}-{}-{}", std::process::id(), mono_ns() % 1_000_000_000))
+}
+
+fn identify(args: &[&str], dir: &PathBuf) -> (String, Value) {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_madrpc"))
+        .arg("identify")
+        .args(args)
+        .arg("--out")
+        .arg(dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (code, out, err) = wait_exit(&mut c, Duration::from_secs(300));
+    assert_eq!(code, 0, "madrpc identify: {out}\n{err}");
+    let j: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("identification.json")).unwrap()).unwrap();
+    (out, j)
+}
+
+/// For the DC motor (spawned as in `madrpc run`): the identified `b0`, `tau` equal the plant's
+/// `K/T`, `T` within 1 %, the tuned loop run on the real plant keeps its limits, is offset-free
+/// and settles within the predicted time ± 25 %.
+#[test]
+fn dc_motor_identify_then_run_settles_as_predicted() {
+    let _s = serial();
+    let (dir, lp) = tmp("dc");
+    let (_, j) = identify(&["--scenario", "dcmotor", "--loop", &lp], &dir);
+    let b0 = j["fit"]["modified"]["b0"].as_f64().unwrap();
+    let tau = j["fit"]["modified"]["tau"].as_f64().unwrap();
+    assert!((b0 / (2.5 / 0.9) - 1.0).abs() < 0.01 && (tau / 0.9 - 1.0).abs() < 0.01, "b0 {b0} tau {tau}");
+    assert_eq!(j["fit"]["integrating"], true);
+    let v = &j["verification"];
+    assert_eq!(v["audit"]["u_violation_max"].as_f64(), Some(0.0));
+    assert!(v["audit"]["du_violation_max"].as_f64().unwrap() <= 1e-9);
+    assert_eq!(v["audit"]["slack_fallbacks"].as_u64(), Some(0));
+    let cmp = j["servo_predicted_vs_measured"].as_array().unwrap();
+    assert_eq!(cmp.len(), 3);
+    for c in cmp {
+        let (p, m) = (c["predicted_t98"].as_f64().unwrap(), c["measured_t98"].as_f64().unwrap());
+        assert!((m - p).abs() <= 0.25 * p, "t98 predicted {p}, measured {m}");
+        assert!(c["measured_os_pct"].as_f64().unwrap() <= 5.0);
+    }
+    let trace = std::fs::read_to_string(dir.join("verify/trace.csv")).unwrap();
+    let last: Vec<f64> = trace.lines().last().unwrap().split(',').take(3).map(|v| v.parse().unwrap()).collect();
+    assert!((last[2] - last[1]).abs() <= 0.01 * 15.0, "offset at the end: y {} r {}", last[2], last[1]);
+    // tuned.toml is a loop file `madrpc run` accepts, with the old comments kept.
+    let tuned = std::fs::read_to_string(dir.join("tuned.toml")).unwrap();
+    assert!(tuned.contains("# DC motor, nominal plant") && tuned.contains("[controller.pid]"));
+    madrpc_cli::loops::load(dir.join("tuned.toml").to_str().unwrap()).unwrap();
+    assert!(dir.join("identification.png").is_file());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// An external plant (here `plant-process` started by hand) identified over the protocol in
+/// lockstep gives the same fit as the experiment run in process; and the recorded experiment
+/// (`experiment/trace.csv`) fitted with `--from-csv` gives it again.
+#[test]
+fn external_plant_in_lockstep_gives_the_in_process_fit() {
+    let _s = serial();
+    let (dir, lp) = tmp("ext");
+    let mut plant = Command::new(madrpc_cli::runtime::supervisor::plant_executable())
+        .args(["--scenario", "gf", "--loop", &lp, "--mode", "lockstep"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let (_, j) = identify(&["--scenario", "gf", "--external-plant", "--loop", &lp, "--no-verify", "--max-duration", "25"], &dir);
+    let _ = plant.kill();
+    let _ = plant.wait();
+
+    // The same experiment in process.
+    let sc = madrpc_cli::loops::builtin("gf").unwrap();
+    let mut p = madrpc_cli::loops::build_plant(&sc).unwrap();
+    let cfg = ExperimentConfig {
+        ts: sc.ts,
+        u_ss: sc.u_ss,
+        limits: sc.limits,
+        signal: Signal::Step,
+        du: ExperimentConfig::default_du(sc.u_ss, &sc.limits),
+        y_min: sc.limits.y_min,
+        y_max: sc.limits.y_max,
+        baseline_samples: 20,
+        max_samples: 250,
+        prbs_hold: 5,
+    };
+    let mut e = Experiment::new(cfg);
+    let rec = experiment::run_in_process(p.as_mut(), &mut e, 1000);
+    assert!(e.finished());
+    let f = identify::fit(&rec).unwrap();
+    assert_eq!(j["experiment"]["samples"].as_u64(), Some(rec.y.len() as u64));
+    let same = |a: f64, b: f64| (a - b).abs() <= 1e-9 * a.abs().max(b.abs()).max(1e-12);
+    let jb0 = j["fit"]["modified"]["b0"].as_f64().unwrap();
+    let jtau = j["fit"]["modified"]["tau"].as_f64().unwrap();
+    assert!(
+        same(jb0, f.modified.b0) && same(jtau, f.modified.tau),
+        "protocol {jb0}, {jtau}; in process {}, {}",
+        f.modified.b0,
+        f.modified.tau
+    );
+    assert_eq!(j["fit"]["model"]["delay_samples"].as_u64(), Some(f.model.delay_samples as u64));
+
+    // From the recorded CSV.
+    let dir2 = dir.join("csv");
+    let csv = dir.join("experiment/trace.csv");
+    let (_, j2) = identify(&["--scenario", "gf", "--from-csv", csv.to_str().unwrap(), "--ts", "0.1", "--no-verify"], &dir2);
+    assert!(same(j2["fit"]["modified"]["b0"].as_f64().unwrap(), jb0));
+    assert!(same(j2["fit"]["modified"]["tau"].as_f64().unwrap(), jtau));
+    assert_eq!(j2["tuning"]["madrpc"], j["tuning"]["madrpc"]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
