@@ -124,3 +124,64 @@ fn external_plant_in_lockstep_gives_the_in_process_fit() {
     assert_eq!(j2["tuning"]["madrpc"], j["tuning"]["madrpc"]);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The plant the team had not seen: the non-linear two-tank level system in Python
+/// (`plant-process/python/two_tank_plant.py`, measurement noise 0.02 cm), identified and checked
+/// over the protocol in lockstep. The tuning it writes tracks every setpoint step with
+/// overshoot <= 5 %, settles, keeps the limits and never leaves the optimal path. Skipped
+/// (except in CI) without Python's venv, as the other Python-plant tests.
+#[test]
+fn two_tank_python_plant_is_identified_and_tuned() {
+    let _s = serial();
+    let venv_ok = Command::new("python3").args(["-c", "import venv, ensurepip"]).stdout(Stdio::null()).stderr(Stdio::null()).status();
+    if !matches!(venv_ok, Ok(s) if s.success()) {
+        assert!(std::env::var_os("CI").is_none(), "CI must provide python3 with venv for the Python plant tests");
+        eprintln!("SKIPPED: python3 with venv is unavailable on this machine");
+        return;
+    }
+    let here = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../plant-process/python");
+    let out = Command::new("bash").arg(here.join("setup_venv.sh")).stderr(Stdio::inherit()).output().unwrap();
+    assert!(out.status.success(), "setup_venv.sh failed");
+    let py = PathBuf::from(String::from_utf8(out.stdout).unwrap().lines().last().unwrap().trim());
+    let (dir, lp) = tmp("tank");
+    let loop_file = here.join("two_tank.toml");
+    let spawn = |seed: &str| {
+        Command::new(&py)
+            .arg(here.join("two_tank_plant.py"))
+            .args(["--scenario", loop_file.to_str().unwrap(), "--loop", &lp, "--mode", "lockstep", "--give-up", "2s"])
+            .args(["--noise", "0.02", "--seed", seed, "--start-timeout", "60s"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap()
+    };
+    // One plant process per session: the test, then the check run.
+    let mut first = spawn("1");
+    let mut c = Command::new(env!("CARGO_BIN_EXE_madrpc"))
+        .args(["identify", "--scenario", loop_file.to_str().unwrap(), "--external-plant", "--loop", &lp, "--out"])
+        .arg(&dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let _ = wait_exit(&mut first, Duration::from_secs(120));
+    let mut second = spawn("1");
+    let (code, out, err) = wait_exit(&mut c, Duration::from_secs(300));
+    let _ = wait_exit(&mut second, Duration::from_secs(30));
+    assert_eq!(code, 0, "madrpc identify: {out}\n{err}");
+    let j: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("identification.json")).unwrap()).unwrap();
+    assert_eq!(j["fit"]["integrating"], false);
+    assert!(j["fit"]["noise_std"].as_f64().unwrap() > 0.01 && j["fit"]["noise_std"].as_f64().unwrap() < 0.03);
+    let v = &j["verification"];
+    assert_eq!(v["audit"]["u_violation_max"].as_f64(), Some(0.0));
+    assert!(v["audit"]["du_violation_max"].as_f64().unwrap() <= 1e-9);
+    assert_eq!(v["audit"]["slack_fallbacks"].as_u64(), Some(0));
+    assert_eq!(v["audit"]["warm_point_uses"].as_u64(), Some(0));
+    let cmp = j["servo_predicted_vs_measured"].as_array().unwrap();
+    assert_eq!(cmp.len(), 3);
+    for s in cmp {
+        assert!(s["measured_t98"].as_f64().is_some(), "a step never settles: {s}");
+        assert!(s["measured_os_pct"].as_f64().unwrap() <= 5.0, "overshoot: {s}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

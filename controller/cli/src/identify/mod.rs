@@ -342,6 +342,11 @@ pub fn main(opts: IdentifyOptions) -> Result<(), DynError> {
         "tuning: tau {:.6}, b0 {:.6} ({:.2} x fit), wo {:.4}, p {}, c {}, gamma {}, lambda {:.4e}",
         c.tau, c.b0, s.tuning.b0_factor, c.wo, c.p, c.c, c.gamma, c.lambda
     );
+    if let Some(TestEnd::GuardAbort { y, .. }) = s.test_end {
+        println!(
+            "warning: the test was aborted by the output guard (y = {y}): the fit uses the partial response; repeat with a smaller --du"
+        );
+    }
     if !s.tuning.predicted.admissible {
         println!("warning: no candidate met every rule; the best one found is written (see identification.json, tuning.tried)");
     }
