@@ -130,7 +130,6 @@ fn tuned_loop_works(
     let first_step = sc.setpoints.first().map(|s| s.r - plant.output());
     let setup = LoopSetup { ts: sc.ts, limits: sc.limits, u_ss: sc.u_ss, y0: f.y0 };
     let t = tune(f, &setup, &TuneOptions { step: first_step, ..Default::default() });
-    eprintln!("{name}: fit {:?}\n tuning {:?} factor {} target {} predicted {:?}", f, t.madrpc, t.b0_factor, t.settle_target, t.predicted);
     for tr in &t.tried {
         eprintln!(
             "  tau {:.3} f {:5.2} wo {:6.3} g/l {:9.3e}: t98 {:?} os {:.2} tv {:.3} swing {:.3} nonopt {} off {:.3} robust {} adm {}",
@@ -161,16 +160,25 @@ fn tuned_loop_works(
     let mut c = crate::Madrpc::new(t.madrpc.clone(), LoopSetup { y0: plant.output(), ..setup }).unwrap();
     let trace = crate::sim::run_with(&cfg_sc, plant, &mut c).unwrap();
     let m = metrics::compute(&cfg_sc, "madrpc", &trace);
-    eprintln!("{name}: measured {:?}\n predicted {:?}", m, predicted);
     assert!(m.audit.u_violation_max <= 1e-9 && m.audit.du_violation_max <= 1e-9 && m.audit.guard_clamps == 0, "{name}: {:?}", m.audit);
     let last = trace.rows.last().unwrap();
     let scale = sc.setpoints.iter().map(|s| s.r.abs()).fold(0.0, f64::max).max(1e-9);
     assert!((last.y - last.r).abs() <= 0.01 * scale, "{name}: offset {} at the end", last.y - last.r);
-    for s in m.segments.iter().filter(|s| matches!(s, Segment::Servo { .. })).take(servo_checked) {
-        if let Segment::Servo { t98, os_pct, .. } = s {
-            assert!(t98.is_some(), "{name}: a servo segment never settles: {s:?}");
-            assert!(*os_pct <= 5.0, "{name}: overshoot {os_pct}");
-        }
+    let servo = |m: &crate::metrics::Metrics| -> Vec<(Option<f64>, f64)> {
+        m.segments
+            .iter()
+            .filter_map(|s| match s {
+                Segment::Servo { t98, os_pct, .. } => Some((*t98, *os_pct)),
+                _ => None,
+            })
+            .collect()
+    };
+    for ((t98, os_pct), (p98, _)) in servo(&m).into_iter().zip(servo(&predicted)).take(servo_checked) {
+        let t98 = t98.unwrap_or_else(|| panic!("{name}: a servo segment never settles"));
+        assert!(os_pct <= 5.0, "{name}: overshoot {os_pct}");
+        // Settles within the predicted time ± 25 % (the criterion), one sample of slack.
+        let p98 = p98.unwrap();
+        assert!((t98 - p98).abs() <= 0.25 * p98 + sc.ts, "{name}: t98 {t98}, predicted {p98}");
     }
     (t, predicted, m)
 }

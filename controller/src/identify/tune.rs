@@ -134,11 +134,8 @@ pub fn perturbations(m: &FittedModel) -> [FittedModel; 2] {
 pub fn check(fit: &Fit, setup: &LoopSetup, cfg: &MadrpcConfig, step: f64, duration: f64, os_max_pct: f64) -> Option<Check> {
     let mut c = check_model(&fit.model, setup, cfg, step, duration, os_max_pct)?;
     if c.admissible {
-        for (i, m) in perturbations(&fit.model).iter().enumerate() {
+        for m in perturbations(&fit.model).iter() {
             let p = check_model(m, setup, cfg, step, duration * 1.5, os_max_pct)?;
-            if std::env::var_os("MADRPC_IDENTIFY_DEBUG").is_some() {
-                eprintln!("    perturbation {i}: t98 {:?} os {:.2} nonopt {} off {:.3}", p.t98, p.os_pct, p.non_optimal, p.offset_pct);
-            }
             if !(p.t98.is_some() && p.os_pct <= 3.0 * os_max_pct && p.non_optimal == 0 && p.offset_pct <= 0.5) {
                 c.admissible = false;
                 c.robust = false;
