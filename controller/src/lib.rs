@@ -48,7 +48,6 @@ pub mod comparison;
 pub mod config;
 pub mod control;
 pub mod factory;
-#[allow(missing_docs)] // documented in the next commit
 pub mod identify;
 pub mod madrpc;
 pub mod metrics;

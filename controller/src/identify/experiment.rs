@@ -37,14 +37,24 @@ impl std::str::FromStr for Signal {
 /// What the experiment is told.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct ExperimentConfig {
+    /// Sample time `Ts` of the loop (its time unit); copied into the [`super::Record`].
     pub ts: f64,
+    /// The steady input the plant rests under (input units): held during the baseline, the
+    /// centre of the test signal, and where the input returns to at the end.
     pub u_ss: f64,
+    /// The loop's input limits: every applied input stays within the magnitude limits
+    /// `[u_min, u_max]` and moves by at most `du_max` (at least `du_min`) per sample.
     pub limits: Limits,
+    /// Which test signal to play.
     pub signal: Signal,
-    /// Amplitude of the test (signed); the target `u_ss + du` is clamped to the magnitude limits.
+    /// Amplitude of the test (signed, input units); the target `u_ss + du` is clamped to the
+    /// magnitude limits. Default: [`ExperimentConfig::default_du`].
     pub du: f64,
-    /// The output guard: leaving `[y_min, y_max]` aborts the test.
+    /// Lower bound of the output guard (output units; `None`: no lower bound): an output below
+    /// it aborts the test and starts the return ramp.
     pub y_min: Option<f64>,
+    /// Upper bound of the output guard (output units; `None`: no upper bound): an output above
+    /// it aborts the test and starts the return ramp.
     pub y_max: Option<f64>,
     /// Samples at rest before the test (the noise estimate and the operating point).
     pub baseline_samples: usize,
@@ -84,11 +94,17 @@ impl ExperimentConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Phase {
+    /// At rest under `u_ss` for [`ExperimentConfig::baseline_samples`] samples: the operating
+    /// point `y0` and the noise estimate.
     Baseline,
+    /// The test signal (a step, the first half of a doublet, or the PRBS) until the response
+    /// settles or [`ExperimentConfig::max_samples`] pass.
     Test,
     /// The second half of a doublet.
     Reverse,
+    /// Ramping the input back to `u_ss` at the rate limit, after the test or on a guard abort.
     Returning,
+    /// Back at `u_ss`: the experiment reports `finished()` and the loop stops.
     Done,
 }
 
@@ -96,12 +112,24 @@ pub enum Phase {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 #[serde(tag = "reason", rename_all = "snake_case")]
 pub enum TestEnd {
-    /// The response settled (level or slope steady) at this sample.
-    Settled { k: usize },
+    /// The response settled (level or slope steady) at this sample; for a doublet, its second
+    /// half ended here.
+    Settled {
+        /// Sample index, counted from the experiment's first sample.
+        k: usize,
+    },
     /// The maximum duration was reached.
-    MaxDuration { k: usize },
+    MaxDuration {
+        /// Sample index, counted from the experiment's first sample.
+        k: usize,
+    },
     /// The output left the guard band at sample `k` with value `y`.
-    GuardAbort { k: usize, y: f64 },
+    GuardAbort {
+        /// Sample index of the measurement outside the guard, from the experiment's first sample.
+        k: usize,
+        /// That measurement (output units).
+        y: f64,
+    },
 }
 
 /// The experiment controller.
@@ -121,6 +149,7 @@ pub struct Experiment {
 }
 
 impl Experiment {
+    /// An experiment about to start its baseline at sample 0.
     pub fn new(cfg: ExperimentConfig) -> Experiment {
         Experiment {
             cfg,
@@ -138,6 +167,7 @@ impl Experiment {
         }
     }
 
+    /// The phase the experiment is in (after the last [`Controller::step`]).
     pub fn phase(&self) -> Phase {
         self.phase
     }
@@ -145,6 +175,7 @@ impl Experiment {
     pub fn end(&self) -> Option<TestEnd> {
         self.end
     }
+    /// What the experiment was told.
     pub fn config(&self) -> &ExperimentConfig {
         &self.cfg
     }

@@ -10,7 +10,11 @@ use serde::Serialize;
 /// The modified plant fitted over the early response.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ModifiedFit {
+    /// The fitted `b0` of `b0 / (s (tau s + 1))` (output units per input unit per time unit
+    /// squared), solved in closed form for each `tau`. For a self-regulating plant a lower
+    /// bound of the `b0` the controller needs (docs/method.md §9.4).
     pub b0: f64,
+    /// The fitted lag `tau` (time units), by a logarithmic grid and golden section.
     pub tau: f64,
     /// Last sample (inclusive) of the fit window.
     pub window_end: usize,
@@ -25,15 +29,20 @@ pub struct ModifiedFit {
 /// One candidate of the richer model with its fit over the whole response.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Candidate {
+    /// The best model of its family (FOPDT, SOPDT or IPDT), with its dead time.
     pub model: FittedModel,
+    /// RMS of the residual `dy - model response` over the valid samples of the whole record
+    /// (output units).
     pub rms_residual: f64,
 }
 
 /// Everything the fit found.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Fit {
-    /// Operating point: the output at rest (mean of the samples before the test) and `u_ss`.
+    /// Operating point: the output at rest (mean of the samples before the test; the first
+    /// finite output without them), output units. The fit is in deviations `y - y0`.
     pub y0: f64,
+    /// The record's steady input (input units): the other half of the operating point.
     pub u_ss: f64,
     /// First sample whose input differs from `u_ss` (the start of the test).
     pub test_start: usize,
@@ -41,10 +50,16 @@ pub struct Fit {
     pub du_max: f64,
     /// Largest output deviation.
     pub dy_max: f64,
+    /// Whether the plant integrates: IPDT fits at least as well as the better self-regulating
+    /// family (5 % margin on the squared error), or that family's lag is more than 5 times
+    /// the record. Decides the fit window of [`Fit::modified`] and the tuning's `b0` factors.
     pub integrating: bool,
+    /// The modified plant `(b0, tau)` fitted over the early response (whole record when
+    /// integrating): the controller's model.
     pub modified: ModifiedFit,
     /// The model the tuning is checked against (the best richer candidate).
     pub model: FittedModel,
+    /// RMS of the residual of [`Fit::model`] over the whole record (output units).
     pub model_rms_residual: f64,
     /// Every richer candidate, best first.
     pub candidates: Vec<Candidate>,

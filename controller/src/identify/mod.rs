@@ -1,7 +1,7 @@
 //! Identification and tuning (docs/method.md §10): an open-loop experiment that respects the
 //! loop's limits and an output guard ([`experiment`]), a fit of the modified plant and of a
-//! richer low-order model with dead time ([`fit`]), and a MADRPC tuning chosen by stated rules
-//! and checked in closed-loop simulation against the fitted model ([`tune`]).
+//! richer low-order model with dead time ([`mod@fit`]), and a MADRPC tuning chosen by stated rules
+//! and checked in closed-loop simulation against the fitted model ([`mod@tune`]).
 //!
 //! Deterministic and transport-free: the experiment is a [`crate::Controller`], so the same
 //! code runs in process ([`experiment::run_in_process`]) and over the sample protocol
@@ -20,10 +20,16 @@ pub use tune::{tune, Check, TuneOptions, Tuning};
 /// Errors of the identification.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum IdentifyError {
+    /// The record is unusable: a bad sample time, `u` and `y` of different lengths, fewer than
+    /// 10 samples or finite outputs, a non-finite input, or a CSV that cannot be read (the
+    /// message says which).
     #[error("record: {0}")]
     Record(String),
+    /// Every input equals `u_ss`: there is no test in the record, so no response to fit.
     #[error("the input never leaves u_ss: nothing to identify")]
     NoExcitation,
+    /// The output never deviates from its value at rest `y0`: no response to fit (the plant
+    /// is not connected, or the test amplitude `du` is too small to show).
     #[error("the output never moves: nothing to identify (is the plant connected, is du large enough?)")]
     NoResponse,
 }
@@ -32,14 +38,23 @@ pub enum IdentifyError {
 /// (NaN where a sample was missing); the plant at rest under `u_ss` before the first sample.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Record {
+    /// Sample time `Ts` (the loop's time unit), finite and > 0.
     pub ts: f64,
+    /// The steady input the plant rests under before the test (input units); the fit works in
+    /// deviations `u - u_ss`, and the test starts at the first input that differs from it.
     pub u_ss: f64,
+    /// The *applied* input of each sample (input units; after the limits, so rate-limited ramps
+    /// and the return ramp are part of the record). Every value must be finite.
     pub u: Vec<f64>,
+    /// The measured output of each sample (output units), as long as `u`; NaN where the sample
+    /// was lost.
     pub y: Vec<f64>,
 }
 
 impl Record {
-    pub fn validate(&self) -> Result<(), IdentifyError> {
+    /// Check that the record can be fitted: `ts` finite and > 0, as many outputs as inputs, at
+    /// least 10 samples with at least 10 finite outputs, and every input finite.
+    pub(crate) fn validate(&self) -> Result<(), IdentifyError> {
         if !(self.ts > 0.0 && self.ts.is_finite()) {
             return Err(IdentifyError::Record(format!("ts = {}: must be a finite number > 0", self.ts)));
         }

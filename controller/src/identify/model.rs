@@ -12,19 +12,47 @@ use shared_types::{Plant, PlantError, PlantEvent};
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum ModelKind {
     /// The modified plant `b0 / (s (tau s + 1))` (docs/method.md §3), i.e. `K = b0 tau`.
-    Modified { b0: f64, tau: f64 },
+    Modified {
+        /// The critical gain `b0` (output units per input unit per time unit squared): the
+        /// initial acceleration of the step response per unit input; its sign is the plant's.
+        b0: f64,
+        /// The lag `tau` (time units).
+        tau: f64,
+    },
     /// `K e^{-L s} / (T s + 1)`.
-    Fopdt { k: f64, t1: f64 },
+    Fopdt {
+        /// Static gain `K` (output units per input unit).
+        k: f64,
+        /// Time constant `T` (time units).
+        t1: f64,
+    },
     /// `K (1 + z s) e^{-L s} / ((T1 s + 1)(T2 s + 1))`: a lead or, with `z < 0`, the inverse
     /// response of a non-minimum-phase plant.
-    Sopdt { k: f64, t1: f64, t2: f64, z: f64 },
+    Sopdt {
+        /// Static gain `K` (output units per input unit).
+        k: f64,
+        /// The slower time constant `T1` (time units).
+        t1: f64,
+        /// The faster time constant `T2` (time units); the fit keeps `0 < T2 <= T1`.
+        t2: f64,
+        /// Time constant `z` of the zero (time units): `z > 0` a lead, `z < 0` an inverse
+        /// response, `0` none.
+        z: f64,
+    },
     /// `K e^{-L s} / (s (T s + 1))`: integrating, `b0 = K/T`, `tau = T`.
-    Ipdt { k: f64, t1: f64 },
+    Ipdt {
+        /// Velocity gain `K`: the final slope of the step response per unit input (output
+        /// units per input unit per time unit).
+        k: f64,
+        /// Time constant `T` (time units).
+        t1: f64,
+    },
 }
 
 /// A model with its dead time (a whole number of samples) at the sample time it was fitted at.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct FittedModel {
+    /// The model without its dead time, in deviation variables.
     pub model: ModelKind,
     /// Dead time in samples.
     pub delay_samples: usize,

@@ -36,6 +36,8 @@ impl Default for TuneOptions {
 pub struct Check {
     /// Settling time to 2 % (`None`: never settled in the simulated window).
     pub t98: Option<f64>,
+    /// Overshoot beyond the new setpoint, in % of the step (docs/method.md §8); admissible
+    /// up to [`TuneOptions::os_max_pct`].
     pub os_pct: f64,
     /// Total variation of the input over the step.
     pub tv: f64,
@@ -43,42 +45,65 @@ pub struct Check {
     pub u_swing: f64,
     /// Steps that did not end on the `optimal` path (slack fallback, warm point, hold).
     pub non_optimal: usize,
+    /// Steps whose final guard clamped `u` by more than 1e-9 (a defect signal; must be 0).
     pub guard_clamps: usize,
+    /// Largest amount by which the output left the loop's `[y_min, y_max]` (output units; the
+    /// output limits are soft): admissible up to 0.1 % of the step.
     pub y_violation_max: f64,
     /// Final offset `|y - r|` at the end of the window, in % of the step.
     pub offset_pct: f64,
     /// Whether the loop also survived the perturbed models ([`perturbations`]).
     pub robust: bool,
+    /// Whether the candidate passes every rule of docs/method.md §10.3: it settles, overshoot
+    /// within the limit, only optimal QP steps, no guard clamp, the input limits kept, the
+    /// output-limit violation and the final offset small, bounded input activity, and (from
+    /// [`check`]) robust.
     pub admissible: bool,
 }
 
 /// One tried candidate.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Tried {
+    /// The candidate's `tau` (time units): the early-response fit, or the fitted model's lag.
     pub tau: f64,
+    /// The candidate's `b0` divided by the early-response fit's [`super::fit::ModifiedFit::b0`].
     pub b0_factor: f64,
+    /// The candidate's observer bandwidth `wo` (rad per time unit), from `(2 pi/Ts)/{10, 6, 20, 40}`.
     pub wo: f64,
+    /// The candidate's `gamma/lambda` (`gamma = 1`): `rho (du/dy)^2` with the test's largest
+    /// deviations, the only ratio of the two weights that matters (docs/method.md §9.6).
     pub gamma_over_lambda: f64,
+    /// Its simulated closed loop on the check step.
     pub check: Check,
 }
 
 /// The chosen tuning and how it was chosen.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Tuning {
+    /// The chosen MADRPC tuning, complete (`tau`, `b0`, `wo`, `p`, `c`, `gamma`, `lambda`,
+    /// `eps1`, `eps2`, `max_iter`, default backend): what `madrpc identify` writes to `tuned.toml`.
     pub madrpc: MadrpcConfig,
     /// `b0` divided by the early-response fit.
     pub b0_factor: f64,
+    /// Target closed-loop settling time to 2 % (time units): [`TuneOptions::settle`], or by
+    /// default `2 (lag + dead time)` of the fitted model, at least `10 Ts`. Sets `p`, `c`, the
+    /// lowest `wo` and the simulated window (`4 x` the target).
     pub settle_target: f64,
     /// Whether the target came from `--settle` (`given`) or the default rule (`default`).
     pub settle_source: &'static str,
+    /// The setpoint step every candidate is simulated with (output units):
+    /// [`TuneOptions::step`], or the test's largest output deviation.
     pub step: f64,
     /// The chosen candidate on the check step against the fitted model.
     pub predicted: Check,
     /// RMS of `u - u_ss` at rest caused by the estimated measurement noise (`None` without noise).
     pub input_jitter: Option<f64>,
+    /// The largest admissible [`Tuning::input_jitter`] (input units): 2 % of `u_max - u_min`, or
+    /// 10 % of the test amplitude without magnitude limits (`None` without noise).
     pub jitter_limit: Option<f64>,
     /// The rules applied, in words.
     pub rules: Vec<String>,
+    /// Every candidate simulated by the search, in the order tried (each once).
     pub tried: Vec<Tried>,
 }
 
