@@ -1,7 +1,9 @@
 //! Criterion benches of `Madrpc::step` per scenario and QP backend, on the recorded
 //! closed-loop inputs of each built-in scenario (the same replay as `madrpc bench step`: the
 //! inputs of one `sim` run, replayed through a fresh controller per pass, so active sets change
-//! as in the closed loop). Plus the unconstrained optimum `-H^{-1} q` as the lower bound.
+//! as in the closed loop), and on the constrained sequences of `madrpc bench step`
+//! (`bench::step::CONSTRAINED`: loops in which rate, magnitude or output rows bind in a large share
+//! of the steps). Plus the unconstrained optimum `-H^{-1} q` as the lower bound.
 //!
 //! `cargo bench -p madrpc-benches --bench predictive_step [-- FILTER]`, e.g. `-- active_set/gr`.
 
@@ -9,7 +11,7 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use madrpc::config::BackendKind;
 use madrpc::control::Controller;
 use madrpc::Madrpc;
-use madrpc_cli::bench::step::{controller, record, Recording, UnconstrainedOptimum};
+use madrpc_cli::bench::step::{controller, record, sequence, Recording, UnconstrainedOptimum, CONSTRAINED};
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
@@ -38,8 +40,8 @@ impl<'a> Replay<'a> {
 }
 
 fn bench_steps(c: &mut Criterion) {
-    let recordings: Vec<Recording> =
-        plant_process::scenarios::builtin_names().iter().map(|n| record(&madrpc_cli::loops::builtin(n).unwrap()).unwrap()).collect();
+    let names = plant_process::scenarios::builtin_names().iter().copied().chain(CONSTRAINED.iter().map(|c| c.0));
+    let recordings: Vec<Recording> = names.map(|n| record(&sequence(n).unwrap()).unwrap()).collect();
     let mut group = c.benchmark_group("step");
     group.sample_size(20).warm_up_time(Duration::from_millis(300)).measurement_time(Duration::from_secs(2));
     for rec in &recordings {

@@ -20,7 +20,7 @@ fn json(path: &Path) -> serde_json::Value {
 fn bench_step_writes_summary_histograms_plot_and_json_records() {
     let dir = tmpdir("step");
     let o = Command::new(env!("CARGO_BIN_EXE_madrpc"))
-        .args(["bench", "step", "--steps", "300", "--clarabel-steps", "30", "--scenario", "gf", "--scenario", "dcmotor", "--out"])
+        .args(["bench", "step", "--steps", "300", "--clarabel-steps", "30", "--scenario", "gf", "--scenario", "dcmotor-steps", "--out"])
         .arg(dir.join("out"))
         .arg("--json")
         .arg(dir.join("step.json"))
@@ -29,17 +29,24 @@ fn bench_step_writes_summary_histograms_plot_and_json_records() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let records = json(&dir.join("step.json"));
     let records = records.as_array().unwrap();
-    for scenario in ["gf", "dcmotor"] {
+    for scenario in ["gf", "dcmotor-steps"] {
         for backend in ["clarabel", "active_set", "unconstrained"] {
             let r = records.iter().find(|r| r["scenario"] == scenario && r["backend"] == backend);
             let r = r.unwrap_or_else(|| panic!("no record for {scenario}/{backend}"));
-            for k in ["p50_ns", "p99_ns", "p999_ns", "max_ns", "count"] {
+            for k in ["p50_ns", "p99_ns", "p999_ns", "max_ns", "count", "max_iterations"] {
                 assert!(r[k].is_u64(), "{scenario}/{backend} lacks {k}");
             }
         }
     }
+    // The constrained sequence is what its name says: the rate limit binds after every one of
+    // its setpoint steps, in most of its samples; the share is counted exactly (KKT of the
+    // equality-constrained optimum), not estimated from timings.
+    let share = |s: &str| records.iter().find(|r| r["scenario"] == s).unwrap()["active_share"].as_f64().unwrap();
+    assert!(share("dcmotor-steps") > 0.5, "dcmotor-steps: {}", share("dcmotor-steps"));
+    assert!(share("gf") < share("dcmotor-steps"));
+    assert!(records.iter().find(|r| r["scenario"] == "dcmotor-steps").unwrap()["mean_iterations"].as_f64().unwrap() > 2.0);
     let summary = std::fs::read_to_string(dir.join("out/summary.md")).unwrap();
-    assert!(summary.contains("p99.9") && summary.contains("clarabel/this"), "{summary}");
+    assert!(summary.contains("p99.9") && summary.contains("clarabel/this") && summary.contains("constrained steps"), "{summary}");
     assert!(dir.join("out/step.png").is_file());
     let hgrms =
         std::fs::read_dir(dir.join("out")).unwrap().filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "hgrm")).count();

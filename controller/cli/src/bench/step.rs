@@ -48,9 +48,110 @@ pub struct StepArgs {
     /// Timed steps per scenario for `clarabel` (1–6 ms each); default `min(steps, 3000)`.
     #[arg(long)]
     pub clarabel_steps: Option<usize>,
-    /// Only this scenario (repeatable; built-in name or file). Default: every built-in scenario.
+    /// Only this scenario (repeatable; built-in name, file, or one of the constrained sequences
+    /// of [`CONSTRAINED`]). Default: every built-in scenario, then every constrained sequence.
     #[arg(long = "scenario")]
     pub scenarios: Vec<String>,
+}
+
+/// Benchmark sequences in which constraints are active in a large share of the steps (in the
+/// built-in `gr` sequence no limit is ever active, so the active set only confirms its warm
+/// start): a built-in loop changed in one respect. Name, base scenario, what is changed.
+pub const CONSTRAINED: [(&str, &str, &str); 4] = [
+    ("gr-rate", "gr", "rate limit |du| <= 0.01 instead of 1 (the rate rows bind through the transient and the disturbance)"),
+    ("dcmotor-steps", "dcmotor", "setpoint 0 -> 30 -> 5 -> 35 -> ... every second (the rate limit binds after every step)"),
+    ("gf-ymax", "gf", "y_max = 1.02 just above the setpoint (the soft output rows bind around the overshoot)"),
+    ("cstr-rate", "cstr", "rate limit |dq| <= 0.05 instead of 1 (the coolant rate saturates on every CA step; the terminal equality is often out of reach: slack fallbacks)"),
+];
+
+/// A built-in scenario, or a constrained sequence of [`CONSTRAINED`] derived from one.
+pub fn sequence(name: &str) -> Result<Scenario, Box<dyn Error>> {
+    let Some(&(_, base, _)) = CONSTRAINED.iter().find(|(n, _, _)| *n == name) else {
+        return Ok(crate::loops::load(name)?);
+    };
+    let mut s = crate::loops::builtin(base)?;
+    s.name = name.to_owned();
+    match name {
+        "gr-rate" => (s.limits.du_min, s.limits.du_max) = (Some(-0.01), Some(0.01)),
+        "dcmotor-steps" => {
+            let levels = [30.0, 5.0, 35.0, 0.0, 25.0, 10.0, 40.0, 15.0, 30.0, 0.0, 20.0, 35.0, 5.0, 25.0, 15.0];
+            s.setpoints = levels.iter().enumerate().map(|(i, &r)| shared_types::SetpointStep { t: i as f64, r }).collect();
+        }
+        "gf-ymax" => s.limits.y_max = Some(1.02),
+        "cstr-rate" => (s.limits.du_min, s.limits.du_max) = (Some(-0.05), Some(0.05)),
+        _ => unreachable!("every constrained sequence is built"),
+    }
+    s.validate()?;
+    madrpc::factory::validate_tunings(&s)?;
+    Ok(s)
+}
+
+/// How often the recorded steps have inequality constraints active at the optimum of the
+/// nominal QP, decided exactly for each step: the optimum of the QP with its equality rows
+/// only (a KKT solve) is feasible for every inequality row iff no inequality is active (a
+/// convex QP), so a violated row at that point means constraints bind.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Activity {
+    /// Steps examined (those that solved the nominal QP).
+    pub steps: u64,
+    /// Steps with at least one inequality row active at the optimum.
+    pub constrained: u64,
+    /// Mean and largest QP iterations of the active-set backend over the steps.
+    pub mean_iterations: f64,
+    pub max_iterations: u32,
+}
+
+impl Activity {
+    /// Share of the steps with active constraints.
+    pub fn share(&self) -> f64 {
+        if self.steps == 0 {
+            0.0
+        } else {
+            self.constrained as f64 / self.steps as f64
+        }
+    }
+}
+
+/// Replay the recording once (active-set backend, untimed) and classify every step.
+pub fn activity(rec: &Recording) -> Result<Activity, Box<dyn Error>> {
+    let mut ctl = controller(rec, BackendKind::ActiveSet)?;
+    let s = &ctl.nominal_qp().structure;
+    let (n, me) = (s.n(), s.m_eq());
+    // KKT matrix of the equality-constrained QP, factorised once.
+    let mut kkt = nalgebra::DMatrix::zeros(n + me, n + me);
+    kkt.view_mut((0, 0), (n, n)).copy_from(&s.h);
+    kkt.view_mut((0, n), (n, me)).copy_from(&s.a_eq.transpose());
+    kkt.view_mut((n, 0), (me, n)).copy_from(&s.a_eq);
+    let lu = kkt.lu();
+    let a_ineq = s.a_ineq.clone();
+    let mut act = Activity::default();
+    let mut iterations = 0u64;
+    for input in &rec.inputs {
+        let out = ctl.step(input);
+        act.max_iterations = act.max_iterations.max(out.qp_iterations);
+        iterations += u64::from(out.qp_iterations);
+        if out.path != StepPath::Optimal {
+            continue;
+        }
+        let (q, b_ineq, b_eq) = ctl.last_nominal_vectors();
+        let mut rhs = nalgebra::DVector::zeros(n + me);
+        for i in 0..n {
+            rhs[i] = -q[i];
+        }
+        for e in 0..me {
+            rhs[n + e] = b_eq[e];
+        }
+        let Some(sol) = lu.solve(&rhs) else { continue };
+        let z = sol.rows(0, n);
+        let viol = (0..a_ineq.nrows()).any(|i| {
+            let lhs = a_ineq.row(i).dot(&z.transpose());
+            lhs > b_ineq[i] + 1e-9 * (1.0 + b_ineq[i].abs())
+        });
+        act.steps += 1;
+        act.constrained += u64::from(viol);
+    }
+    act.mean_iterations = iterations as f64 / rec.inputs.len().max(1) as f64;
+    Ok(act)
 }
 
 /// What is measured.
@@ -228,6 +329,8 @@ pub struct ScenarioResult {
     pub p: usize,
     pub c: usize,
     pub measured: Vec<Measured>,
+    /// How often constraints bind in the sequence.
+    pub activity: Activity,
 }
 
 /// A JSON record of the summary (`--json`).
@@ -235,6 +338,11 @@ pub struct ScenarioResult {
 pub struct StepRecord {
     pub scenario: String,
     pub backend: String,
+    /// Share of the sequence's steps with inequality constraints active at the optimum.
+    pub active_share: f64,
+    /// Mean and largest active-set iterations per step over the sequence.
+    pub mean_iterations: f64,
+    pub max_iterations: u32,
     pub p50_ns: u64,
     pub p99_ns: u64,
     pub p999_ns: u64,
@@ -250,6 +358,9 @@ pub fn records(results: &[ScenarioResult]) -> Vec<StepRecord> {
             out.push(StepRecord {
                 scenario: r.scenario.clone(),
                 backend: m.config.name().to_owned(),
+                active_share: r.activity.share(),
+                mean_iterations: r.activity.mean_iterations,
+                max_iterations: r.activity.max_iterations,
                 p50_ns: m.hist.value_at_quantile(0.5),
                 p99_ns: m.hist.value_at_quantile(0.99),
                 p999_ns: m.hist.value_at_quantile(0.999),
@@ -292,19 +403,31 @@ fn ratio(a: u64, b: u64) -> String {
 /// The markdown table of a run.
 pub fn table(results: &[ScenarioResult]) -> String {
     let mut t = String::new();
-    let _ = write!(t, "| scenario | p | c | backend | steps |");
+    let _ = write!(t, "| scenario | p | c | constrained steps | iterations mean / max | backend | steps |");
     for (_, name) in QUANTILES {
         let _ = write!(t, " {name} µs |");
     }
     let _ = writeln!(t, " max µs | clarabel/this p50 | clarabel/this p99.9 | this/unconstrained p50 | fallback QPs |");
-    let _ = writeln!(t, "|---|---:|---:|---|---:|{}---:|---:|---:|---:|---:|", "---:|".repeat(QUANTILES.len()));
+    let _ = writeln!(t, "|---|---:|---:|---:|---:|---|---:|{}---:|---:|---:|---:|---:|", "---:|".repeat(QUANTILES.len()));
     for r in results {
         let find = |c: Config| r.measured.iter().find(|m| m.config == c);
         let clarabel = find(Config::Backend(BackendKind::Clarabel));
         let unc = find(Config::Unconstrained);
         for m in &r.measured {
             let h = &m.hist;
-            let _ = write!(t, "| {} | {} | {} | {} | {} |", r.scenario, r.p, r.c, m.config.name(), h.len());
+            let a = &r.activity;
+            let _ = write!(
+                t,
+                "| {} | {} | {} | {:.1} % | {:.1} / {} | {} | {} |",
+                r.scenario,
+                r.p,
+                r.c,
+                100.0 * a.share(),
+                a.mean_iterations,
+                a.max_iterations,
+                m.config.name(),
+                h.len()
+            );
             for (q, _) in QUANTILES {
                 let _ = write!(t, " {} |", us(h.value_at_quantile(q)));
             }
@@ -339,7 +462,7 @@ pub fn table(results: &[ScenarioResult]) -> String {
 /// `madrpc bench step`.
 pub fn run(args: &StepArgs) -> Result<(), Box<dyn Error>> {
     let names: Vec<String> = if args.scenarios.is_empty() {
-        plant_process::scenarios::builtin_names().iter().map(|s| s.to_string()).collect()
+        plant_process::scenarios::builtin_names().iter().map(|s| s.to_string()).chain(CONSTRAINED.iter().map(|c| c.0.to_owned())).collect()
     } else {
         args.scenarios.clone()
     };
@@ -355,9 +478,10 @@ pub fn run(args: &StepArgs) -> Result<(), Box<dyn Error>> {
     let timer = timer_overhead(100_000);
     let mut results = Vec::new();
     for name in &names {
-        let scenario = crate::loops::load(name)?;
+        let scenario = sequence(name)?;
         eprintln!("bench step: {} (recording)", scenario.name);
         let rec = record(&scenario)?;
+        let activity = activity(&rec)?;
         let cfg = MadrpcConfig::from_table(tuning(&scenario, "madrpc")?)?;
         let plan: Vec<(Config, usize)> = Config::ALL
             .iter()
@@ -371,7 +495,7 @@ pub fn run(args: &StepArgs) -> Result<(), Box<dyn Error>> {
                 shared_types::hgrm::percentile_distribution(&m.hist, 1000.0, 5),
             )?;
         }
-        results.push(ScenarioResult { scenario: scenario.name.clone(), p: cfg.p, c: cfg.c, measured });
+        results.push(ScenarioResult { scenario: scenario.name.clone(), p: cfg.p, c: cfg.c, measured, activity });
     }
     let panels: Vec<plot::Panel<'_>> = results
         .iter()
@@ -396,6 +520,13 @@ pub fn run(args: &StepArgs) -> Result<(), Box<dyn Error>> {
         md,
         "Whole `Madrpc::step` per backend on the recorded closed-loop inputs; `unconstrained` is `-H^-1 q` alone \
          (one matrix-vector product, the lower bound of the QP part). Ratios are of the percentile values.\n"
+    );
+    let _ = writeln!(
+        md,
+        "`constrained steps`: share of the sequence's steps with an inequality row active at the optimum of the nominal QP \
+         (exact: the equality-constrained optimum violates a row); `iterations`: active-set iterations per step. \
+         Constrained sequences: {}.\n",
+        CONSTRAINED.iter().map(|(n, b, what)| format!("`{n}` = `{b}` with {what}")).collect::<Vec<_>>().join("; ")
     );
     md.push_str(&table(&results));
     let colours: Vec<String> = Config::ALL.iter().enumerate().map(|(i, c)| format!("{} = {}", plot::COLOURS[i].1, c.name())).collect();
