@@ -80,9 +80,24 @@ fn bench_loop_runs_both_wake_up_strategies_over_iceoryx2_and_reports_them() {
             }
         }
         assert_eq!(lat["faults"]["end"], "completed");
+        // The floor of the same window: as many timed sleeps as steps, its figures and count of
+        // late wake-ups; the CPU shares of both processes.
+        let f = &r["floor"];
+        assert_eq!(f["cycles"], 300, "{f}");
+        for k in ["p50_ns", "p99_ns", "p999_ns", "max_ns", "late_wakeups"] {
+            assert!(f[k].is_u64(), "{wait}: floor.{k}");
+        }
+        assert!(r["deadline_misses"].is_u64());
+        for k in ["controller_cpu_pct", "plant_cpu_pct"] {
+            let v = r[k].as_f64().unwrap();
+            assert!(v > 0.0 && v.is_finite(), "{wait}: {k} = {v}");
+        }
     }
+    // Busy-polling burns its core; the event wait sleeps between samples.
+    let cpu = |i: usize| records[i]["controller_cpu_pct"].as_f64().unwrap();
+    assert!(cpu(0) > cpu(1), "spin {} % vs event {} %", cpu(0), cpu(1));
     let summary = std::fs::read_to_string(dir.join("out/summary.md")).unwrap();
-    assert!(summary.contains("round_trip") && summary.contains("vs spin"), "{summary}");
+    assert!(summary.contains("round_trip") && summary.contains("vs spin") && summary.contains("floor"), "{summary}");
     assert!(dir.join("out/percentiles.png").is_file());
     drop(lock);
 }

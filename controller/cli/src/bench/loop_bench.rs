@@ -41,6 +41,10 @@ pub struct LoopArgs {
     /// Also write every figure to this JSON file.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Length of the floor measurement before each configuration, as a share of its steps
+    /// (1 = as many timed sleeps as control steps; 0 = skip the floor).
+    #[arg(long, default_value_t = 1.0)]
+    pub floor_share: f64,
 }
 
 /// The scenario stretched to `steps` samples, its setpoint pattern repeated, written to `dir`.
@@ -75,6 +79,12 @@ struct Outcome {
     ts_wall: Duration,
     wait: WaitStrategy,
     summary: RunSummary,
+    /// The machine's wake-up floor in the same window, on the controller's core, same policy.
+    floor: Option<super::floor::Floor>,
+    /// CPU time of the controller process and of the plant child over the run, in % of the
+    /// run's wall time (100 % = one core busy).
+    controller_cpu_pct: f64,
+    plant_cpu_pct: f64,
 }
 
 fn pct(h: &[(String, Percentiles)], name: &str) -> Percentiles {
@@ -127,8 +137,25 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
                 fifo: (args.fifo > 0 && (wait == WaitStrategy::Event || !rt_runtime_limited())).then_some(args.fifo),
                 mlock: true,
             };
+            // The floor first: a timed sleep on the controller's core under the loop's policy.
+            let floor_cycles = (args.steps as f64 * args.floor_share.clamp(0.0, 10.0)) as usize;
+            let floor = (floor_cycles > 0).then(|| {
+                eprintln!("bench loop: floor, {floor_cycles} timed sleeps of {ts_wall:?} on CPU 1 ...");
+                super::floor::measure(ts_wall, floor_cycles, ts_wall / 2, 1, opts.fifo)
+            });
+            let (self0, child0) = super::floor::cpu_times();
+            let wall0 = std::time::Instant::now();
             let summary = runtime::run(&opts)?;
-            outcomes.push(Outcome { ts_wall, wait, summary });
+            let wall = wall0.elapsed().as_nanos().max(1) as f64;
+            let (self1, child1) = super::floor::cpu_times();
+            outcomes.push(Outcome {
+                ts_wall,
+                wait,
+                summary,
+                floor,
+                controller_cpu_pct: 100.0 * (self1 - self0) as f64 / wall,
+                plant_cpu_pct: 100.0 * (child1 - child0) as f64 / wall,
+            });
         }
     }
 
@@ -149,13 +176,16 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
     md.push('\n');
     let _ = writeln!(
         md,
-        "Round trip = measurement published by the plant → matching actuation received by the plant (plant side). Values in µs.\n"
+        "Round trip = measurement published by the plant → matching actuation received by the plant (plant side). Values in µs. \
+         `floor`: before each configuration, the machine's own wake-up lateness on the controller's core under the same \
+         policy (a `cyclictest`-like absolute timed sleep every Ts_wall, as many cycles as steps × `--floor-share`); its \
+         late wake-ups (later than Ts_wall/2) are what no software can beat. CPU: process CPU time over the run's wall time.\n"
     );
     let _ = writeln!(
         md,
-        "| Ts_wall | wait | histogram | p50 | p90 | p99 | p99.9 | p99.99 | max | p50 vs spin | deadline misses | miss rate | warm points |"
+        "| Ts_wall | wait | histogram | p50 | p90 | p99 | p99.9 | p99.99 | max | p50 vs spin | deadline misses | miss rate | warm points | CPU controller / plant |"
     );
-    let _ = writeln!(md, "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let _ = writeln!(md, "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     let us = |v: u64| format!("{:.2}", v as f64 / 1e3);
     let mut json = Vec::new();
     for o in &outcomes {
@@ -183,7 +213,7 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
             };
             let _ = writeln!(
                 md,
-                "| {:?} | {} | {name} | {} | {} | {} | {} | {} | {} | {ratio} | {} | {} | {} | {} |",
+                "| {:?} | {} | {name} | {} | {} | {} | {} | {} | {} | {ratio} | {} | {} | {} | {} | {} |",
                 o.ts_wall,
                 o.wait,
                 us(p.p50_ns),
@@ -196,6 +226,24 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
                 if name == "round_trip" { format!("{:.1e}", late_half as f64 / steps as f64) } else { String::new() },
                 if name == "round_trip" { misses.to_string() } else { String::new() },
                 if name == "round_trip" { warm.to_string() } else { String::new() },
+                if name == "round_trip" { format!("{:.0} % / {:.0} %", o.controller_cpu_pct, o.plant_cpu_pct) } else { String::new() },
+            );
+        }
+        if let Some(f) = &o.floor {
+            let h = &f.lateness;
+            let _ = writeln!(
+                md,
+                "| {:?} | {} | floor (wake-up lateness) | {} | {} | {} | {} | {} | {} | | {} late wake-ups | {:.1e} | | |",
+                o.ts_wall,
+                o.wait,
+                us(h.value_at_quantile(0.5)),
+                us(h.value_at_quantile(0.9)),
+                us(h.value_at_quantile(0.99)),
+                us(h.value_at_quantile(0.999)),
+                us(h.value_at_quantile(0.9999)),
+                us(h.max()),
+                f.late_wakeups,
+                f.late_wakeups as f64 / h.len().max(1) as f64,
             );
         }
         json.push(serde_json::json!({
@@ -203,6 +251,10 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
             "wait": o.wait.as_str(),
             "steps": steps,
             "answers_later_than_half_ts_wall": late_half,
+            "deadline_misses": late_half,
+            "controller_cpu_pct": o.controller_cpu_pct,
+            "plant_cpu_pct": o.plant_cpu_pct,
+            "floor": o.floor.as_ref().map(|f| f.to_json()),
             "latency": o.summary.latency.to_json(),
         }));
     }

@@ -8,6 +8,7 @@
 //! The plot ([`plot`]) and the summary helpers are shared; histograms are written by
 //! `shared_types::hgrm`.
 
+pub mod floor;
 pub mod loop_bench;
 pub mod plot;
 pub mod step;

@@ -1,0 +1,89 @@
+//! The machine's own wake-up floor, measured the way `cyclictest` does: a thread on the
+//! controller's core, under the same scheduling policy as the loop, sleeps on an absolute
+//! `clock_nanosleep` deadline every `Ts_wall` and records how late it woke. No software loop
+//! can answer earlier than the machine wakes it, so the loop's misses are read against the
+//! floor's late wake-ups of the same window.
+
+use hdrhistogram::Histogram;
+use shared_types::clock::{mono_ns, sleep_until_ns};
+use std::time::Duration;
+
+/// What the floor measurement found.
+#[derive(Debug, Clone)]
+pub struct Floor {
+    /// Wake-up lateness (ns).
+    pub lateness: Histogram<u64>,
+    /// Wake-ups later than the deadline (the same deadline as the loop's misses).
+    pub late_wakeups: u64,
+    /// The real-time set-up the measuring thread got (as the loop reports its own).
+    pub rt: String,
+}
+
+impl Floor {
+    /// The figures of the JSON record: `p50_ns, p99_ns, p999_ns, max_ns, late_wakeups`.
+    pub fn to_json(&self) -> serde_json::Value {
+        let h = &self.lateness;
+        serde_json::json!({
+            "p50_ns": h.value_at_quantile(0.5),
+            "p99_ns": h.value_at_quantile(0.99),
+            "p999_ns": h.value_at_quantile(0.999),
+            "max_ns": h.max(),
+            "late_wakeups": self.late_wakeups,
+            "cycles": h.len(),
+            "rt": self.rt,
+        })
+    }
+}
+
+/// `cycles` timed sleeps of `ts_wall` on `cpu` under SCHED_FIFO `fifo` (when given and
+/// permitted), counting wake-ups later than `deadline`. Stops early on SIGINT/SIGTERM.
+pub fn measure(ts_wall: Duration, cycles: usize, deadline: Duration, cpu: usize, fifo: Option<i32>) -> Floor {
+    let period = ts_wall.as_nanos() as u64;
+    let deadline = deadline.as_nanos() as u64;
+    std::thread::spawn(move || {
+        let rt = shared_types::rt::setup(Some(cpu), fifo, false).to_string();
+        let mut lateness = shared_types::hgrm::latency_histogram();
+        let mut late = 0;
+        let t0 = mono_ns() + period;
+        for k in 0..cycles as u64 {
+            if shared_types::signal::termination_requested().is_some() {
+                break;
+            }
+            let target = t0 + k * period;
+            while !sleep_until_ns(target) && shared_types::signal::termination_requested().is_none() {}
+            let woke = mono_ns().saturating_sub(target);
+            lateness.saturating_record(woke.max(1));
+            late += u64::from(woke > deadline);
+        }
+        Floor { lateness, late_wakeups: late, rt }
+    })
+    .join()
+    .expect("the floor thread does not panic")
+}
+
+/// CPU time (user + system) of this process and of its reaped children, in ns.
+pub fn cpu_times() -> (u64, u64) {
+    let get = |who| {
+        // SAFETY: getrusage writes into the zeroed struct.
+        let mut u: libc::rusage = unsafe { core::mem::zeroed() };
+        unsafe { libc::getrusage(who, &mut u) };
+        let tv = |t: libc::timeval| t.tv_sec as u64 * 1_000_000_000 + t.tv_usec as u64 * 1000;
+        tv(u.ru_utime) + tv(u.ru_stime)
+    };
+    (get(libc::RUSAGE_SELF), get(libc::RUSAGE_CHILDREN))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_floor_counts_every_cycle_and_no_wake_up_is_early() {
+        let f = measure(Duration::from_millis(1), 50, Duration::from_millis(10), 0, None);
+        assert_eq!(f.lateness.len(), 50);
+        assert!(f.lateness.min() >= 1, "lateness is recorded as >= 1 ns");
+        assert!(f.late_wakeups <= 50);
+        let (me, _) = cpu_times();
+        assert!(me > 0);
+    }
+}
