@@ -121,6 +121,28 @@ pub struct EventQos {
 /// Each event service: the sender's two notifiers (hello + data) plus spares, a few listeners.
 pub const EVENT_QOS: EventQos = EventQos { max_notifiers: 4, max_listeners: 4, max_nodes: 8, event_id_max_value: 15 };
 
+/// Which node (process) published a received sample: iceoryx2 writes the publisher's node id
+/// into every sample's header, outside the payload, so a process cannot claim another's. The
+/// plant fixes the controller's `node` at the hand-shake and refuses actuations of any other
+/// node; the controller does the same with the plant's hello (docs/protocol.md §10).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub struct Origin {
+    /// iceoryx2's `UniqueNodeId` value (pid, creation time and a counter).
+    pub node: u128,
+    /// The process id of the publishing node.
+    pub pid: i32,
+}
+
+impl fmt::Display for Origin {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "pid {} (node {:x})", self.pid, self.node)
+    }
+}
+
+/// At most this many receive calls per wait call before the termination flag and the deadline
+/// are checked again: a flood of samples cannot keep a wait from returning.
+pub const MAX_SAMPLES_PER_WAKEUP: u32 = 64;
+
 /// How long [`Receiver::poll_until`] sleeps between polls (hand-shakes only).
 pub const HANDSHAKE_POLL: Duration = Duration::from_millis(1);
 
@@ -306,6 +328,17 @@ impl<T: Wire> Sender<T> {
         use iceoryx2::port::update_connections::UpdateConnections;
         self.publisher.update_connections().map_err(|e| terr("update connections of", &self.name, e, ""))
     }
+
+    /// The process ids of the nodes subscribed to this service (the peer, and any monitor or
+    /// intruder of the same user). Allocates: for reports and hand-shakes, not per sample.
+    pub fn subscriber_pids(&self) -> Vec<i32> {
+        let mut pids = Vec::new();
+        self._service.dynamic_config().list_subscribers(|d| {
+            pids.push(d.node_id.pid::<Ipc>().map_or(-1, |p| p.value()));
+            CallbackProgression::Continue
+        });
+        pids
+    }
 }
 
 /// Subscriber of `T`, with a listener on the direction's event service when the strategy is
@@ -317,6 +350,8 @@ pub struct Receiver<T: Wire> {
     /// timeout is rounded up to the kernel tick: several ms late on a 250 Hz kernel).
     listener_fd: i32,
     strategy: WaitStrategy,
+    /// Notifications consumed so far (a flood is reported by the caller).
+    notifications: core::cell::Cell<u64>,
     _service: ps_factory::PortFactory<Ipc, T, ()>,
     _event: Option<event_factory::PortFactory<Ipc>>,
     name: String,
@@ -361,7 +396,16 @@ impl<T: Wire> Receiver<T> {
                 (Some(listener), Some(event), fd)
             }
         };
-        Ok(Receiver { subscriber, listener, listener_fd, strategy, _service: service, _event: event, name: name.to_owned() })
+        Ok(Receiver {
+            subscriber,
+            listener,
+            listener_fd,
+            strategy,
+            notifications: core::cell::Cell::new(0),
+            _service: service,
+            _event: event,
+            name: name.to_owned(),
+        })
     }
 
     pub fn strategy(&self) -> WaitStrategy {
@@ -372,18 +416,45 @@ impl<T: Wire> Receiver<T> {
         &self.name
     }
 
+    /// Notifications consumed by the waits so far (event strategy; 0 with spin).
+    pub fn notifications(&self) -> u64 {
+        self.notifications.get()
+    }
+
+    /// The process ids of the nodes that have a publisher on this service (at most one: the
+    /// peer). Allocates: for reports and hand-shakes, not per sample.
+    pub fn publisher_pids(&self) -> Vec<i32> {
+        let mut pids = Vec::new();
+        self._service.dynamic_config().list_publishers(|d| {
+            pids.push(d.node_id.pid::<Ipc>().map_or(-1, |p| p.value()));
+            CallbackProgression::Continue
+        });
+        pids
+    }
+
     /// Take the oldest buffered sample, if any (copied out; the shared-memory chunk is released
     /// immediately).
     #[inline]
     pub fn try_receive(&self) -> Result<Option<T>, TransportError> {
+        Ok(self.try_receive_from()?.map(|(v, _)| v))
+    }
+
+    /// Take the oldest buffered sample with the node that published it.
+    #[inline]
+    pub fn try_receive_from(&self) -> Result<Option<(T, Origin)>, TransportError> {
         match self.subscriber.receive() {
-            Ok(Some(sample)) => Ok(Some(*sample.payload())),
+            Ok(Some(sample)) => {
+                let id = sample.header().node_id();
+                let pid = id.pid::<Ipc>().map_or(-1, |p| p.value());
+                Ok(Some((*sample.payload(), Origin { node: id.value(), pid })))
+            }
             Ok(None) => Ok(None),
             Err(e) => Err(terr("receive on", &self.name, e, "")),
         }
     }
 
-    /// Drain the buffer; return the newest sample, if any.
+    /// Drain the buffer; return the newest sample, if any. Drops the older ones uncounted: for
+    /// hellos (history) only, never for the data path.
     #[inline]
     pub fn try_receive_newest(&self) -> Result<Option<T>, TransportError> {
         let mut newest = None;
@@ -393,12 +464,15 @@ impl<T: Wire> Receiver<T> {
         Ok(newest)
     }
 
-    /// Consume pending notifications without blocking (event strategy).
+    /// Consume pending notifications without blocking (event strategy) and count them. The work
+    /// is bounded: iceoryx2's listener keeps one counter per event id (`event_id_max_value + 1`
+    /// of them) in shared memory, however many notifications arrived.
     #[inline]
     fn drain_notifications(&self) -> Result<(), TransportError> {
         if let Some(l) = &self.listener {
-            if let Err(e) = l.try_wait(|_| {}) {
-                return Err(terr("consume notifications of", &self.name, e, ""));
+            match l.try_wait(|_| {}) {
+                Ok(n) => self.notifications.set(self.notifications.get().wrapping_add(n)),
+                Err(e) => return Err(terr("consume notifications of", &self.name, e, "")),
             }
         }
         Ok(())
@@ -430,79 +504,99 @@ impl<T: Wire> Receiver<T> {
         Ok(())
     }
 
-    /// Wait until a sample is available or the `CLOCK_MONOTONIC` instant `deadline_ns` has
-    /// passed; return the newest sample available then (older ones are dropped).
+    /// Wait until `accept` returns `true` for a received sample, or `deadline_ns` passed, or
+    /// SIGINT/SIGTERM was requested ([`crate::signal`]; then [`Received::TimedOut`], and the
+    /// caller checks the flag). Every sample received is shown to `accept` in arrival order with
+    /// its receive time and origin (so the caller can classify and count each one); samples after
+    /// the accepted one stay buffered. At most [`MAX_SAMPLES_PER_WAKEUP`] samples are taken
+    /// between two checks of the deadline and the flag.
     #[inline]
-    pub fn receive_until(&self, deadline_ns: u64) -> Result<Received<T>, TransportError> {
+    pub fn receive_until_from<F: FnMut(&T, u64, Origin) -> bool>(
+        &self,
+        deadline_ns: u64,
+        spin: bool,
+        mut accept: F,
+    ) -> Result<Received<T>, TransportError> {
         loop {
-            self.drain_notifications()?;
-            if let Some(value) = self.try_receive_newest()? {
-                return Ok(Received::Sample { value, recv_ns: mono_ns() });
+            if !spin {
+                self.drain_notifications()?;
             }
-            if mono_ns() >= deadline_ns {
-                return Ok(Received::TimedOut);
-            }
-            self.wait_once(deadline_ns)?;
-        }
-    }
-
-    /// Wait until `accept` returns `true` for a received sample, or `deadline_ns` passed. Every
-    /// sample received is shown to `accept` in arrival order (so the caller can count what it
-    /// rejects); samples after the accepted one stay buffered.
-    #[inline]
-    pub fn receive_until_with<F: FnMut(&T, u64) -> bool>(&self, deadline_ns: u64, mut accept: F) -> Result<Received<T>, TransportError> {
-        loop {
-            self.drain_notifications()?;
-            while let Some(value) = self.try_receive()? {
+            let mut taken = 0;
+            while taken < MAX_SAMPLES_PER_WAKEUP {
+                let Some((value, origin)) = self.try_receive_from()? else { break };
+                taken += 1;
                 let recv_ns = mono_ns();
-                if accept(&value, recv_ns) {
+                if accept(&value, recv_ns, origin) {
                     return Ok(Received::Sample { value, recv_ns });
                 }
             }
-            if mono_ns() >= deadline_ns {
+            if mono_ns() >= deadline_ns || crate::signal::termination_requested().is_some() {
                 return Ok(Received::TimedOut);
             }
-            self.wait_once(deadline_ns)?;
+            if taken < MAX_SAMPLES_PER_WAKEUP {
+                if spin {
+                    core::hint::spin_loop();
+                } else {
+                    self.wait_once(deadline_ns)?;
+                }
+            }
         }
+    }
+
+    /// Wait until a sample is available or the `CLOCK_MONOTONIC` instant `deadline_ns` has
+    /// passed; return the oldest one (the others stay buffered).
+    #[inline]
+    pub fn receive_until(&self, deadline_ns: u64) -> Result<Received<T>, TransportError> {
+        self.receive_until_from(deadline_ns, false, |_, _, _| true)
+    }
+
+    /// [`Receiver::receive_until_from`] without the origin.
+    #[inline]
+    pub fn receive_until_with<F: FnMut(&T, u64) -> bool>(&self, deadline_ns: u64, mut accept: F) -> Result<Received<T>, TransportError> {
+        self.receive_until_from(deadline_ns, false, |v, t, _| accept(v, t))
     }
 
     /// Like [`Receiver::receive_until_with`], but busy-polls whatever the strategy (the last
     /// stretch before a deadline, for precision).
     #[inline]
     pub fn spin_until_with<F: FnMut(&T, u64) -> bool>(&self, deadline_ns: u64, mut accept: F) -> Result<Received<T>, TransportError> {
-        loop {
-            while let Some(value) = self.try_receive()? {
-                let recv_ns = mono_ns();
-                if accept(&value, recv_ns) {
-                    return Ok(Received::Sample { value, recv_ns });
-                }
-            }
-            if mono_ns() >= deadline_ns {
-                return Ok(Received::TimedOut);
-            }
-            core::hint::spin_loop();
-        }
+        self.receive_until_from(deadline_ns, true, |v, t, _| accept(v, t))
     }
 
     /// Poll every [`HANDSHAKE_POLL`] (sleeping in between, whatever the strategy) until
-    /// `accept` takes a sample or `deadline_ns` passes; also stops when `stop()` returns true.
-    /// For hand-shakes, not for the per-sample path.
+    /// `accept` takes a sample or `deadline_ns` passes; also stops when `stop()` returns true
+    /// or SIGINT/SIGTERM was requested. For hand-shakes, not for the per-sample path.
     pub fn poll_until<F: FnMut(&T) -> bool, S: FnMut() -> bool>(
+        &self,
+        deadline_ns: u64,
+        mut accept: F,
+        stop: S,
+    ) -> Result<Received<T>, TransportError> {
+        self.poll_until_from(deadline_ns, |v, _| accept(v), stop)
+    }
+
+    /// [`Receiver::poll_until`] with the origin of each sample.
+    pub fn poll_until_from<F: FnMut(&T, Origin) -> bool, S: FnMut() -> bool>(
         &self,
         deadline_ns: u64,
         mut accept: F,
         mut stop: S,
     ) -> Result<Received<T>, TransportError> {
         loop {
-            while let Some(value) = self.try_receive()? {
-                if accept(&value) {
+            let mut taken = 0;
+            while taken < MAX_SAMPLES_PER_WAKEUP {
+                let Some((value, origin)) = self.try_receive_from()? else { break };
+                taken += 1;
+                if accept(&value, origin) {
                     return Ok(Received::Sample { value, recv_ns: mono_ns() });
                 }
             }
-            if mono_ns() >= deadline_ns || stop() {
+            if mono_ns() >= deadline_ns || stop() || crate::signal::termination_requested().is_some() {
                 return Ok(Received::TimedOut);
             }
-            std::thread::sleep(HANDSHAKE_POLL);
+            if taken < MAX_SAMPLES_PER_WAKEUP {
+                std::thread::sleep(HANDSHAKE_POLL);
+            }
         }
     }
 }

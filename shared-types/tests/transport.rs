@@ -150,12 +150,14 @@ fn receive_until_times_out_and_wakes_on_event() {
         assert!(waited >= 20_000_000, "{strategy}: returned after {waited} ns");
         assert!(waited < 200_000_000, "{strategy}: returned after {waited} ns");
 
-        // newest of several
+        // several buffered: each one is delivered, oldest first (none is dropped uncounted)
         for k in 0..3 {
             plant.measurement.send(&measurement(1, k)).unwrap();
         }
-        let m = ctrl.measurement.receive_until(mono_ns() + 1_000_000_000).unwrap().sample().unwrap();
-        assert_eq!(m.header.seq, 2);
+        for k in 0..3 {
+            let m = ctrl.measurement.receive_until(mono_ns() + 1_000_000_000).unwrap().sample().unwrap();
+            assert_eq!(m.header.seq, k);
+        }
 
         ctrl.actuation.send(&actuation(1, 5)).unwrap();
         let a = plant.actuation.receive_until(mono_ns() + 1_000_000_000).unwrap().sample().unwrap();

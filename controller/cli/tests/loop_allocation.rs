@@ -197,6 +197,7 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
     let mut session = Session {
         ports: &ports,
         hello,
+        plant_origin: None,
         scenario: &s,
         settings: LoopSettings::default(),
         controller: controller.as_mut(),

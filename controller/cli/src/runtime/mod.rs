@@ -16,7 +16,7 @@ use madrpc::ControllerKind;
 use serde_json::{json, Value};
 use session::{EventLog, FaultCounters, LoopEvent, LoopSettings, Session, SessionEnd};
 use shared_types::clock::mono_ns;
-use shared_types::transport::ControllerPorts;
+use shared_types::transport::{ControllerPorts, Origin};
 use shared_types::Scenario;
 use shared_types::{encode_name, ControllerHello, Header, LoopName, MessageKind, Mode, PlantHello, WaitStrategy};
 use std::ffi::OsString;
@@ -68,6 +68,10 @@ pub enum RunError {
     IncompatiblePlant(shared_types::ProtocolError),
     #[error("the plant announced {field} = {plant}, but scenario `{scenario}` says {ours}: start both with the same scenario")]
     ScenarioMismatch { scenario: String, field: &'static str, plant: String, ours: String },
+    #[error(
+        "loop `{loop_name}` is already served by another plant process ({who}): refusing to control a plant this run did not start (stop it, choose another --loop, or pass --external-plant to control it)"
+    )]
+    ForeignPlant { loop_name: String, who: String },
     #[error("no plant announced itself on loop `{loop_name}` within {timeout:?}{hint}")]
     NoPlant { loop_name: String, timeout: Duration, hint: String },
     #[error(
@@ -127,25 +131,38 @@ fn handshake(
     kind: ControllerKind,
     wait: WaitStrategy,
     previous: Option<u64>,
-    pending: Option<PlantHello>,
+    pending: Option<(PlantHello, Origin)>,
     timeout: Duration,
     alive: &mut dyn FnMut() -> bool,
-) -> Result<Option<PlantHello>, RunError> {
-    let hello = match pending {
+    own_plant: Option<u32>,
+    loop_name: &LoopName,
+) -> Result<Option<(PlantHello, Origin)>, RunError> {
+    let (hello, origin) = match pending {
         Some(h) => h,
         None => {
             let deadline = mono_ns() + timeout.as_nanos() as u64;
-            let got = ports.plant_hello.poll_until(
+            let mut origin = Origin::default();
+            let got = ports.plant_hello.poll_until_from(
                 deadline,
-                |h| Some(h.header.session) != previous,
+                |h, o| {
+                    origin = o;
+                    Some(h.header.session) != previous
+                },
                 || shared_types::signal::termination_requested().is_some() || !alive(),
             )?;
             match got.sample() {
-                Some(h) => h,
+                Some(h) => (h, origin),
                 None => return Ok(None),
             }
         }
     };
+    // A plant child we started must be the one that says hello: another plant already serving
+    // the loop (its publisher refuses our child's) is not ours to control.
+    if let Some(pid) = own_plant {
+        if origin.pid != pid as i32 {
+            return Err(RunError::ForeignPlant { loop_name: loop_name.to_string(), who: describe_pid(origin.pid) });
+        }
+    }
     hello.check().map_err(RunError::IncompatiblePlant)?;
     check_hello_matches(&hello, scenario)?;
     let ch = ControllerHello {
@@ -155,7 +172,25 @@ fn handshake(
         controller: encode_name(kind.as_str()),
     };
     ports.controller_hello.send(&ch)?;
-    Ok(Some(hello))
+    Ok(Some((hello, origin)))
+}
+
+/// `pid N (command line)` when /proc tells, else `pid N`.
+pub fn describe_pid(pid: i32) -> String {
+    match std::fs::read(format!("/proc/{pid}/cmdline")) {
+        Ok(c) if !c.is_empty() => {
+            let cmd: Vec<String> =
+                c.split(|b| *b == 0).filter(|a| !a.is_empty()).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+            format!("pid {pid}: {}", cmd.join(" "))
+        }
+        _ => format!("pid {pid}"),
+    }
+}
+
+/// Process ids among `pids` that are neither ours nor the plant's (monitors or intruders).
+fn foreign_pids(pids: Vec<i32>, known: &[i32]) -> Vec<i32> {
+    let me = std::process::id() as i32;
+    pids.into_iter().filter(|p| *p != me && !known.contains(p)).collect()
 }
 
 fn fmt_duration_arg(d: Duration) -> String {
@@ -190,6 +225,13 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
         eprintln!("madrpc: real-time set-up: {rt}");
     }
     let ports = ControllerPorts::open(&opts.loop_name, opts.wait)?;
+    // A plant already serving this loop would refuse our child's publishers: say so instead of
+    // controlling it (docs/protocol.md §10).
+    if !opts.external_plant {
+        if let Some(pid) = ports.plant_hello.publisher_pids().first() {
+            return Err(RunError::ForeignPlant { loop_name: opts.loop_name.to_string(), who: describe_pid(*pid) });
+        }
+    }
 
     let plant_report = opts.out.join("plant.json");
     let mut child = if opts.external_plant {
@@ -235,14 +277,37 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
     let mut sessions = 0u32;
     let mut session_starts: Vec<usize> = Vec::new();
     let mut previous: Option<u64> = None;
-    let mut pending: Option<PlantHello> = None;
+    let mut pending: Option<(PlantHello, Origin)> = None;
+    let mut foreign_subscribers: Vec<i32> = Vec::new();
     let mut first_hello: Option<PlantHello> = None;
     let end: &'static str;
     loop {
+        let own_plant = child.as_ref().map(|c| c.pid());
         let mut alive = || child.as_mut().is_none_or(|c| c.alive());
         let timeout = if sessions == 0 || opts.external_plant { opts.connect_timeout } else { Duration::from_secs(10) };
-        let hello = handshake(&ports, &scenario, opts.controller, opts.wait, previous, pending.take(), timeout, &mut alive)?;
-        let Some(hello) = hello else {
+        let hello = handshake(
+            &ports,
+            &scenario,
+            opts.controller,
+            opts.wait,
+            previous,
+            pending.take(),
+            timeout,
+            &mut alive,
+            own_plant,
+            &opts.loop_name,
+        );
+        let hello = match hello {
+            Err(e @ RunError::ForeignPlant { .. }) => {
+                if let Some(c) = child.as_mut() {
+                    c.terminate();
+                    c.finish(Duration::from_secs(2));
+                }
+                return Err(e);
+            }
+            other => other?,
+        };
+        let Some((hello, plant_origin)) = hello else {
             if shared_types::signal::termination_requested().is_some() {
                 end = "signal";
                 break;
@@ -278,9 +343,20 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
         // A fresh controller per plant run: the new plant starts from its initial state.
         let (mut controller, _) = build_controller(opts.controller, &scenario, hello.y0)?;
         let mut alive = || child.as_mut().is_none_or(|c| c.alive());
+        for p in foreign_pids(ports.actuation.subscriber_pids(), &[plant_origin.pid]) {
+            if !foreign_subscribers.contains(&p) {
+                eprintln!(
+                    "madrpc: warning: a foreign process subscribes to the actuations of loop `{}`: {}",
+                    opts.loop_name,
+                    describe_pid(p)
+                );
+                foreign_subscribers.push(p);
+            }
+        }
         let mut session = Session {
             ports: &ports,
             hello,
+            plant_origin: Some(plant_origin),
             scenario: &scenario,
             settings: opts.settings,
             controller: controller.as_mut(),
@@ -304,7 +380,7 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
                 end = "signal";
                 break;
             }
-            SessionEnd::NewSession(h) => pending = Some(h),
+            SessionEnd::NewSession(h, o) => pending = Some((h, o)),
             SessionEnd::PlantGone => {
                 if let Some(c) = child.as_mut() {
                     if !c.alive() && !c.restart()? {
@@ -316,6 +392,15 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
         }
     }
 
+    if faults.notification_flood() {
+        eprintln!(
+            "madrpc: warning: {} notifications for {} measurements on loop `{}`: another process floods the event service",
+            faults.notifications, faults.received, opts.loop_name
+        );
+    }
+    if faults.foreign > 0 {
+        eprintln!("madrpc: warning: {} measurement(s) from a node other than the plant's were ignored", faults.foreign);
+    }
     if end == "signal" {
         if let Some(c) = child.as_mut() {
             c.terminate();
@@ -371,6 +456,9 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
             "events": event_lines,
             "events_dropped": events.dropped,
             "end": end,
+            "every_sample_counted": faults.received == faults.classified(),
+            "notification_flood": faults.notification_flood(),
+            "foreign_subscribers": foreign_subscribers,
             "plant_watchdog": plant_json.as_ref().map(|j| j["watchdog"].clone()),
             "controller_rt": rt.as_ref().map(|r| r.to_string()),
         }),

@@ -7,7 +7,7 @@ use madrpc::control::{Controller, StepInput, StepPath};
 use madrpc::predictive::QpBudget;
 use madrpc::trace::{Trace, TraceRow};
 use shared_types::clock::mono_ns;
-use shared_types::transport::{ControllerPorts, Received, TransportError};
+use shared_types::transport::{ControllerPorts, Origin, Received, TransportError};
 use shared_types::Scenario;
 use shared_types::{actuation_flags, measurement_flags, Actuation, Header, Measurement, MessageKind, Mode, PlantHello, ProtocolError};
 use std::time::{Duration, Instant};
@@ -27,6 +27,11 @@ pub struct LoopSettings {
     pub give_up_ns: u64,
     /// `|y|` above this is implausible and rejected.
     pub y_plausible: f64,
+    /// A sequence gap of at most this many samples is predicted through (one observer step per
+    /// missing sample); a larger one is a re-synchronisation: no predictions, the observer
+    /// continues from the new sample. Bounds the work per received sample to `max_gap + 1`
+    /// controller steps.
+    pub max_gap: u64,
 }
 
 impl Default for LoopSettings {
@@ -38,13 +43,25 @@ impl Default for LoopSettings {
             sample_timeout_ns: 500_000_000,
             give_up_ns: 5_000_000_000,
             y_plausible: 1e9,
+            max_gap: 64,
         }
     }
 }
 
-/// Counts of every fault the loop handled.
+/// Counts of every fault the loop handled. Every sample taken from the measurement buffer is
+/// counted in `received` and in exactly one of the classes summed by
+/// [`FaultCounters::classified`]: `handled` (a valid measurement of the expected or a later
+/// sample, stepped with its `y`), `rejected_nan|inf|absurd` (stepped without `y`, answered),
+/// `bad_magic|version|fingerprint`, `wrong_kind`, `foreign` (published by a node other than the
+/// plant that said hello), `wrong_session`, `stale`, `duplicate`, `beyond_run` (a `seq` at or
+/// beyond the hello's `n_samples`) and `end_of_run`. `rejected_header` is a sub-count of the
+/// bad-header classes: those that named the expected sample and were answered with the input held.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct FaultCounters {
+    /// Samples taken from the measurement buffer (every one, whatever it held).
+    pub received: u64,
+    /// Valid measurements stepped with their `y`.
+    pub handled: u64,
     pub rejected_nan: u64,
     pub rejected_inf: u64,
     pub rejected_absurd: u64,
@@ -56,6 +73,20 @@ pub struct FaultCounters {
     pub wrong_session: u64,
     pub stale: u64,
     pub duplicate: u64,
+    /// Samples published by a node other than the one whose PlantHello opened the session.
+    pub foreign: u64,
+    /// `seq >= n_samples` (beyond the run's announced length, not an end-of-run message).
+    pub beyond_run: u64,
+    /// End-of-run messages taken.
+    pub end_of_run: u64,
+    /// Gaps longer than `max_gap`: re-synchronised without predicting through them.
+    pub resyncs: u64,
+    /// Observer-only steps for missing samples (at most `max_gap` per received sample).
+    pub predicted_steps: u64,
+    /// The most controller steps one received sample caused (predictions + its own step).
+    pub max_steps_per_sample: u64,
+    /// Notifications consumed on the measurement event service (event strategy).
+    pub notifications: u64,
     /// Measurements that never arrived (sequence gaps), stepped as missing.
     pub lost_samples: u64,
     /// Waits for a measurement that timed out.
@@ -69,13 +100,36 @@ pub struct FaultCounters {
 }
 
 impl FaultCounters {
+    /// The sum of the classes: equals `received` (every sample counted exactly once).
+    pub fn classified(&self) -> u64 {
+        self.handled
+            + self.rejected_nan
+            + self.rejected_inf
+            + self.rejected_absurd
+            + self.bad_magic
+            + self.bad_version
+            + self.bad_fingerprint
+            + self.wrong_kind
+            + self.foreign
+            + self.wrong_session
+            + self.stale
+            + self.duplicate
+            + self.beyond_run
+            + self.end_of_run
+    }
+
+    /// More notifications than a sender can legitimately give (one per sample plus a margin).
+    pub fn notification_flood(&self) -> bool {
+        self.notifications > 4 * self.received + 1024
+    }
+
     fn count_header(&mut self, e: &ProtocolError) {
         match e {
             ProtocolError::BadMagic { .. } => self.bad_magic += 1,
             ProtocolError::BadVersion { .. } => self.bad_version += 1,
             ProtocolError::BadFingerprint { .. } => self.bad_fingerprint += 1,
-            ProtocolError::WrongKind { .. } => self.wrong_kind += 1,
-            _ => {}
+            // Header::check returns nothing else; counted somewhere all the same
+            _ => self.wrong_kind += 1,
         }
     }
 }
@@ -117,7 +171,7 @@ pub enum SessionEnd {
     /// SIGINT/SIGTERM to the controller.
     Signal(i32),
     /// A new plant announced itself (another session) while this one was silent.
-    NewSession(PlantHello),
+    NewSession(PlantHello, Origin),
     /// The plant went silent (or its process died) and did not come back in time.
     PlantGone,
 }
@@ -126,6 +180,9 @@ pub enum SessionEnd {
 pub struct Session<'a> {
     pub ports: &'a ControllerPorts,
     pub hello: PlantHello,
+    /// The node that published `hello`: measurements of any other node are counted `foreign`
+    /// and ignored. `None`: not checked (in-process tests).
+    pub plant_origin: Option<Origin>,
     pub scenario: &'a Scenario,
     pub settings: LoopSettings,
     pub controller: &'a mut dyn Controller,
@@ -171,14 +228,57 @@ impl Session<'_> {
         let mut last_progress = mono_ns();
         let limits = self.scenario.limits;
         let echo_ok = |u: f64| u.is_finite() && limits.u_min.is_none_or(|v| u >= v - 1e-6) && limits.u_max.is_none_or(|v| u <= v + 1e-6);
+        let n_samples = self.hello.n_samples;
+        let plant_node = self.plant_origin.map(|o| o.node);
         loop {
             if let Some(sig) = shared_types::signal::termination_requested() {
                 return Ok(SessionEnd::Signal(sig));
             }
+            // Every buffered sample is taken in arrival order, classified and counted; the first
+            // one that is to be stepped (the expected sample or a later one of this run, or the
+            // end of the run) is returned, the rest stay buffered for the next turn.
+            let faults = &mut *self.faults;
+            let got = self.ports.measurement.receive_until_from(mono_ns() + wait_ns, false, |m: &Measurement, _, origin| {
+                faults.received += 1;
+                if plant_node.is_some_and(|n| n != origin.node) {
+                    faults.foreign += 1;
+                    return false;
+                }
+                if let Err(e) = m.header.check(MessageKind::Measurement) {
+                    faults.count_header(&e);
+                    // still names this session's next sample: stepped as rejected
+                    return m.header.session == session && m.header.seq == expected && expected < n_samples;
+                }
+                if m.header.session != session {
+                    faults.wrong_session += 1;
+                    return false;
+                }
+                if m.flags & measurement_flags::END_OF_RUN != 0 {
+                    faults.end_of_run += 1;
+                    return true;
+                }
+                let k = m.header.seq;
+                if k >= n_samples {
+                    faults.beyond_run += 1;
+                    false
+                } else if k + 1 == expected {
+                    faults.duplicate += 1;
+                    false
+                } else if k < expected {
+                    faults.stale += 1;
+                    false
+                } else {
+                    true
+                }
+            })?;
+            self.faults.notifications = self.ports.measurement.notifications();
             let m: Measurement;
             let recv_ns;
-            match self.ports.measurement.receive_until(mono_ns() + wait_ns)? {
+            match got {
                 Received::TimedOut => {
+                    if shared_types::signal::termination_requested().is_some() {
+                        continue;
+                    }
                     self.faults.timeouts += 1;
                     consecutive_bad = consecutive_bad.saturating_add(1);
                     if consecutive_bad >= s.lost_after && !lost {
@@ -186,9 +286,9 @@ impl Session<'_> {
                         self.faults.plant_lost_events += 1;
                         self.events.push(LoopEvent::PlantLost { session, k: expected, at_ns: mono_ns() });
                     }
-                    if let Some(h) = self.ports.plant_hello.try_receive_newest()? {
+                    if let Some((h, origin)) = self.newest_hello()? {
                         if h.header.session != session {
-                            return Ok(SessionEnd::NewSession(h));
+                            return Ok(SessionEnd::NewSession(h, origin));
                         }
                     }
                     if !(self.plant_alive)() || (lost && mono_ns() - last_progress > s.give_up_ns) {
@@ -202,39 +302,36 @@ impl Session<'_> {
                 }
             }
 
-            // Header: a corrupted header is rejected and counted; when it still names this
-            // session's next sample, that step is answered with the input held.
-            let header_ok = match m.header.check(MessageKind::Measurement) {
-                Ok(()) => true,
-                Err(e) => {
-                    self.faults.count_header(&e);
-                    if !(m.header.session == session && m.header.seq == expected) {
-                        continue;
-                    }
-                    self.faults.rejected_header += 1;
-                    false
-                }
-            };
-            if m.header.session != session {
-                self.faults.wrong_session += 1;
-                continue;
+            // A corrupted header naming this session's next sample (counted by kind above): that
+            // step is answered with the input held.
+            let header_ok = m.header.check(MessageKind::Measurement).is_ok();
+            if !header_ok {
+                self.faults.rejected_header += 1;
             }
             if header_ok && m.flags & measurement_flags::END_OF_RUN != 0 {
                 return Ok(if m.flags & measurement_flags::INTERRUPTED != 0 { SessionEnd::Interrupted } else { SessionEnd::Completed });
             }
             let k = m.header.seq;
-            if k < expected {
-                if k + 1 == expected {
-                    self.faults.duplicate += 1;
-                } else {
-                    self.faults.stale += 1;
+            let gap = k - expected;
+            let mut steps = 1u64;
+            if gap > s.max_gap {
+                // Re-synchronisation: the observer continues from sample k (bounded work).
+                self.faults.resyncs += 1;
+                self.faults.lost_samples += gap;
+                consecutive_bad = consecutive_bad.saturating_add(gap.min(u32::MAX as u64) as u32);
+                if consecutive_bad >= s.lost_after && !lost {
+                    lost = true;
+                    self.faults.plant_lost_events += 1;
+                    self.events.push(LoopEvent::PlantLost { session, k: expected, at_ns: mono_ns() });
                 }
-                continue;
+                expected = k;
             }
             // Samples that never arrived: the observer predicts through them with the input
             // held, so it stays aligned with the plant's clock.
             while expected < k {
                 self.faults.lost_samples += 1;
+                self.faults.predicted_steps += 1;
+                steps += 1;
                 consecutive_bad = consecutive_bad.saturating_add(1);
                 if consecutive_bad >= s.lost_after && !lost {
                     lost = true;
@@ -252,6 +349,7 @@ impl Session<'_> {
                 u_last = out.u;
                 expected += 1;
             }
+            self.faults.max_steps_per_sample = self.faults.max_steps_per_sample.max(steps);
 
             let y_ok = header_ok
                 && if m.y.is_nan() {
@@ -264,6 +362,7 @@ impl Session<'_> {
                     self.faults.rejected_absurd += 1;
                     false
                 } else {
+                    self.faults.handled += 1;
                     true
                 };
             let u_prev = if echo_ok(m.u_applied) {
@@ -321,6 +420,18 @@ impl Session<'_> {
             expected = k + 1;
             last_progress = sent_ns;
         }
+    }
+
+    /// The newest PlantHello buffered, with its publisher (older ones are superseded).
+    fn newest_hello(&self) -> Result<Option<(PlantHello, Origin)>, TransportError> {
+        let mut newest = None;
+        for _ in 0..shared_types::transport::MAX_SAMPLES_PER_WAKEUP {
+            match self.ports.plant_hello.try_receive_from()? {
+                Some(h) => newest = Some(h),
+                None => break,
+            }
+        }
+        Ok(newest)
     }
 
     fn record(&mut self, row: TraceRow) {

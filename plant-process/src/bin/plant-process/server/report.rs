@@ -28,6 +28,11 @@ pub struct Rejections {
     pub wrong_kind: u64,
     /// Non-finite `u`, unknown `path`, reserved bits set.
     pub invalid: u64,
+    /// Published by a node other than the controller whose hello opened the session (another
+    /// process, e.g. one that took the actuation publisher after the controller died).
+    pub foreign: u64,
+    /// Process id of the first foreign publisher.
+    pub first_foreign_pid: Option<i32>,
     pub first_protocol_error: Option<ProtocolError>,
     pub first_fingerprint_error: Option<ProtocolError>,
 }
@@ -63,6 +68,7 @@ impl Rejections {
             + self.bad_fingerprint
             + self.wrong_kind
             + self.invalid
+            + self.foreign
     }
 }
 
@@ -114,6 +120,21 @@ pub struct RunReport {
     /// Dead nodes cleaned up at start-up.
     pub dead_nodes_cleaned: u64,
     pub controller: String,
+    /// Actuations taken from the buffer (every one is accepted or counted in `rejections`).
+    pub actuations_received: u64,
+    /// Notifications consumed on the actuation event service.
+    pub notifications: u64,
+    /// Controller hand-shakes (1 + later hellos of new controllers for this session).
+    pub controller_handshakes: u64,
+    /// Process ids of nodes other than the controller's that subscribed to the measurements.
+    pub foreign_subscribers: Vec<i32>,
+}
+
+impl RunReport {
+    /// More notifications than a controller legitimately gives (one per actuation and hello).
+    pub fn notification_flood(&self) -> bool {
+        self.notifications > 4 * (self.actuations_received + self.controller_handshakes) + 1024
+    }
 }
 
 fn hist_json(h: &Histogram<u64>, ts_wall_ns: u64) -> Value {
@@ -176,6 +197,8 @@ impl RunReport {
                 "bad_fingerprint": r.bad_fingerprint,
                 "wrong_kind": r.wrong_kind,
                 "invalid": r.invalid,
+                "foreign": r.foreign,
+                "first_foreign_pid": r.first_foreign_pid,
                 "first_error": r.first_protocol_error.map(|e| e.to_string()),
             },
             "clamps": { "count": a.clamps, "max": a.max_clamp },
@@ -189,6 +212,12 @@ impl RunReport {
             "round_trip_ns": hist_json(&self.round_trip, self.ts_wall_ns),
             "publish_lateness_ns": hist_json(&self.publish_lateness, self.ts_wall_ns),
             "dead_nodes_cleaned": self.dead_nodes_cleaned,
+            "actuations_received": self.actuations_received,
+            "every_actuation_counted": self.actuations_received == self.actuations_accepted + r.total(),
+            "notifications": self.notifications,
+            "notification_flood": self.notification_flood(),
+            "controller_handshakes": self.controller_handshakes,
+            "foreign_subscribers": self.foreign_subscribers,
         })
     }
 
@@ -212,10 +241,26 @@ impl RunReport {
         );
         if r.total() > 0 {
             s += &format!(
-                " (stale {}, duplicate {}, future {}, wrong session {}, bad magic {}, bad version {}, bad fingerprint {}, wrong kind {}, invalid {})",
+                " (stale {}, duplicate {}, future {}, wrong session {}, bad magic {}, bad version {}, bad fingerprint {}, wrong kind {}, invalid {}, foreign {})",
                 r.stale, r.duplicate, r.future, r.wrong_session, r.bad_magic, r.bad_version,
-                r.bad_fingerprint, r.wrong_kind, r.invalid
+                r.bad_fingerprint, r.wrong_kind, r.invalid, r.foreign
             );
+        }
+        if r.foreign > 0 {
+            s += &format!(
+                "\nplant-process: REFUSED {} actuation(s) from a process that did not hand-shake (first: pid {})",
+                r.foreign,
+                r.first_foreign_pid.unwrap_or(-1)
+            );
+        }
+        if self.notification_flood() {
+            s += &format!(
+                "\nplant-process: NOTIFICATION FLOOD: {} notifications for {} actuations",
+                self.notifications, self.actuations_received
+            );
+        }
+        if !self.foreign_subscribers.is_empty() {
+            s += &format!("\nplant-process: foreign subscriber(s) to the measurements: pid {:?}", self.foreign_subscribers);
         }
         if !self.round_trip.is_empty() {
             let us = |v: u64| v as f64 * 1e-3;

@@ -5,7 +5,7 @@ use std::fmt;
 
 use shared_types::clock::{mono_ns, spin_until_ns, wait_until_ns};
 use shared_types::signal::termination_requested;
-use shared_types::transport::{PlantPorts, Received, TransportError, WaitStrategy};
+use shared_types::transport::{Origin, PlantPorts, Received, TransportError, WaitStrategy};
 use shared_types::{
     encode_name, measurement_flags, Actuation, ControllerHello, Header, InputSource, LoopName, Measurement, MessageKind, Mode, PlantHello,
     ProtocolError,
@@ -237,9 +237,10 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
     let mut ignored = 0u64;
     let mut incompatible: Option<ProtocolError> = None;
     let start_deadline = mono_ns() + cfg.start_timeout.as_nanos() as u64;
-    let got = ports.controller_hello.poll_until(
+    let mut controller_origin = Origin::default();
+    let got = ports.controller_hello.poll_until_from(
         start_deadline,
-        |h: &ControllerHello| match h.check() {
+        |h: &ControllerHello, origin| match h.check() {
             Err(e) => {
                 incompatible = Some(e);
                 true
@@ -248,7 +249,10 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
                 ignored += 1;
                 false
             }
-            Ok(()) => true,
+            Ok(()) => {
+                controller_origin = origin;
+                true
+            }
         },
         || {
             // deliver the hello's history to controllers that subscribed since
@@ -259,7 +263,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
     if let Some(e) = incompatible {
         return Err(ServerError::IncompatibleController(e));
     }
-    let controller_hello = match got {
+    let mut controller_hello = match got {
         Received::Sample { value, .. } => value,
         Received::TimedOut => {
             if let Some(sig) = termination_requested() {
@@ -292,6 +296,16 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
     };
     let mut published = 0u64;
     let mut y_last = y0;
+    // The controller's identity: iceoryx2 stamps every sample with its publisher's node id, so
+    // only the node whose hello opened the session can actuate; another process (say one that
+    // took the actuation publisher after the controller died) must hand-shake first.
+    let mut controller_node = controller_origin.node;
+    let mut handshakes = 1u64;
+    let mut actuations_received = 0u64;
+    let mut foreign_subscribers = foreign(ports.measurement.subscriber_pids(), controller_origin.pid);
+    for p in &foreign_subscribers {
+        eprintln!("plant-process: warning: a foreign process subscribes to the measurements of loop `{}`: pid {p}", cfg.loop_name);
+    }
 
     'samples: for k in 0..spec.n_samples {
         // events of sample k
@@ -335,8 +349,29 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
         ports.measurement.send(&m)?;
         published = k + 1;
 
+        // A new controller (the previous one died) opens its own part of the session with a
+        // fresh hello: from then on only its actuations count. Bounded: a few hellos per sample.
+        for _ in 0..4 {
+            let Some((h, origin)) = ports.controller_hello.try_receive_from()? else { break };
+            if h.check().is_ok() && h.header.session == session && origin.node != controller_node {
+                controller_node = origin.node;
+                controller_hello = h;
+                handshakes += 1;
+                eprintln!(
+                    "plant-process: controller `{}` ({origin}) said hello at sample {k}: it controls the plant from now on",
+                    h.controller_name()
+                );
+            }
+        }
+
         // wait for the actuation answering k
-        let mut accept = |a: &Actuation, _recv: u64| -> bool {
+        let mut accept = |a: &Actuation, _recv: u64, origin: Origin| -> bool {
+            actuations_received += 1;
+            if origin.node != controller_node {
+                rej.foreign += 1;
+                rej.first_foreign_pid.get_or_insert(origin.pid);
+                return false;
+            }
             if let Err(e) = a.check() {
                 rej.count(&e);
                 return false;
@@ -365,7 +400,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
                 let give_up_at = t_pub + cfg.give_up.as_nanos() as u64;
                 loop {
                     let chunk = give_up_at.min(mono_ns() + STOP_CHECK);
-                    match ports.actuation.receive_until_with(chunk, &mut accept)? {
+                    match ports.actuation.receive_until_from(chunk, false, &mut accept)? {
                         Received::Sample { value, recv_ns } => break Some((value, recv_ns)),
                         Received::TimedOut => {
                             if let Some(sig) = termination_requested() {
@@ -386,7 +421,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
                 // blocking (event) or spinning (spin) part, in chunks to notice signals
                 while got.is_none() && mono_ns() < coarse_until {
                     let chunk = coarse_until.min(mono_ns() + STOP_CHECK);
-                    if let Received::Sample { value, recv_ns } = ports.actuation.receive_until_with(chunk, &mut accept)? {
+                    if let Received::Sample { value, recv_ns } = ports.actuation.receive_until_from(chunk, false, &mut accept)? {
                         got = Some((value, recv_ns));
                     } else if let Some(sig) = termination_requested() {
                         stop = StopReason::Signal(sig);
@@ -395,7 +430,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
                 }
                 // last stretch before the deadline: spin for precision
                 if got.is_none() {
-                    if let Received::Sample { value, recv_ns } = ports.actuation.spin_until_with(deadline, &mut accept)? {
+                    if let Received::Sample { value, recv_ns } = ports.actuation.receive_until_from(deadline, true, &mut accept)? {
                         got = Some((value, recv_ns));
                     }
                 }
@@ -410,6 +445,8 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
             }
         };
 
+        let engaged_before = actuator.stats.watchdog_activations;
+        let recovered_before = actuator.stats.watchdog_recoveries;
         let applied = match answer {
             Some((a, recv_ns)) => {
                 accepted += 1;
@@ -422,6 +459,23 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
         plant.advance(applied.u);
         prev_source = applied.source;
         prev_flags = applied.flags;
+        // Watchdog transitions are logged when they happen: after the sample's deadline, before
+        // the next schedule instant, and only on a change (never in the steady state).
+        if actuator.stats.watchdog_activations != engaged_before {
+            eprintln!(
+                "plant-process: WATCHDOG engaged at sample {k}: {} consecutive missing actuations; ramping to the safe input {} at the rate limit",
+                cfg.watchdog_misses,
+                shared_types::number::readable(actuator.safe_input())
+            );
+        }
+        if actuator.stats.watchdog_recoveries != recovered_before {
+            eprintln!("plant-process: watchdog released at sample {k}: the controller's actuations are applied again");
+        }
+    }
+    for p in foreign(ports.measurement.subscriber_pids(), controller_origin.pid) {
+        if !foreign_subscribers.contains(&p) {
+            foreign_subscribers.push(p);
+        }
     }
 
     // 4. end of run
@@ -458,8 +512,18 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
         publish_lateness: lateness,
         dead_nodes_cleaned: ports.node.cleanup.cleanups,
         controller: controller_hello.controller_name().to_owned(),
+        actuations_received,
+        notifications: ports.actuation.notifications(),
+        controller_handshakes: handshakes,
+        foreign_subscribers,
     };
     Ok(RunOutcome { report })
+}
+
+/// Subscriber pids other than ours and the controller's.
+fn foreign(pids: Vec<i32>, controller_pid: i32) -> Vec<i32> {
+    let me = std::process::id() as i32;
+    pids.into_iter().filter(|p| *p != me && *p != controller_pid).collect()
 }
 
 /// Wait until `t_ns` (sleep, then spin the last `margin` ns; `u64::MAX` = pure spin); returns the
@@ -505,5 +569,9 @@ fn empty_report(spec: &RunSpec, cfg: &ServerConfig, plant: &dyn Plant, ts_wall_n
         publish_lateness: latency_histogram(),
         dead_nodes_cleaned: ports.node.cleanup.cleanups,
         controller: String::new(),
+        actuations_received: 0,
+        notifications: ports.actuation.notifications(),
+        controller_handshakes: 0,
+        foreign_subscribers: Vec::new(),
     }
 }
