@@ -328,14 +328,13 @@ fn bad_samples_are_rejected_counted_and_answered_with_the_input_held() {
     assert_eq!((a4.answers_seq, a4.path, a4.flags), (4, 0, 0));
     u = a4.u;
     // Stale and duplicate sequence numbers, another session, a wrong magic: ignored.
+    // (Sent back to back, one check for all: ignored samples are no measurement, so a
+    // 0.5 s silence of valid ones would count as a time-out.)
     ports.measurement.send(&meas(4, 0.01, u)).unwrap();
-    answer(false);
     ports.measurement.send(&meas(2, 0.01, u)).unwrap();
-    answer(false);
     let mut other = meas(5, 0.01, u);
     other.header.session = session + 1;
     ports.measurement.send(&other).unwrap();
-    answer(false);
     let mut magic = meas(9, 0.01, u);
     magic.header.magic ^= 0xff;
     ports.measurement.send(&magic).unwrap();
