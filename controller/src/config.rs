@@ -16,9 +16,63 @@ pub struct ConfigError {
 }
 
 impl ConfigError {
-    pub fn new(field: impl Into<String>, value: impl std::fmt::Display, rule: impl Into<String>) -> Self {
-        ConfigError { field: field.into(), value: value.to_string(), rule: rule.into() }
+    /// A refusal of `field` = `value` by `rule`. Floating-point values are printed readably
+    /// (`1e-300`, not three hundred digits: [`shared_types::number::readable`]).
+    pub fn new(field: impl Into<String>, value: impl ConfigValue, rule: impl Into<String>) -> Self {
+        ConfigError { field: field.into(), value: value.render(), rule: rule.into() }
     }
+}
+
+/// A value as a refusal prints it.
+pub trait ConfigValue {
+    fn render(&self) -> String;
+}
+
+impl ConfigValue for f64 {
+    fn render(&self) -> String {
+        shared_types::number::readable(*self)
+    }
+}
+
+macro_rules! display_value {
+    ($($t:ty),*) => {$(
+        impl ConfigValue for $t {
+            fn render(&self) -> String {
+                self.to_string()
+            }
+        }
+    )*};
+}
+display_value!(usize, u64, u32, i64, i32, bool, String, &str, &String);
+
+/// Largest prediction horizon `p` (samples) of the MPC controllers (MADRPC, OF-MPC): the paper
+/// uses 29–85; the bound keeps the prediction matrices (`p x c`) and the QP small.
+pub const MAX_P: usize = 2000;
+/// Largest control horizon `c` (samples): the QP has `c + 2` variables, its Hessian `(c+2)^2`.
+pub const MAX_C: usize = 200;
+
+/// Refuse a horizon above its bound (before anything is allocated for it).
+pub fn horizon_bounds(table: &str, p: usize, c: usize) -> Result<(), ConfigError> {
+    if c > MAX_C {
+        return Err(ConfigError::new(format!("controller.{table}.c"), c, format!("must be <= {MAX_C} (the control horizon's bound)")));
+    }
+    if p > MAX_P {
+        return Err(ConfigError::new(format!("controller.{table}.p"), p, format!("must be <= {MAX_P} (the prediction horizon's bound)")));
+    }
+    Ok(())
+}
+
+/// Bytes an MPC controller with horizons `p`, `c` and a model of order `n` may hold, an upper
+/// estimate: the prediction matrices (`P`, `V`, `Yt` and their products, `p x (c + n + 2)`
+/// each), the constraint rows (magnitude, rate and output rows, `(4c + 2p + 2n) x (c + 2)`, kept
+/// in the dense active-set backend and in clarabel's sparse copy), the Hessian and its factor
+/// (`(c + 2)^2` each) and the per-step vectors, with a factor 2 for the solvers' workspaces.
+pub fn mpc_memory_estimate(p: usize, c: usize, n: usize) -> u64 {
+    let (p, c, n) = (p as u64, c as u64, n as u64);
+    let nz = c + 2;
+    let rows = 4 * c + 2 * p + 2 * n + 8;
+    let words = 6 * p * (c + n + 2) + 3 * rows * nz + 6 * nz * nz + 16 * (rows + p + nz);
+    2 * 8 * words + 64 * 1024
 }
 
 /// Which QP backend solves the MPC problem.
@@ -147,7 +201,11 @@ pub fn validate_loop(setup: &LoopSetup) -> Result<(), ConfigError> {
     for (lo, hi, name) in [(l.u_min, l.u_max, "u"), (l.du_min, l.du_max, "du"), (l.y_min, l.y_max, "y")] {
         if let (Some(lo), Some(hi)) = (lo, hi) {
             if !(lo < hi) {
-                return Err(ConfigError::new(format!("limits.{name}_min"), lo, format!("must be < {name}_max = {hi}")));
+                return Err(ConfigError::new(
+                    format!("limits.{name}_min"),
+                    lo,
+                    format!("must be < {name}_max = {}", shared_types::number::readable(hi)),
+                ));
             }
         }
     }
@@ -163,12 +221,20 @@ pub fn validate_loop(setup: &LoopSetup) -> Result<(), ConfigError> {
     }
     if let Some(v) = l.u_min {
         if setup.u_ss < v {
-            return Err(ConfigError::new("u_ss", setup.u_ss, format!("initial input must be >= limits.u_min = {v}")));
+            return Err(ConfigError::new(
+                "u_ss",
+                setup.u_ss,
+                format!("initial input must be >= limits.u_min = {}", shared_types::number::readable(v)),
+            ));
         }
     }
     if let Some(v) = l.u_max {
         if setup.u_ss > v {
-            return Err(ConfigError::new("u_ss", setup.u_ss, format!("initial input must be <= limits.u_max = {v}")));
+            return Err(ConfigError::new(
+                "u_ss",
+                setup.u_ss,
+                format!("initial input must be <= limits.u_max = {}", shared_types::number::readable(v)),
+            ));
         }
     }
     Ok(())
@@ -179,6 +245,12 @@ impl MadrpcConfig {
     pub fn from_table(table: &toml::Table) -> Result<Self, ConfigError> {
         MadrpcConfig::deserialize(toml::Value::Table(table.clone()))
             .map_err(|e| ConfigError::new("controller.madrpc", "(table)", e.to_string()))
+    }
+
+    /// Bytes this controller may hold (see [`mpc_memory_estimate`]; the modified plant has
+    /// order 2).
+    pub fn memory_estimate(&self) -> u64 {
+        mpc_memory_estimate(self.p, self.c, 2)
     }
 
     /// Check every rule of docs/method.md §2 and Conditions 1–5. Returns the warnings (rules of thumb
@@ -210,6 +282,7 @@ impl MadrpcConfig {
         if self.c < 2 {
             return Err(ConfigError::new("controller.madrpc.c", self.c, "must be >= n = 2 (Condition: c >= n)"));
         }
+        horizon_bounds("madrpc", self.p, self.c)?;
         if self.p < self.c {
             return Err(ConfigError::new("controller.madrpc.p", self.p, format!("must be >= c = {} (Condition: p >= c)", self.c)));
         }
@@ -318,6 +391,35 @@ mod tests {
         refused(|_, s| s.u_ss = 25.0, "u_ss");
         refused(|_, s| s.u_ss = -25.0, "u_ss");
         refused(|c, _| c.max_iter = 0, "controller.madrpc.max_iter");
+        refused(|c, _| c.p = usize::MAX, "controller.madrpc.p");
+        refused(|c, _| c.p = MAX_P + 1, "controller.madrpc.p");
+        refused(
+            |c, _| {
+                c.c = MAX_C + 1;
+                c.p = 100_000
+            },
+            "controller.madrpc.c",
+        );
+    }
+
+    #[test]
+    fn refused_values_are_printed_readably() {
+        let (mut cfg, setup) = valid();
+        cfg.tau = -1e-300;
+        let e = cfg.validate(&setup).unwrap_err().to_string();
+        assert!(e.contains("-1e-300"), "{e}");
+        assert!(e.len() < 200, "{e}");
+        assert_eq!(ConfigError::new("x", 0.05, "r").value, "0.05");
+        assert_eq!(ConfigError::new("x", 1.5e20, "r").value, "1.5e20");
+    }
+
+    #[test]
+    fn the_memory_estimate_grows_with_the_horizons_and_is_small_for_the_paper() {
+        let (cfg, _) = valid();
+        assert!(cfg.memory_estimate() < 4 << 20, "{}", cfg.memory_estimate());
+        let big = mpc_memory_estimate(MAX_P, MAX_C, 2);
+        assert!(big > cfg.memory_estimate() && big < 1 << 30, "{big}");
+        assert!(mpc_memory_estimate(100, 20, 2) > mpc_memory_estimate(50, 20, 2));
     }
 
     #[test]

@@ -132,6 +132,52 @@ pub const MAX_FILE_BYTES: u64 = 1 << 20;
 /// Largest number of samples a run may have (guards against absurd `duration/ts`).
 pub const MAX_SAMPLES: f64 = 1e8;
 
+/// Default bound of the memory a run may need (`--max-memory` of `madrpc run`/`sim` and of
+/// `plant-process` raises or lowers it): 2 GiB.
+pub const DEFAULT_MAX_MEMORY: u64 = 2 << 30;
+
+/// Bytes a run keeps per sample, an upper estimate: the trace row of every session `madrpc run`
+/// may have (up to 5 with the default 3 restarts, 160 bytes each), its CSV text and the metrics'
+/// copies.
+pub const BYTES_PER_SAMPLE: u64 = 2048;
+
+/// Refuse a run whose estimated memory (`parts`: key of the loop file → bytes it drives) exceeds
+/// `limit`, naming the key that drives the most, before anything is allocated.
+pub fn check_memory(origin: &str, parts: &[(String, u64)], limit: u64) -> Result<(), ScenarioError> {
+    let total: u64 = parts.iter().map(|(_, b)| *b).fold(0u64, u64::saturating_add);
+    if total <= limit {
+        return Ok(());
+    }
+    let (key, bytes) = parts.iter().max_by_key(|(_, b)| *b).cloned().unwrap_or_default();
+    let mib = |b: u64| readable(b as f64 / (1u64 << 20) as f64);
+    Err(invalid(
+        origin,
+        key,
+        format!("{} MiB", mib(bytes)),
+        format!("the run would need about {} MiB in all, above the limit of {} MiB (--max-memory)", mib(total), mib(limit)),
+    ))
+}
+
+/// The memory the samples of this run drive (`duration / ts` samples × [`BYTES_PER_SAMPLE`]),
+/// keyed `duration`.
+pub fn sample_memory(s: &Scenario) -> (String, u64) {
+    ("duration".to_owned(), (s.n_samples() as u64).saturating_mul(BYTES_PER_SAMPLE))
+}
+
+/// A loop file that is not UTF-8: the key on the line of the first invalid byte.
+fn not_utf8(origin: &str, bytes: &[u8], e: std::str::Utf8Error) -> ScenarioError {
+    let at = e.valid_up_to();
+    let line_start = bytes[..at].iter().rposition(|b| *b == b'\n').map_or(0, |i| i + 1);
+    let line_no = bytes[..at].iter().filter(|b| **b == b'\n').count() + 1;
+    let line_end = bytes[at..].iter().position(|b| *b == b'\n').map_or(bytes.len(), |i| at + i);
+    let line = String::from_utf8_lossy(&bytes[line_start..line_end]);
+    let key = match line.split_once('=') {
+        Some((k, _)) if !k.trim().is_empty() => k.trim().to_owned(),
+        _ => format!("(line {line_no})"),
+    };
+    invalid(origin, key, format!("byte {:#04x} at line {line_no}", bytes[at]), "a loop file must be UTF-8")
+}
+
 /// The plant model name a loop file uses for a plant process of one's own.
 pub const EXTERNAL_MODEL: &str = "external";
 
@@ -156,8 +202,15 @@ impl Scenario {
             ));
         }
         let bytes = std::fs::read(path).map_err(io)?;
-        let text = String::from_utf8_lossy(&bytes);
-        Self::from_toml_str(&text, &path.display().to_string())
+        let text = std::str::from_utf8(&bytes).map_err(|e| not_utf8(&path.display().to_string(), &bytes, e))?;
+        Self::from_toml_str(text, &path.display().to_string())
+    }
+
+    /// As [`Scenario::from_toml_str`] for raw bytes: input that is not UTF-8 is refused with the
+    /// key of the line that holds the first invalid byte.
+    pub fn from_toml_bytes(bytes: &[u8], origin: &str) -> Result<Scenario, ScenarioError> {
+        let text = std::str::from_utf8(bytes).map_err(|e| not_utf8(origin, bytes, e))?;
+        Self::from_toml_str(text, origin)
     }
 
     /// Parse TOML text and check the rules of the file format; `origin` names the source in

@@ -16,8 +16,42 @@ fn tuning_error(origin: &str, e: ConfigError) -> ScenarioError {
     ScenarioError::Invalid { origin: origin.to_owned(), field: e.field, value: e.value, rule: e.rule }
 }
 
+static MAX_MEMORY: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(shared_types::loop_file::DEFAULT_MAX_MEMORY);
+
+/// Set the memory bound every loop file loaded from now on is checked against (`--max-memory`).
+pub fn set_max_memory(bytes: u64) {
+    MAX_MEMORY.store(bytes, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The memory bound loop files are checked against.
+pub fn max_memory() -> u64 {
+    MAX_MEMORY.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Model order assumed for the OF-MPC's memory (the largest a `transfer_function` plant may have).
+const OFMPC_ORDER_BOUND: usize = 16;
+
+/// What a loop's run may hold, by the key that drives it: the samples (`duration` / `ts`) and
+/// each MPC tuning's horizons (docs/method.md §2's bounds keep each of them small). Tables that
+/// do not parse are left to their own validation.
+pub fn memory_estimate(s: &Scenario) -> Vec<(String, u64)> {
+    let mut parts = vec![shared_types::loop_file::sample_memory(s)];
+    if let Some(t) = s.controller.get("madrpc") {
+        if let Ok(c) = madrpc::config::MadrpcConfig::from_table(t) {
+            parts.push(("controller.madrpc.p".to_owned(), c.memory_estimate()));
+        }
+    }
+    if let Some(t) = s.controller.get("ofmpc") {
+        if let Ok(c) = OfmpcConfig::from_table(t) {
+            parts.push(("controller.ofmpc.p".to_owned(), madrpc::config::mpc_memory_estimate(c.p, c.c, OFMPC_ORDER_BOUND)));
+        }
+    }
+    parts
+}
+
 fn checked(lp: plant_process::LoopPlant, origin: &str) -> Result<Scenario, ScenarioError> {
     factory::validate_tunings(&lp.scenario).map_err(|e| tuning_error(origin, e))?;
+    shared_types::loop_file::check_memory(origin, &memory_estimate(&lp.scenario), max_memory())?;
     Ok(lp.scenario)
 }
 
@@ -34,6 +68,14 @@ pub fn builtin(name: &str) -> Result<Scenario, ScenarioError> {
 /// Loop-file text, with every rule checked.
 pub fn from_toml_str(text: &str, origin: &str) -> Result<Scenario, ScenarioError> {
     checked(scenarios::from_toml_str(text, origin)?, origin)
+}
+
+/// Loop-file bytes (not necessarily UTF-8), with every rule checked.
+pub fn from_toml_bytes(bytes: &[u8], origin: &str) -> Result<Scenario, ScenarioError> {
+    match std::str::from_utf8(bytes) {
+        Ok(text) => from_toml_str(text, origin),
+        Err(_) => Err(Scenario::from_toml_bytes(bytes, origin).expect_err("not UTF-8")),
+    }
 }
 
 /// The plant of a loop file (its `[plant]` table interpreted).

@@ -32,6 +32,10 @@ enum Command {
         /// QP backend of MADRPC (overrides the scenario's `[controller.madrpc] backend`).
         #[arg(long)]
         backend: Option<BackendKind>,
+        /// Refuse a loop file whose run would need more memory than this (estimated before
+        /// anything is allocated), e.g. `512M`, `8GiB`.
+        #[arg(long, default_value = "2GiB", value_parser = shared_types::number::parse_bytes)]
+        max_memory: u64,
     },
     /// Latency benchmarks.
     Bench {
@@ -114,6 +118,10 @@ struct RunArgs {
     /// Lock both processes' memory (mlockall), when permitted (reported when refused).
     #[arg(long)]
     mlock: bool,
+    /// Refuse a loop file whose run would need more memory than this (estimated before
+    /// anything is allocated), e.g. `512M`, `8GiB`.
+    #[arg(long, default_value = "2GiB", value_parser = shared_types::number::parse_bytes)]
+    max_memory: u64,
 }
 
 fn main() -> ExitCode {
@@ -139,7 +147,8 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
         Command::Run(a) => madrpc_cli::runtime::cli::run(a.into_options()?),
         Command::Reproduce { out, quick } => madrpc_cli::reproduce::main(out, quick),
         Command::Bench { which } => bench::run(which),
-        Command::Sim { scenario, controller, out, backend } => {
+        Command::Sim { scenario, controller, out, backend, max_memory } => {
+            loops::set_max_memory(max_memory);
             let mut scenario = loops::load(&scenario)?;
             if let Some(b) = backend {
                 if !b.apply_to(&mut scenario) {
@@ -166,6 +175,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
 impl RunArgs {
     fn into_options(self) -> Result<madrpc_cli::runtime::RunOptions, Box<dyn std::error::Error>> {
         let loop_name = shared_types::LoopName::new(&self.loop_name).map_err(|e| format!("--loop: {e}"))?;
+        madrpc_cli::loops::set_max_memory(self.max_memory);
         if !(self.qp_budget > 0.0 && self.qp_budget <= 1.0) {
             return Err(format!("--qp-budget = {}: must be in (0, 1] (a share of Ts_wall)", self.qp_budget).into());
         }

@@ -114,6 +114,7 @@ impl OfmpcConfig {
     /// order, is checked when the controller is built on its model.)
     pub fn validate(&self, setup: &LoopSetup) -> Result<Vec<String>, ConfigError> {
         let mut warnings = Vec::new();
+        crate::config::horizon_bounds("ofmpc", self.p, self.c)?;
         if self.p < self.c {
             return Err(ConfigError::new("controller.ofmpc.p", self.p, format!("must be >= c = {}", self.c)));
         }

@@ -77,7 +77,14 @@ struct Args {
     /// Lock the plant's memory (mlockall) when permitted.
     #[arg(long)]
     mlock: bool,
+    /// Refuse a loop file whose run would need more memory than this (estimated before anything
+    /// is allocated), e.g. `512M`, `8GiB`.
+    #[arg(long, default_value = "2GiB", value_parser = shared_types::number::parse_bytes)]
+    max_memory: u64,
 }
+
+/// Bytes the plant server keeps per sample (the answered table, the event schedule's share).
+const PLANT_BYTES_PER_SAMPLE: u64 = 16;
 
 fn parse_session(s: &str) -> Result<u64, String> {
     let v = if let Some(hex) = s.strip_prefix("0x").or_else(|| s.strip_prefix("0X")) { u64::from_str_radix(hex, 16) } else { s.parse() };
@@ -103,6 +110,11 @@ fn main() -> ExitCode {
         }
     };
     let scenario = &lp.scenario;
+    let parts = [("duration".to_owned(), (scenario.n_samples() as u64).saturating_mul(PLANT_BYTES_PER_SAMPLE))];
+    if let Err(e) = shared_types::loop_file::check_memory(&format!("`{}`", args.scenario), &parts, args.max_memory) {
+        eprintln!("plant-process: {e}");
+        return ExitCode::from(1);
+    }
     let spec = match RunSpec::from_scenario(scenario) {
         Ok(s) => s,
         Err(e) => {
