@@ -276,3 +276,51 @@ fn restart_after_sigkill_works_and_sigterm_stops_cleanly() {
     assert_eq!(code, 0, "{err}");
     assert!(err.contains("signal"), "{err}");
 }
+
+/// Entries under iceoryx2's node folder whose node id names one of `pids`.
+fn node_dirs_of(pids: &[u32]) -> usize {
+    std::fs::read_dir(shared_types::transport::node_directory())
+        .map(|rd| {
+            rd.flatten()
+                .filter(|e| {
+                    // `<id>` directories and `iox2_<id>.node_monitor*` files
+                    e.file_name()
+                        .to_str()
+                        .map(|n| n.strip_prefix("iox2_").and_then(|r| r.split_once(".node_monitor")).map_or(n, |(id, _)| id))
+                        .and_then(|n| n.parse::<u128>().ok())
+                        .is_some_and(|id| pids.contains(&shared_types::transport::pid_of_node_id(id)))
+                })
+                .count()
+        })
+        .unwrap_or(0)
+}
+
+/// Plants killed 0–30 ms after they were spawned (while iceoryx2 creates their node) leave
+/// half-created node directories; the next process that opens a node removes every one of them.
+#[test]
+fn start_up_kills_leave_no_node_directories_behind() {
+    let _s = serial();
+    let own = shared_types::transport::open_node(&format!("pid-check-{}", std::process::id())).unwrap();
+    assert_eq!(shared_types::transport::pid_of_node_id(own.node.id().value()), std::process::id(), "node id layout");
+    drop(own);
+    let l = unique_loop("kills");
+    let mut pids = Vec::new();
+    for i in 0..20u64 {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_plant-process"))
+            .args(["--scenario", "gf", "--loop", l.as_str()])
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_micros(1500 * i));
+        pids.push(c.id());
+        let _ = c.kill();
+        let _ = c.wait();
+    }
+    let left = node_dirs_of(&pids);
+    eprintln!("{left} node entries of 20 killed plants before the next start");
+    let next = shared_types::transport::open_node(&format!("after-kills-{}", std::process::id())).unwrap();
+    eprintln!("dead nodes cleaned {}, half-created removed {}", next.cleanup.cleanups, next.half_created_removed);
+    assert_eq!(node_dirs_of(&pids), 0, "debris of killed plants remains after the next start-up cleanup");
+}

@@ -180,6 +180,71 @@ pub struct NodeHandle {
     pub node: Node<Ipc>,
     /// Result of the start-up cleanup of dead nodes (crashed or SIGKILLed processes).
     pub cleanup: CleanupState,
+    /// Half-created node directories of dead processes removed at start-up (see
+    /// [`remove_half_created_nodes`]).
+    pub half_created_removed: u64,
+}
+
+/// The process id inside an iceoryx2 0.10 node id (`UniqueSystemId`: `#[repr(C)] { seconds:
+/// u32, nanoseconds: u32, pid: u32, counter: u32 }`, read as a native-endian `u128`).
+pub fn pid_of_node_id(value: u128) -> u32 {
+    let bytes = value.to_ne_bytes();
+    u32::from_ne_bytes([bytes[8], bytes[9], bytes[10], bytes[11]])
+}
+
+fn node_directory_of(config: &Config) -> std::path::PathBuf {
+    std::path::PathBuf::from(config.global.root_path().to_string()).join(config.global.node.directory.to_string())
+}
+
+/// The folder in which iceoryx2 keeps one directory per node (default configuration).
+pub fn node_directory() -> std::path::PathBuf {
+    node_directory_of(Config::global_config())
+}
+
+fn pid_alive(pid: u32) -> bool {
+    // SAFETY: signal 0 only checks for existence and permission.
+    let rc = unsafe { libc::kill(pid as libc::pid_t, 0) };
+    rc == 0 || std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH)
+}
+
+/// Remove the node entries (directories and monitoring files) that a process killed while
+/// iceoryx2 created its node (or its first port) left behind and that iceoryx2's own dead-node cleanup cannot remove: a node directory
+/// holding only the details file (written before the monitoring token, so the node is never
+/// listed), or only a port tag still being written (the cleanup fails on it and gives up each
+/// time). Removed — the directory and its `iox2_<id>.node_monitor*` files — only when the process
+/// named in the node id is gone and the directory has no service tag (so no service refers to
+/// the node). Returns how many were removed.
+pub fn remove_half_created_nodes(config: &Config) -> u64 {
+    let dir = node_directory_of(config);
+    let Ok(entries) = std::fs::read_dir(&dir) else { return 0 };
+    let mut removed = 0;
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let Some(id_text) = name.to_str() else { continue };
+        let Ok(id) = id_text.parse::<u128>() else { continue };
+        if !e.file_type().is_ok_and(|t| t.is_dir()) || pid_alive(pid_of_node_id(id)) {
+            continue;
+        }
+        let Ok(files) = std::fs::read_dir(e.path()) else { continue };
+        let registered = files.flatten().any(|f| f.file_name().to_str().is_none_or(|f| f.ends_with(".service_tag")));
+        if registered || std::fs::remove_dir_all(e.path()).is_err() {
+            continue;
+        }
+        removed += 1;
+    }
+    // Monitoring files (`iox2_<id>.node_monitor*`) of dead processes without a node directory:
+    // the node's creation stopped between them, or the loop above removed the directory.
+    let Ok(entries) = std::fs::read_dir(&dir) else { return removed };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let Some(n) = name.to_str() else { continue };
+        let Some(id_text) = n.strip_prefix("iox2_").and_then(|r| r.split_once(".node_monitor")).map(|(id, _)| id) else { continue };
+        let Ok(id) = id_text.parse::<u128>() else { continue };
+        if !dir.join(id_text).exists() && !pid_alive(pid_of_node_id(id)) && std::fs::remove_file(e.path()).is_ok() {
+            removed += 1;
+        }
+    }
+    removed
 }
 
 /// Create a node named `name` and remove the stale resources (shared memory, service
@@ -200,7 +265,8 @@ pub fn open_node(name: &str) -> Result<NodeHandle, TransportError> {
         .create::<Ipc>()
         .map_err(|e| terr("create node", name, e, ""))?;
     let cleanup = node.blocking_cleanup_dead_nodes(Duration::from_secs(2));
-    Ok(NodeHandle { node, cleanup })
+    let half_created_removed = remove_half_created_nodes(&config);
+    Ok(NodeHandle { node, cleanup, half_created_removed })
 }
 
 fn service_name(name: &str) -> Result<ServiceName, TransportError> {
