@@ -386,6 +386,7 @@ fn sigterm_ends_a_flooded_run() {
     assert_eq!(p.answer().answers_seq, 0);
     let mut sent = 0u64;
     let mut termed = false;
+    let mut termed_at = Instant::now();
     let t0 = Instant::now();
     while run.try_wait().unwrap().is_none() {
         for seq in [0u64, 1 << 40, u64::MAX, 0] {
@@ -399,11 +400,14 @@ fn sigterm_ends_a_flooded_run() {
         if sent > 20_000 && !termed {
             sigterm(&run);
             termed = true;
+            termed_at = Instant::now();
         }
         assert!(t0.elapsed() < Duration::from_secs(60), "the controller did not end after SIGTERM");
         std::thread::yield_now();
     }
     assert!(termed, "the controller ended before the signal");
+    // measured, not asserted (tests never assert a timing)
+    eprintln!("SIGTERM to exit under a flood of {sent} samples: {:?}", termed_at.elapsed());
     let (code, out, err) = wait_exit(&mut run, Duration::from_secs(30));
     assert_eq!(code, 0, "{out}\n{err}");
     let lat = json(&dir.join("latency.json"));
