@@ -574,23 +574,29 @@ class Ports:
         self.notifier.notify()
 
     def try_actuation(self):
-        """The oldest buffered actuation (a copy; the chunk is released at once), or None."""
+        """The oldest buffered actuation (a copy; the chunk is released at once) and the
+        publishing node's (id, pid) from iceoryx2's sample header, or None."""
         s = self.actuation.receive()
         if s is None:
             return None
         a = w.Actuation()
         ctypes.memmove(ctypes.addressof(a), s.payload_ptr, ctypes.sizeof(w.Actuation))
+        node = s.header.node_id
+        origin = (node.value, node.pid)
         s.delete()
-        return a
+        return a, origin
 
     def try_controller_hello(self):
+        """The oldest buffered ControllerHello and its publishing node's (id, pid), or None."""
         s = self.controller_hello.receive()
         if s is None:
             return None
         h = w.ControllerHello()
         ctypes.memmove(ctypes.addressof(h), s.payload_ptr, ctypes.sizeof(w.ControllerHello))
+        node = s.header.node_id
+        origin = (node.value, node.pid)
         s.delete()
-        return h
+        return h, origin
 
     def drain_notifications(self) -> None:
         if self.listener is not None:
@@ -623,6 +629,9 @@ class Rejections:
     bad_fingerprint: int = 0
     wrong_kind: int = 0
     invalid: int = 0
+    # published by a node other than the controller whose hello opened the session
+    foreign: int = 0
+    first_foreign_pid: int | None = None
     first_error: str | None = None
 
     def count(self, e: w.ProtocolError) -> None:
@@ -710,8 +719,10 @@ def serve(spec: RunSpec, args, iox2) -> dict:
     ignored = 0
     start_deadline = mono_ns() + args.start_timeout
     controller = None
+    controller_node = None
     while controller is None:
-        while (h := ports.try_controller_hello()) is not None:
+        while (got := ports.try_controller_hello()) is not None:
+            h, origin = got
             try:
                 w.check_controller_hello(h)
             except w.ProtocolError as e:
@@ -720,6 +731,7 @@ def serve(spec: RunSpec, args, iox2) -> dict:
                 ignored += 1
                 continue
             controller = h
+            controller_node = origin[0]
             break
         if controller is not None:
             break
@@ -751,7 +763,13 @@ def serve(spec: RunSpec, args, iox2) -> dict:
     m = w.Measurement()
     events = spec.events
 
-    def accept(a, k):
+    def accept(a, k, origin):
+        # only the node whose hello opened the session may actuate (docs/protocol.md §10)
+        if origin[0] != controller_node:
+            rej.foreign += 1
+            if rej.first_foreign_pid is None:
+                rej.first_foreign_pid = origin[1]
+            return False
         try:
             w.check_actuation(a)
         except w.ProtocolError as e:
@@ -781,9 +799,10 @@ def serve(spec: RunSpec, args, iox2) -> dict:
         while True:
             if not spin_only:
                 ports.drain_notifications()
-            while (a := ports.try_actuation()) is not None:
+            while (got := ports.try_actuation()) is not None:
+                a, origin = got
                 recv = mono_ns()
-                if accept(a, k):
+                if accept(a, k, origin):
                     return a, recv
             now = mono_ns()
             if now >= until_ns:
@@ -828,6 +847,21 @@ def serve(spec: RunSpec, args, iox2) -> dict:
         m.flags = flags
         ports.send_measurement(m)
         published = k + 1
+
+        # a new controller (the previous one died) hand-shakes again: from then on only it
+        for _ in range(4):
+            got = ports.try_controller_hello()
+            if got is None:
+                break
+            h, origin = got
+            try:
+                w.check_controller_hello(h)
+            except w.ProtocolError:
+                continue
+            if h.header.session == session and origin[0] != controller_node:
+                controller_node = origin[0]
+                controller_name = w.decode_name(h.controller) or "<invalid utf-8>"
+                eprint(f"controller `{controller_name}` (pid {origin[1]}) said hello at sample {k}: it controls the plant from now on")
 
         answer = None
         if not realtime:

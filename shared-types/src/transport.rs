@@ -226,7 +226,13 @@ pub fn remove_half_created_nodes(config: &Config) -> u64 {
             continue;
         }
         let Ok(files) = std::fs::read_dir(e.path()) else { continue };
-        let registered = files.flatten().any(|f| f.file_name().to_str().is_none_or(|f| f.ends_with(".service_tag")));
+        // A finished service tag (iceoryx2 makes its files read-only once written) means the
+        // node may be registered with that service: iceoryx2's cleanup's job, not ours.
+        let registered = files.flatten().any(|f| {
+            use std::os::unix::fs::PermissionsExt;
+            let finished = f.metadata().map_or(true, |m| m.permissions().mode() & 0o200 == 0);
+            f.file_name().to_str().is_none_or(|n| n.ends_with(".service_tag")) && finished
+        });
         if registered || std::fs::remove_dir_all(e.path()).is_err() {
             continue;
         }
