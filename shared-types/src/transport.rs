@@ -270,8 +270,11 @@ pub fn open_node(name: &str) -> Result<NodeHandle, TransportError> {
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
         .map_err(|e| terr("create node", name, e, ""))?;
+    // Half-created entries first (iceoryx2's listing of nodes must not meet a monitoring file
+    // that its killed creator never finished), then iceoryx2's cleanup, then what it skipped.
+    let mut half_created_removed = remove_half_created_nodes(&config);
     let cleanup = node.blocking_cleanup_dead_nodes(Duration::from_secs(2));
-    let half_created_removed = remove_half_created_nodes(&config);
+    half_created_removed += remove_half_created_nodes(&config);
     Ok(NodeHandle { node, cleanup, half_created_removed })
 }
 
