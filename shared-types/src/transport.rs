@@ -121,6 +121,28 @@ pub struct EventQos {
 /// Each event service: the sender's two notifiers (hello + data) plus spares, a few listeners.
 pub const EVENT_QOS: EventQos = EventQos { max_notifiers: 4, max_listeners: 4, max_nodes: 8, event_id_max_value: 15 };
 
+/// Which node (process) published a received sample: iceoryx2 writes the publisher's node id
+/// into every sample's header, outside the payload, so a process cannot claim another's. The
+/// plant fixes the controller's `node` at the hand-shake and refuses actuations of any other
+/// node; the controller does the same with the plant's hello (docs/protocol.md §10).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub struct Origin {
+    /// iceoryx2's `UniqueNodeId` value (pid, creation time and a counter).
+    pub node: u128,
+    /// The process id of the publishing node.
+    pub pid: i32,
+}
+
+impl fmt::Display for Origin {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "pid {} (node {:x})", self.pid, self.node)
+    }
+}
+
+/// At most this many receive calls per wait call before the termination flag and the deadline
+/// are checked again: a flood of samples cannot keep a wait from returning.
+pub const MAX_SAMPLES_PER_WAKEUP: u32 = 64;
+
 /// How long [`Receiver::poll_until`] sleeps between polls (hand-shakes only).
 pub const HANDSHAKE_POLL: Duration = Duration::from_millis(1);
 
@@ -158,6 +180,77 @@ pub struct NodeHandle {
     pub node: Node<Ipc>,
     /// Result of the start-up cleanup of dead nodes (crashed or SIGKILLed processes).
     pub cleanup: CleanupState,
+    /// Half-created node directories of dead processes removed at start-up (see
+    /// [`remove_half_created_nodes`]).
+    pub half_created_removed: u64,
+}
+
+/// The process id inside an iceoryx2 0.10 node id (`UniqueSystemId`: `#[repr(C)] { seconds:
+/// u32, nanoseconds: u32, pid: u32, counter: u32 }`, read as a native-endian `u128`).
+pub fn pid_of_node_id(value: u128) -> u32 {
+    let bytes = value.to_ne_bytes();
+    u32::from_ne_bytes([bytes[8], bytes[9], bytes[10], bytes[11]])
+}
+
+fn node_directory_of(config: &Config) -> std::path::PathBuf {
+    std::path::PathBuf::from(config.global.root_path().to_string()).join(config.global.node.directory.to_string())
+}
+
+/// The folder in which iceoryx2 keeps one directory per node (default configuration).
+pub fn node_directory() -> std::path::PathBuf {
+    node_directory_of(Config::global_config())
+}
+
+fn pid_alive(pid: u32) -> bool {
+    // SAFETY: signal 0 only checks for existence and permission.
+    let rc = unsafe { libc::kill(pid as libc::pid_t, 0) };
+    rc == 0 || std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH)
+}
+
+/// Remove the node entries (directories and monitoring files) that a process killed while
+/// iceoryx2 created its node (or its first port) left behind and that iceoryx2's own dead-node cleanup cannot remove: a node directory
+/// holding only the details file (written before the monitoring token, so the node is never
+/// listed), or only a port tag still being written (the cleanup fails on it and gives up each
+/// time). Removed — the directory and its `iox2_<id>.node_monitor*` files — only when the process
+/// named in the node id is gone and the directory has no service tag (so no service refers to
+/// the node). Returns how many were removed.
+pub fn remove_half_created_nodes(config: &Config) -> u64 {
+    let dir = node_directory_of(config);
+    let Ok(entries) = std::fs::read_dir(&dir) else { return 0 };
+    let mut removed = 0;
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let Some(id_text) = name.to_str() else { continue };
+        let Ok(id) = id_text.parse::<u128>() else { continue };
+        if !e.file_type().is_ok_and(|t| t.is_dir()) || pid_alive(pid_of_node_id(id)) {
+            continue;
+        }
+        let Ok(files) = std::fs::read_dir(e.path()) else { continue };
+        // A finished service tag (iceoryx2 makes its files read-only once written) means the
+        // node may be registered with that service: iceoryx2's cleanup's job, not ours.
+        let registered = files.flatten().any(|f| {
+            use std::os::unix::fs::PermissionsExt;
+            let finished = f.metadata().map_or(true, |m| m.permissions().mode() & 0o200 == 0);
+            f.file_name().to_str().is_none_or(|n| n.ends_with(".service_tag")) && finished
+        });
+        if registered || std::fs::remove_dir_all(e.path()).is_err() {
+            continue;
+        }
+        removed += 1;
+    }
+    // Monitoring files (`iox2_<id>.node_monitor*`) of dead processes without a node directory:
+    // the node's creation stopped between them, or the loop above removed the directory.
+    let Ok(entries) = std::fs::read_dir(&dir) else { return removed };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let Some(n) = name.to_str() else { continue };
+        let Some(id_text) = n.strip_prefix("iox2_").and_then(|r| r.split_once(".node_monitor")).map(|(id, _)| id) else { continue };
+        let Ok(id) = id_text.parse::<u128>() else { continue };
+        if !dir.join(id_text).exists() && !pid_alive(pid_of_node_id(id)) && std::fs::remove_file(e.path()).is_ok() {
+            removed += 1;
+        }
+    }
+    removed
 }
 
 /// Create a node named `name` and remove the stale resources (shared memory, service
@@ -177,8 +270,12 @@ pub fn open_node(name: &str) -> Result<NodeHandle, TransportError> {
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
         .map_err(|e| terr("create node", name, e, ""))?;
+    // Half-created entries first (iceoryx2's listing of nodes must not meet a monitoring file
+    // that its killed creator never finished), then iceoryx2's cleanup, then what it skipped.
+    let mut half_created_removed = remove_half_created_nodes(&config);
     let cleanup = node.blocking_cleanup_dead_nodes(Duration::from_secs(2));
-    Ok(NodeHandle { node, cleanup })
+    half_created_removed += remove_half_created_nodes(&config);
+    Ok(NodeHandle { node, cleanup, half_created_removed })
 }
 
 fn service_name(name: &str) -> Result<ServiceName, TransportError> {
@@ -306,6 +403,17 @@ impl<T: Wire> Sender<T> {
         use iceoryx2::port::update_connections::UpdateConnections;
         self.publisher.update_connections().map_err(|e| terr("update connections of", &self.name, e, ""))
     }
+
+    /// The process ids of the nodes subscribed to this service (the peer, and any monitor or
+    /// intruder of the same user). Allocates: for reports and hand-shakes, not per sample.
+    pub fn subscriber_pids(&self) -> Vec<i32> {
+        let mut pids = Vec::new();
+        self._service.dynamic_config().list_subscribers(|d| {
+            pids.push(d.node_id.pid::<Ipc>().map_or(-1, |p| p.value()));
+            CallbackProgression::Continue
+        });
+        pids
+    }
 }
 
 /// Subscriber of `T`, with a listener on the direction's event service when the strategy is
@@ -317,6 +425,8 @@ pub struct Receiver<T: Wire> {
     /// timeout is rounded up to the kernel tick: several ms late on a 250 Hz kernel).
     listener_fd: i32,
     strategy: WaitStrategy,
+    /// Notifications consumed so far (a flood is reported by the caller).
+    notifications: core::cell::Cell<u64>,
     _service: ps_factory::PortFactory<Ipc, T, ()>,
     _event: Option<event_factory::PortFactory<Ipc>>,
     name: String,
@@ -361,7 +471,16 @@ impl<T: Wire> Receiver<T> {
                 (Some(listener), Some(event), fd)
             }
         };
-        Ok(Receiver { subscriber, listener, listener_fd, strategy, _service: service, _event: event, name: name.to_owned() })
+        Ok(Receiver {
+            subscriber,
+            listener,
+            listener_fd,
+            strategy,
+            notifications: core::cell::Cell::new(0),
+            _service: service,
+            _event: event,
+            name: name.to_owned(),
+        })
     }
 
     pub fn strategy(&self) -> WaitStrategy {
@@ -372,18 +491,45 @@ impl<T: Wire> Receiver<T> {
         &self.name
     }
 
+    /// Notifications consumed by the waits so far (event strategy; 0 with spin).
+    pub fn notifications(&self) -> u64 {
+        self.notifications.get()
+    }
+
+    /// The process ids of the nodes that have a publisher on this service (at most one: the
+    /// peer). Allocates: for reports and hand-shakes, not per sample.
+    pub fn publisher_pids(&self) -> Vec<i32> {
+        let mut pids = Vec::new();
+        self._service.dynamic_config().list_publishers(|d| {
+            pids.push(d.node_id.pid::<Ipc>().map_or(-1, |p| p.value()));
+            CallbackProgression::Continue
+        });
+        pids
+    }
+
     /// Take the oldest buffered sample, if any (copied out; the shared-memory chunk is released
     /// immediately).
     #[inline]
     pub fn try_receive(&self) -> Result<Option<T>, TransportError> {
+        Ok(self.try_receive_from()?.map(|(v, _)| v))
+    }
+
+    /// Take the oldest buffered sample with the node that published it.
+    #[inline]
+    pub fn try_receive_from(&self) -> Result<Option<(T, Origin)>, TransportError> {
         match self.subscriber.receive() {
-            Ok(Some(sample)) => Ok(Some(*sample.payload())),
+            Ok(Some(sample)) => {
+                let id = sample.header().node_id();
+                let pid = id.pid::<Ipc>().map_or(-1, |p| p.value());
+                Ok(Some((*sample.payload(), Origin { node: id.value(), pid })))
+            }
             Ok(None) => Ok(None),
             Err(e) => Err(terr("receive on", &self.name, e, "")),
         }
     }
 
-    /// Drain the buffer; return the newest sample, if any.
+    /// Drain the buffer; return the newest sample, if any. Drops the older ones uncounted: for
+    /// hellos (history) only, never for the data path.
     #[inline]
     pub fn try_receive_newest(&self) -> Result<Option<T>, TransportError> {
         let mut newest = None;
@@ -393,12 +539,15 @@ impl<T: Wire> Receiver<T> {
         Ok(newest)
     }
 
-    /// Consume pending notifications without blocking (event strategy).
+    /// Consume pending notifications without blocking (event strategy) and count them. The work
+    /// is bounded: iceoryx2's listener keeps one counter per event id (`event_id_max_value + 1`
+    /// of them) in shared memory, however many notifications arrived.
     #[inline]
     fn drain_notifications(&self) -> Result<(), TransportError> {
         if let Some(l) = &self.listener {
-            if let Err(e) = l.try_wait(|_| {}) {
-                return Err(terr("consume notifications of", &self.name, e, ""));
+            match l.try_wait(|_| {}) {
+                Ok(n) => self.notifications.set(self.notifications.get().wrapping_add(n)),
+                Err(e) => return Err(terr("consume notifications of", &self.name, e, "")),
             }
         }
         Ok(())
@@ -430,79 +579,99 @@ impl<T: Wire> Receiver<T> {
         Ok(())
     }
 
-    /// Wait until a sample is available or the `CLOCK_MONOTONIC` instant `deadline_ns` has
-    /// passed; return the newest sample available then (older ones are dropped).
+    /// Wait until `accept` returns `true` for a received sample, or `deadline_ns` passed, or
+    /// SIGINT/SIGTERM was requested ([`crate::signal`]; then [`Received::TimedOut`], and the
+    /// caller checks the flag). Every sample received is shown to `accept` in arrival order with
+    /// its receive time and origin (so the caller can classify and count each one); samples after
+    /// the accepted one stay buffered. At most [`MAX_SAMPLES_PER_WAKEUP`] samples are taken
+    /// between two checks of the deadline and the flag.
     #[inline]
-    pub fn receive_until(&self, deadline_ns: u64) -> Result<Received<T>, TransportError> {
+    pub fn receive_until_from<F: FnMut(&T, u64, Origin) -> bool>(
+        &self,
+        deadline_ns: u64,
+        spin: bool,
+        mut accept: F,
+    ) -> Result<Received<T>, TransportError> {
         loop {
-            self.drain_notifications()?;
-            if let Some(value) = self.try_receive_newest()? {
-                return Ok(Received::Sample { value, recv_ns: mono_ns() });
+            if !spin {
+                self.drain_notifications()?;
             }
-            if mono_ns() >= deadline_ns {
-                return Ok(Received::TimedOut);
-            }
-            self.wait_once(deadline_ns)?;
-        }
-    }
-
-    /// Wait until `accept` returns `true` for a received sample, or `deadline_ns` passed. Every
-    /// sample received is shown to `accept` in arrival order (so the caller can count what it
-    /// rejects); samples after the accepted one stay buffered.
-    #[inline]
-    pub fn receive_until_with<F: FnMut(&T, u64) -> bool>(&self, deadline_ns: u64, mut accept: F) -> Result<Received<T>, TransportError> {
-        loop {
-            self.drain_notifications()?;
-            while let Some(value) = self.try_receive()? {
+            let mut taken = 0;
+            while taken < MAX_SAMPLES_PER_WAKEUP {
+                let Some((value, origin)) = self.try_receive_from()? else { break };
+                taken += 1;
                 let recv_ns = mono_ns();
-                if accept(&value, recv_ns) {
+                if accept(&value, recv_ns, origin) {
                     return Ok(Received::Sample { value, recv_ns });
                 }
             }
-            if mono_ns() >= deadline_ns {
+            if mono_ns() >= deadline_ns || crate::signal::termination_requested().is_some() {
                 return Ok(Received::TimedOut);
             }
-            self.wait_once(deadline_ns)?;
+            if taken < MAX_SAMPLES_PER_WAKEUP {
+                if spin {
+                    core::hint::spin_loop();
+                } else {
+                    self.wait_once(deadline_ns)?;
+                }
+            }
         }
+    }
+
+    /// Wait until a sample is available or the `CLOCK_MONOTONIC` instant `deadline_ns` has
+    /// passed; return the oldest one (the others stay buffered).
+    #[inline]
+    pub fn receive_until(&self, deadline_ns: u64) -> Result<Received<T>, TransportError> {
+        self.receive_until_from(deadline_ns, false, |_, _, _| true)
+    }
+
+    /// [`Receiver::receive_until_from`] without the origin.
+    #[inline]
+    pub fn receive_until_with<F: FnMut(&T, u64) -> bool>(&self, deadline_ns: u64, mut accept: F) -> Result<Received<T>, TransportError> {
+        self.receive_until_from(deadline_ns, false, |v, t, _| accept(v, t))
     }
 
     /// Like [`Receiver::receive_until_with`], but busy-polls whatever the strategy (the last
     /// stretch before a deadline, for precision).
     #[inline]
     pub fn spin_until_with<F: FnMut(&T, u64) -> bool>(&self, deadline_ns: u64, mut accept: F) -> Result<Received<T>, TransportError> {
-        loop {
-            while let Some(value) = self.try_receive()? {
-                let recv_ns = mono_ns();
-                if accept(&value, recv_ns) {
-                    return Ok(Received::Sample { value, recv_ns });
-                }
-            }
-            if mono_ns() >= deadline_ns {
-                return Ok(Received::TimedOut);
-            }
-            core::hint::spin_loop();
-        }
+        self.receive_until_from(deadline_ns, true, |v, t, _| accept(v, t))
     }
 
     /// Poll every [`HANDSHAKE_POLL`] (sleeping in between, whatever the strategy) until
-    /// `accept` takes a sample or `deadline_ns` passes; also stops when `stop()` returns true.
-    /// For hand-shakes, not for the per-sample path.
+    /// `accept` takes a sample or `deadline_ns` passes; also stops when `stop()` returns true
+    /// or SIGINT/SIGTERM was requested. For hand-shakes, not for the per-sample path.
     pub fn poll_until<F: FnMut(&T) -> bool, S: FnMut() -> bool>(
+        &self,
+        deadline_ns: u64,
+        mut accept: F,
+        stop: S,
+    ) -> Result<Received<T>, TransportError> {
+        self.poll_until_from(deadline_ns, |v, _| accept(v), stop)
+    }
+
+    /// [`Receiver::poll_until`] with the origin of each sample.
+    pub fn poll_until_from<F: FnMut(&T, Origin) -> bool, S: FnMut() -> bool>(
         &self,
         deadline_ns: u64,
         mut accept: F,
         mut stop: S,
     ) -> Result<Received<T>, TransportError> {
         loop {
-            while let Some(value) = self.try_receive()? {
-                if accept(&value) {
+            let mut taken = 0;
+            while taken < MAX_SAMPLES_PER_WAKEUP {
+                let Some((value, origin)) = self.try_receive_from()? else { break };
+                taken += 1;
+                if accept(&value, origin) {
                     return Ok(Received::Sample { value, recv_ns: mono_ns() });
                 }
             }
-            if mono_ns() >= deadline_ns || stop() {
+            if mono_ns() >= deadline_ns || stop() || crate::signal::termination_requested().is_some() {
                 return Ok(Received::TimedOut);
             }
-            std::thread::sleep(HANDSHAKE_POLL);
+            if taken < MAX_SAMPLES_PER_WAKEUP {
+                std::thread::sleep(HANDSHAKE_POLL);
+            }
         }
     }
 }
