@@ -230,7 +230,7 @@ mod tests {
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig { cases: 64, .. ProptestConfig::default() })]
+        #![proptest_config(ProptestConfig { cases: 64, failure_persistence: None, .. ProptestConfig::default() })]
         /// For random feasible configurations, measurements, references and echoed inputs,
         /// the applied input of every path stays within the hard limits.
         #[test]
@@ -256,6 +256,15 @@ mod tests {
                 let out = ctl.step(&StepInput { y: meas, r, u_applied_prev: u_prev, budget });
                 prop_assert!(out.u.is_finite());
                 prop_assert!(hard_limits_hold(out.u, u_prev, &limits), "u {} u_prev {} path {:?}", out.u, u_prev, out.path);
+                // ... and not because the final guard clamped it: every path must produce an
+                // admissible input by itself (a clamp is a defect, docs/method.md §5).
+                // The solvers work to ~1e-9 relative to the data; with a compensation of order
+                // 1e6 (tiny |b0|, wo Ts near 2 pi) that exceeds the guard's absolute 1e-9, so the
+                // claim is made where the QP data are of order 1e3 or less.
+                let scale = 1.0 + out.u0.abs() + (out.xh[2] / b0).abs();
+                if scale < 1e3 {
+                    prop_assert!(!out.guard_clamped, "the guard clamped: u {} u_prev {} path {:?} scale {}", out.u, u_prev, out.path, scale);
+                }
                 prop_assert!((out.u0 - out.xh[2] / b0 - out.u).abs() <= 1e-9 * (1.0 + out.u0.abs()));
             }
         }
@@ -293,10 +302,15 @@ mod tests {
         let out = c.step(&StepInput { y: Some(0.0), r: 15.0, u_applied_prev: 0.0, budget: FREE });
         assert_eq!(out.path, StepPath::Optimal);
         let plan: Vec<f64> = c.core.plan_applied.clone();
-        let out = c.step(&StepInput { y: Some(0.01), r: 15.0, u_applied_prev: out.u, budget: tight });
+        let u_prev = out.u;
+        let out = c.step(&StepInput { y: Some(0.01), r: 15.0, u_applied_prev: u_prev, budget: tight });
         assert_eq!(out.path, StepPath::WarmPoint);
-        // The warm point follows the shifted previous plan (clamped).
-        assert!((out.u - plan[1]).abs() < 1e-9 || (out.u - plan[0]).abs() <= 5.0 + 1e-9);
+        // The warm point applies the previous plan's second input, clamped into the admissible
+        // interval around the applied input (docs/method.md §5a step 3), computed here by hand.
+        let want = plan[1].clamp((-24.0f64).max(u_prev - 5.0), 24.0f64.min(u_prev + 5.0));
+        assert!((out.u - want).abs() < 1e-12, "warm point {} vs {want} (plan {plan:?})", out.u);
+        // The plan moves: the test distinguishes the warm point from holding the input.
+        assert!((want - u_prev).abs() > 1e-6, "plan[1] = {} equals u_prev = {u_prev}", plan[1]);
     }
 
     #[test]

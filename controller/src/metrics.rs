@@ -54,19 +54,29 @@ pub struct Metrics {
     pub audit: Audit,
 }
 
-/// Sample index of every event boundary: setpoint steps (with old and new reference) and
-/// disturbance samples.
+/// Sample index of every boundary, from the schedule (docs/method.md §8): the setpoint steps
+/// `(sample, r_from, r_to)` of non-zero size (a schedule entry that does not change the reference
+/// opens nothing), and the samples where events (plant events and markers) take effect. Before
+/// the first setpoint the reference is the initial output `y_0`; several entries at one sample
+/// count as one step to the last of them.
 fn boundaries(scenario: &Scenario, trace: &Trace, u_len: usize) -> (Vec<(usize, f64, f64)>, Vec<usize>) {
-    let mut steps = Vec::new();
-    for k in 0..u_len {
-        let prev = if k == 0 { None } else { Some(trace.rows[k - 1].r) };
-        let r = trace.rows[k].r;
-        let is_setpoint_sample = scenario.setpoints.iter().any(|s| scenario.sample_of(s.t) == k);
-        match prev {
-            Some(p) if p != r => steps.push((k, p, r)),
-            None if is_setpoint_sample => steps.push((k, trace.rows[0].y, r)),
-            _ => {}
+    let mut steps: Vec<(usize, f64, f64)> = Vec::new();
+    let mut sched: Vec<(usize, f64)> = scenario.setpoints.iter().map(|s| (scenario.sample_of(s.t), s.r)).filter(|s| s.0 < u_len).collect();
+    sched.sort_by_key(|s| s.0);
+    let mut current = trace.rows.first().map_or(f64::NAN, |r| r.y);
+    let mut i = 0;
+    while i < sched.len() {
+        let k = sched[i].0;
+        // The last entry at this sample is the one in force.
+        while i + 1 < sched.len() && sched[i + 1].0 == k {
+            i += 1;
         }
+        let r = sched[i].1;
+        if r != current {
+            steps.push((k, current, r));
+        }
+        current = r;
+        i += 1;
     }
     let mut disturbances: Vec<usize> = scenario.events.iter().map(|e| scenario.sample_of(e.t)).filter(|&k| k < u_len).collect();
     disturbances.sort_unstable();
@@ -92,11 +102,10 @@ pub fn compute(scenario: &Scenario, controller: &str, trace: &Trace) -> Metrics 
     let mut all_bounds: Vec<usize> = steps.iter().map(|s| s.0).chain(disturbances.iter().copied()).collect();
     all_bounds.sort_unstable();
     let next_after = |k: usize, set: &[usize]| set.iter().copied().find(|&b| b > k).unwrap_or(n);
+    // `t_end`: the excluded boundary, at most the last sample's time.
+    let t_end_of = |ke: usize| ke.min(n.saturating_sub(1)) as f64 * ts;
     for &(ks, r_from, r_to) in &steps {
         let step = r_to - r_from;
-        if step == 0.0 {
-            continue;
-        }
         let ke = next_after(ks, &all_bounds);
         let dir = step.signum();
         let band = 0.02 * step.abs();
@@ -116,7 +125,7 @@ pub fn compute(scenario: &Scenario, controller: &str, trace: &Trace) -> Metrics 
         }
         segments.push(Segment::Servo {
             t_start: ks as f64 * ts,
-            t_end: ke as f64 * ts,
+            t_end: t_end_of(ke),
             r_from,
             r_to,
             t98: k98.map(|k| (k - ks) as f64 * ts),
@@ -139,7 +148,7 @@ pub fn compute(scenario: &Scenario, controller: &str, trace: &Trace) -> Metrics 
         }
         segments.push(Segment::Regulatory {
             t_start: td,
-            t_end: ke as f64 * ts,
+            t_end: t_end_of(ke),
             md_pct: if r_ref != 0.0 { 100.0 * md / r_ref.abs() } else { f64::NAN },
             itae,
             tv: total_variation(trace, scenario.u_ss, kd..ke),
@@ -223,7 +232,8 @@ mod tests {
         assert_eq!(m.segments.len(), 1, "{:?}", m.segments);
         match &m.segments[0] {
             Segment::Servo { t_start, t_end, r_from, r_to, t98, os_pct, us, tv } => {
-                assert_eq!((*t_start, *t_end, *r_from, *r_to), (2.0, 10.0, 0.0, 10.0));
+                // t_end: the run ends at k = 9 (t = 9), not one sample past it.
+                assert_eq!((*t_start, *t_end, *r_from, *r_to), (2.0, 9.0, 0.0, 10.0));
                 // Band 0.2: from k = 5 on every |y - 10| <= 0.2 (k = 4 is 0.5 off).
                 assert_eq!(*t98, Some(3.0));
                 assert!((os_pct - 5.0).abs() < 1e-12);
@@ -246,7 +256,7 @@ mod tests {
         let reg = m.segments.iter().find(|g| matches!(g, Segment::Regulatory { .. })).unwrap();
         match reg {
             Segment::Regulatory { t_start, t_end, md_pct, itae, tv } => {
-                assert_eq!((*t_start, *t_end), (5.0, 10.0));
+                assert_eq!((*t_start, *t_end), (5.0, 9.0));
                 assert!((md_pct - 20.0).abs() < 1e-9);
                 // sum (t - 5) |e| Ts = 1*0.4 + 2*0.2 + 3*0.1 = 1.1
                 assert!((itae - 1.1).abs() < 1e-9);
@@ -256,6 +266,27 @@ mod tests {
         }
         // The initial step from y0 = 2 to r = 2 is zero: not reported.
         assert_eq!(m.segments.len(), 1);
+    }
+
+    /// Segments come from the schedule: an entry that repeats the reference opens no segment
+    /// and closes none, and no segment ends after the last sample.
+    #[test]
+    fn zero_steps_in_the_schedule_open_no_segment() {
+        let s = scenario(&format!(
+            "{BASE}[[setpoints]]\nt = 0.0\nr = 0.0\n[[setpoints]]\nt = 2.0\nr = 10.0\n[[setpoints]]\nt = 5.0\nr = 10.0\n"
+        ));
+        let y = [0.0, 0.0, 2.0, 6.0, 9.0, 10.0, 10.0, 10.0, 10.0, 10.0];
+        let r = [0.0, 0.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0];
+        let trace = Trace { rows: (0..10).map(|k| row(k, 1.0, r[k], y[k], 1.0)).collect() };
+        let m = compute(&s, "x", &trace);
+        assert_eq!(m.segments.len(), 1, "{:?}", m.segments);
+        match &m.segments[0] {
+            Segment::Servo { t_start, t_end, t98, .. } => {
+                assert_eq!((*t_start, *t_end), (2.0, 9.0));
+                assert_eq!(*t98, Some(3.0));
+            }
+            other => panic!("{other:?}"),
+        }
     }
 
     #[test]

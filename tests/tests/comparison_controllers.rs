@@ -85,14 +85,28 @@ fn assert_hard_limits(m: &metrics::Metrics, rate_too: bool) {
     assert_eq!(a.warm_point_uses + a.hold_uses, 0, "{} {}: solver gave no answer", m.scenario, m.controller);
 }
 
+/// The last sample of a segment ending at `t_end` (the excluded boundary; the last
+/// segment ends at the last sample's time, which it includes).
+fn last_sample_of(sc: &Scenario, trace: &madrpc::trace::Trace, t_end: f64) -> usize {
+    let (k, n) = (sc.sample_of(t_end), trace.rows.len());
+    if k + 1 >= n {
+        n - 1
+    } else {
+        k - 1
+    }
+}
+
 /// At the last sample of every segment the output sits on the reference.
 fn assert_offset_free(sc: &Scenario, trace: &madrpc::trace::Trace, m: &metrics::Metrics, rel: f64) {
     for seg in &m.segments {
-        let (t_end, scale) = match seg {
-            Segment::Servo { t_end, r_from, r_to, .. } => (*t_end, (r_to - r_from).abs()),
-            Segment::Regulatory { t_end, .. } => (*t_end, 1.0),
+        let t_end = match seg {
+            Segment::Servo { t_end, .. } | Segment::Regulatory { t_end, .. } => *t_end,
         };
-        let row = &trace.rows[sc.sample_of(t_end) - 1];
+        let row = &trace.rows[last_sample_of(sc, trace, t_end)];
+        let scale = match seg {
+            Segment::Servo { r_from, r_to, .. } => (r_to - r_from).abs(),
+            Segment::Regulatory { .. } => row.r.abs(),
+        };
         assert!((row.y - row.r).abs() <= rel * scale.max(1e-12), "{} {}: offset {} at t = {}", sc.name, m.controller, row.y - row.r, row.t);
     }
 }

@@ -22,17 +22,32 @@ fn assert_hard_limits(m: &metrics::Metrics) {
     assert_eq!(a.warm_point_uses + a.hold_uses, 0, "{}: the solver failed to answer", m.scenario);
 }
 
+/// The last sample of a segment ending at `t_end` (the excluded boundary; the last
+/// segment ends at the last sample's time, which it includes).
+fn last_sample_of(sc: &Scenario, trace: &madrpc::trace::Trace, t_end: f64) -> usize {
+    let (k, n) = (sc.sample_of(t_end), trace.rows.len());
+    if k + 1 >= n {
+        n - 1
+    } else {
+        k - 1
+    }
+}
+
 /// Offset-free: at the last sample of every segment the output sits on the reference, to a
-/// small fraction of the step (or of the reference for regulatory windows).
+/// small fraction of the step (servo) or of the reference (regulatory windows), in the
+/// scenario's own units (the CSTR's steps are 0.01–0.03 mol/L).
 fn assert_offset_free(s: &Scenario, trace: &madrpc::trace::Trace, m: &metrics::Metrics, rel: f64) {
     for seg in &m.segments {
-        let (t_end, scale) = match seg {
-            Segment::Servo { t_end, r_from, r_to, .. } => (*t_end, (r_to - r_from).abs()),
-            Segment::Regulatory { t_end, .. } => (*t_end, 1.0),
+        let t_end = match seg {
+            Segment::Servo { t_end, .. } | Segment::Regulatory { t_end, .. } => *t_end,
         };
-        let k = s.sample_of(t_end) - 1;
+        let k = last_sample_of(s, trace, t_end);
         let row = &trace.rows[k];
-        let scale = scale.max(row.r.abs() * 0.1).max(1e-12);
+        let scale = match seg {
+            Segment::Servo { r_from, r_to, .. } => (r_to - r_from).abs(),
+            Segment::Regulatory { .. } => row.r.abs(),
+        }
+        .max(1e-12);
         assert!((row.y - row.r).abs() <= rel * scale, "{}: offset {} at t = {} ({seg:?})", s.name, row.y - row.r, row.t);
     }
 }

@@ -172,5 +172,21 @@ mod tests {
             u = out.u;
         }
         assert_eq!(u, 5.0);
+        // The plant applied something else than our last output (e.g. it held an older input):
+        // the ESO must be predicted with the applied input, and the rate window centred on it.
+        let (ts, b0) = (0.1, 1.0);
+        let a = Matrix3::new(1.0, ts, ts * ts / 2.0, 0.0, 1.0, ts, 0.0, 0.0, 1.0);
+        let b = Vector3::new(ts * ts / 2.0, ts, 0.0) * b0;
+        let xh_before = c.state();
+        let applied = u - 3.5;
+        let y = 0.3;
+        let out = c.step(&StepInput { y: Some(y), r: 100.0, u_applied_prev: applied, budget });
+        let xp = a * xh_before + b * applied;
+        let want = xp + c.gains() * (y - xp[0]);
+        assert!((c.state() - want).amax() <= 1e-12 * (1.0 + want.amax()), "{:?} vs {want:?}", c.state());
+        let xp_last_output = a * xh_before + b * u;
+        let not_want = xp_last_output + c.gains() * (y - xp_last_output[0]);
+        assert!((want - not_want).amax() > 1e-3, "the test must distinguish the two inputs");
+        assert!((out.u - applied).abs() <= 1.0 + 1e-12, "rate window around the applied input: {} vs {applied}", out.u);
     }
 }

@@ -49,6 +49,35 @@ pub fn discretise_poles(s: &[Complex<f64>], ts: f64) -> Vec<Complex<f64>> {
     s.iter().map(|&s| (s * ts).exp()).collect()
 }
 
+/// The bilinear (Tustin) map `z = (1 + s Ts/2) / (1 - s Ts/2)`, an alternative to [55].
+pub fn discretise_poles_tustin(s: &[Complex<f64>], ts: f64) -> Vec<Complex<f64>> {
+    let one = Complex::new(1.0, 0.0);
+    s.iter().map(|&s| (one + s * (ts / 2.0)) / (one - s * (ts / 2.0))).collect()
+}
+
+/// Gain `L` of the prediction observer `x_{k+1|k} = A x_{k|k-1} + B u_k + L (y_k - C x_{k|k-1})`
+/// whose error matrix `A - L C` has the characteristic polynomial `desired`: Ackermann's formula
+/// `L = phi(A) O^{-1} e_n` with `O = [C; C A; ..; C A^{n-1}]`. `None` if `O` is singular.
+pub fn ackermann_prediction(a: &DMatrix<f64>, c: &DVector<f64>, desired: &[f64]) -> Option<DVector<f64>> {
+    let n = a.nrows();
+    assert_eq!(desired.len(), n + 1);
+    let mut obs = DMatrix::zeros(n, n);
+    let mut row = c.clone();
+    for i in 0..n {
+        obs.set_row(i, &row.transpose());
+        row = a.transpose() * row;
+    }
+    let mut phi = DMatrix::<f64>::identity(n, n) * desired[0];
+    for &coef in &desired[1..] {
+        phi = &phi * a + DMatrix::<f64>::identity(n, n) * coef;
+    }
+    let mut en = DVector::zeros(n);
+    en[n - 1] = 1.0;
+    let w = obs.lu().solve(&en)?;
+    let l = phi * w;
+    l.iter().all(|v| v.is_finite()).then_some(l)
+}
+
 /// Gain `L` of the current observer `x_k = xp + L (y_k - C xp)`, `xp = A x_{k-1} + B u_{k-1}`,
 /// whose error matrix `A - L C A` has the characteristic polynomial `desired` (descending,
 /// monic, degree n): Ackermann's formula on the pair `(A, C A)`,
@@ -99,6 +128,27 @@ mod tests {
         }
         // m odd: the real root -wo is in the set.
         assert!(butterworth_poles(3, 2.0).iter().any(|s| (s.re + 2.0).abs() < 1e-12 && s.im.abs() < 1e-12));
+    }
+
+    #[test]
+    fn ackermann_prediction_places_the_poles_of_a_minus_lc() {
+        let a = DMatrix::from_row_slice(3, 3, &[0.9, 0.1, 0.0, 0.0, 0.8, 0.2, 0.1, 0.0, 0.7]);
+        let c = DVector::from_column_slice(&[1.0, 0.0, 0.0]);
+        let want = polynomial_from_roots(&discretise_poles_tustin(&butterworth_poles(3, 4.0), 0.1));
+        let l = ackermann_prediction(&a, &c, &want).unwrap();
+        let err = &a - &l * c.transpose();
+        assert!(polynomial_distance(&characteristic_polynomial(&err), &want) < 1e-12);
+    }
+
+    #[test]
+    fn tustin_maps_the_left_half_plane_into_the_unit_disc() {
+        let z = discretise_poles_tustin(&butterworth_poles(4, 12.0), 0.1);
+        for (z, s) in z.iter().zip(butterworth_poles(4, 12.0)) {
+            assert!(z.norm() < 1.0);
+            // inverse map s = (2/Ts) (z - 1)/(z + 1)
+            let back = (z - 1.0) / (z + 1.0) * (2.0 / 0.1);
+            assert!((back - s).norm() < 1e-12);
+        }
     }
 
     #[test]

@@ -30,13 +30,15 @@
 //! [`MpcCore`](crate::predictive::mpc_core::MpcCore).
 
 use super::linalg::{
-    ackermann_current, butterworth_poles, characteristic_polynomial, discretise_poles, polynomial_distance, polynomial_from_roots,
+    ackermann_current, ackermann_prediction, butterworth_poles, characteristic_polynomial, discretise_poles, discretise_poles_tustin,
+    polynomial_distance, polynomial_from_roots,
 };
 use super::{observer_bandwidth, parse_table, positive};
 use crate::config::{validate_loop, BackendKind, ConfigError, LoopSetup};
 use crate::control::{Controller, StepInput, StepOutput};
 use crate::predictive::mpc_core::{MpcCore, SolverSettings};
 use crate::predictive::{PredictionMatrices, TerminalSlack, Weights};
+use nalgebra::Complex;
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 use shared_types::Limits;
@@ -56,11 +58,81 @@ pub enum Linearisation {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TerminalSlackChoice {
-    /// `shared` for `n <= 2` terminal rows (exactly MADRPC's [52]), `per_row` for `n >= 3`.
-    #[default]
+    /// `shared` for `n <= 2` terminal rows, `per_row` for `n >= 3` (robust to model mismatch,
+    /// weaker disturbance rejection: docs/method.md §6).
     Auto,
+    /// One slack for every terminal row: the paper's [52] (default).
+    #[default]
     Shared,
+    /// One slack per terminal row.
     PerRow,
+}
+
+/// Where the OF-MPC's disturbance enters its model (see [`OfmpcConfig::disturbance`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DisturbanceEntry {
+    /// `x_{k+1} = A x_k + B (u_k + d_k)` (default).
+    #[default]
+    Input,
+    /// `y_k = C x_k + d_k` (the DMC-like output bias as a state of the observer).
+    Output,
+}
+
+/// Which observer estimates `[x; d]` (see [`OfmpcConfig::observer`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ObserverForm {
+    /// Current (predictor–corrector): the estimate at `k` uses `y_k` (default).
+    #[default]
+    Current,
+    /// Prediction: the estimate at `k` is `x_{k|k-1}`, corrected with `y_{k-1}`.
+    Prediction,
+}
+
+/// How the continuous observer poles are mapped to discrete time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PoleMap {
+    /// `z = exp(s Ts)` ([55], default).
+    #[default]
+    Exp,
+    /// `z = (1 + s Ts/2)/(1 - s Ts/2)`.
+    Tustin,
+}
+
+/// The continuous pole pattern of the observer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PolePattern {
+    /// The stable roots of `(s/wo)^(2m) = (-1)^(m+1)`, `m = n + 1` ([54], default).
+    #[default]
+    Butterworth,
+    /// All `n + 1` poles at `s = -wo` (as the ESOs).
+    Repeated,
+}
+
+/// How the estimated disturbance enters the prediction over the horizon.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DisturbanceHold {
+    /// `d` held at its current estimate over the whole horizon (`d_{k+1} = d_k`, default).
+    #[default]
+    Held,
+    /// `d` left out of the prediction: it only corrects the state estimate (no offset-free
+    /// mechanism in the prediction; shown for comparison).
+    None,
+}
+
+/// Which disturbance estimate the full-state mode uses (see [`OfmpcConfig::full_state_disturbance`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FullStateDisturbance {
+    /// The augmented observer's `d` (the same observer as without state access; default).
+    #[default]
+    Observer,
+    /// A one-pole filter of the one-step state residual.
+    Residual,
 }
 
 /// The `[controller.ofmpc]` table.
@@ -85,14 +157,36 @@ pub struct OfmpcConfig {
     /// the loop's plant). Interpreted by whoever supplies the [`LinearModel`] (the plant side).
     #[serde(default)]
     pub nominal_plant: Option<toml::Table>,
-    /// Terminal slack of the nominal QP: `shared` (the paper's single `xi2`), `per_row` (one
-    /// slack per terminal row, the always-feasible form of docs/method.md §5), or `auto` (default: shared
-    /// for `n <= 2`, per-row for `n >= 3`). With `n >= 3`
+    /// Terminal slack of the nominal QP: `shared` (default: the paper's single `xi2`, as the
+    /// paper ran it), `per_row` (one slack per terminal row, the always-feasible form of
+    /// docs/method.md §5), or `auto` (shared for `n <= 2`, per-row for `n >= 3`). With `n >= 3`
     /// terminal rows of a stable model far out on the horizon, a shared slack turns the `n - 1`
-    /// row differences into hard, nearly degenerate equalities: the QP becomes ill-conditioned
-    /// and, with model mismatch, the controller bang-bangs (see the README).
+    /// row differences into hard equalities with tiny coefficients: the nominal loop rejects
+    /// disturbances faster, but with model mismatch the input bang-bangs (docs/method.md §6).
     #[serde(default)]
     pub terminal_slack: TerminalSlackChoice,
+    /// Where the disturbance enters the observer's model: `input` (default) or `output`.
+    #[serde(default)]
+    pub disturbance: DisturbanceEntry,
+    /// `current` (default) or `prediction` observer.
+    #[serde(default)]
+    pub observer: ObserverForm,
+    /// Continuous pole pattern: `butterworth` ([54], default) or `repeated`.
+    #[serde(default)]
+    pub poles: PolePattern,
+    /// Mapping of the poles to discrete time: `exp` ([55], default) or `tustin`.
+    #[serde(default)]
+    pub pole_map: PoleMap,
+    /// `held` (default): the estimated `d` is held over the horizon; `none`: left out.
+    #[serde(default)]
+    pub disturbance_hold: DisturbanceHold,
+    /// Number of terminal samples of the soft terminal equality (default: the model order `n`,
+    /// which pins the whole terminal state; 2 = MADRPC's count).
+    #[serde(default)]
+    pub terminal_samples: Option<usize>,
+    /// Full-state mode only: `observer` (default, the augmented observer's `d`) or `residual`.
+    #[serde(default)]
+    pub full_state_disturbance: FullStateDisturbance,
     #[serde(default = "default_max_iter")]
     pub max_iter: u32,
     #[serde(default)]
@@ -153,7 +247,22 @@ pub fn model_error(e: impl std::fmt::Display) -> ConfigError {
     ConfigError::new("controller.ofmpc.nominal_plant", "(model)", e.to_string())
 }
 
-/// The augmented model `[x; d]` and its current-observer gain for bandwidth `wo`.
+/// The observer's design choices (docs/method.md §6).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct ObserverDesign {
+    pub disturbance: DisturbanceEntry,
+    pub form: ObserverForm,
+    pub poles: PolePattern,
+    pub pole_map: PoleMap,
+}
+
+impl ObserverDesign {
+    pub fn of(cfg: &OfmpcConfig) -> Self {
+        ObserverDesign { disturbance: cfg.disturbance, form: cfg.observer, poles: cfg.poles, pole_map: cfg.pole_map }
+    }
+}
+
+/// The augmented model `[x; d]` and its observer gain for bandwidth `wo`.
 pub struct AugmentedObserver {
     pub aa: DMatrix<f64>,
     pub ba: DVector<f64>,
@@ -161,24 +270,49 @@ pub struct AugmentedObserver {
     pub l: DVector<f64>,
     /// Designed characteristic polynomial of the error matrix (descending, monic).
     pub desired: Vec<f64>,
+    pub design: ObserverDesign,
 }
 
 impl AugmentedObserver {
+    /// The paper's design: input disturbance, current observer, [54] poles mapped by [55].
     pub fn new(m: &LinearModel, wo: f64, ts: f64) -> Result<Self, ConfigError> {
+        Self::with_design(m, wo, ts, ObserverDesign::default())
+    }
+
+    pub fn with_design(m: &LinearModel, wo: f64, ts: f64, design: ObserverDesign) -> Result<Self, ConfigError> {
         let n = m.a.nrows();
         let mut aa = DMatrix::zeros(n + 1, n + 1);
         aa.view_mut((0, 0), (n, n)).copy_from(&m.a);
-        aa.view_mut((0, n), (n, 1)).copy_from(&m.b);
         aa[(n, n)] = 1.0;
         let mut ba = DVector::zeros(n + 1);
         ba.rows_mut(0, n).copy_from(&m.b);
         let mut ca = DVector::zeros(n + 1);
         ca.rows_mut(0, n).copy_from(&m.c);
-        let desired = polynomial_from_roots(&discretise_poles(&butterworth_poles(n + 1, wo), ts));
-        let l = ackermann_current(&aa, &ca, &desired).ok_or_else(|| {
-            ConfigError::new("controller.ofmpc.wo", wo, "the model augmented with an input disturbance is not observable from y")
+        match design.disturbance {
+            DisturbanceEntry::Input => aa.view_mut((0, n), (n, 1)).copy_from(&m.b),
+            DisturbanceEntry::Output => ca[n] = 1.0,
+        }
+        let s: Vec<Complex<f64>> = match design.poles {
+            PolePattern::Butterworth => butterworth_poles(n + 1, wo),
+            PolePattern::Repeated => vec![Complex::new(-wo, 0.0); n + 1],
+        };
+        let z = match design.pole_map {
+            PoleMap::Exp => discretise_poles(&s, ts),
+            PoleMap::Tustin => discretise_poles_tustin(&s, ts),
+        };
+        let desired = polynomial_from_roots(&z);
+        let l = match design.form {
+            ObserverForm::Current => ackermann_current(&aa, &ca, &desired),
+            ObserverForm::Prediction => ackermann_prediction(&aa, &ca, &desired),
+        }
+        .ok_or_else(|| {
+            ConfigError::new(
+                "controller.ofmpc.wo",
+                wo,
+                format!("the model augmented with an {:?} disturbance is not observable from y", design.disturbance).to_lowercase(),
+            )
         })?;
-        let obs = AugmentedObserver { aa, ba, ca, l, desired };
+        let obs = AugmentedObserver { aa, ba, ca, l, desired, design };
         let got = characteristic_polynomial(&obs.error_matrix());
         let dev = polynomial_distance(&got, &obs.desired);
         if !(dev <= 1e-6) {
@@ -191,10 +325,15 @@ impl AugmentedObserver {
         Ok(obs)
     }
 
-    /// `Aa - L Ca Aa`.
+    /// `Aa - L Ca Aa` (current) or `Aa - L Ca` (prediction).
     pub fn error_matrix(&self) -> DMatrix<f64> {
-        let caa = self.ca.transpose() * &self.aa;
-        &self.aa - &self.l * caa
+        match self.design.form {
+            ObserverForm::Current => {
+                let caa = self.ca.transpose() * &self.aa;
+                &self.aa - &self.l * caa
+            }
+            ObserverForm::Prediction => &self.aa - &self.l * self.ca.transpose(),
+        }
     }
 }
 
@@ -206,6 +345,8 @@ pub struct OfMpc {
     /// Estimate `[x; d]` (deviation variables).
     xa: DVector<f64>,
     scratch: DVector<f64>,
+    /// Prediction observer: the innovation of the last measured sample (0 if missing).
+    last_innov: f64,
     /// Full-state mode: the plant state of this step, the previous one, the `d` estimate.
     plant_x: DVector<f64>,
     has_plant_x: bool,
@@ -255,8 +396,12 @@ impl OfMpc {
             return Err(ConfigError::new("controller.ofmpc.c", cfg.c, format!("must be >= the model order n = {n}")));
         }
         warnings.extend(cfg.validate(&setup)?);
-        let obs = AugmentedObserver::new(&model, cfg.wo, setup.ts)?;
-        let pred = PredictionMatrices::from_state_space(&model.a, &model.b, &model.c, cfg.p, cfg.c, n);
+        let obs = AugmentedObserver::with_design(&model, cfg.wo, setup.ts, ObserverDesign::of(&cfg))?;
+        let nt = cfg.terminal_samples.unwrap_or(n);
+        if nt == 0 || nt > n {
+            return Err(ConfigError::new("controller.ofmpc.terminal_samples", nt, format!("must be in 1..={n} (the model order)")));
+        }
+        let pred = PredictionMatrices::from_state_space(&model.a, &model.b, &model.c, cfg.p, cfg.c, nt);
         let w = Weights { gamma: cfg.gamma, lambda: cfg.lambda, eps1: cfg.eps1, eps2: cfg.eps2 };
         let solver = SolverSettings {
             backend: cfg.backend,
@@ -265,7 +410,7 @@ impl OfMpc {
             nominal_slack: match cfg.terminal_slack {
                 TerminalSlackChoice::Shared => TerminalSlack::Shared,
                 TerminalSlackChoice::PerRow => TerminalSlack::PerRow,
-                TerminalSlackChoice::Auto if n <= 2 => TerminalSlack::Shared,
+                TerminalSlackChoice::Auto if nt <= 2 => TerminalSlack::Shared,
                 TerminalSlackChoice::Auto => TerminalSlack::PerRow,
             },
             fallback_on_numerical_error: true,
@@ -277,6 +422,7 @@ impl OfMpc {
         Ok(OfMpc {
             xa: DVector::zeros(n + 1),
             scratch: DVector::zeros(n + 1),
+            last_innov: 0.0,
             plant_x: DVector::zeros(n),
             has_plant_x: false,
             x_prev: DVector::zeros(n),
@@ -311,7 +457,7 @@ impl OfMpc {
     }
     /// The disturbance estimate used by the last step.
     pub fn disturbance_estimate(&self) -> f64 {
-        if self.cfg.full_state && self.has_x_prev {
+        if self.cfg.full_state && self.has_x_prev && self.cfg.full_state_disturbance == FullStateDisturbance::Residual {
             self.d_full
         } else {
             self.xa[self.x_buf.len()]
@@ -366,27 +512,47 @@ impl Controller for OfMpc {
         let n = self.x_buf.len();
         let u_prev = if input.u_applied_prev.is_finite() { input.u_applied_prev - u_op } else { self.core.u_prev };
         let y = input.y.filter(|v| v.is_finite()).map(|y| y - y_op);
-        // Current observer on [x; d]: predict with the applied input, correct with y.
+        // Observer on [x; d]: predict with the applied input, then correct.
         self.scratch.gemv(1.0, &self.obs.aa, &self.xa, 0.0);
         self.scratch.axpy(u_prev, &self.obs.ba, 1.0);
-        self.xa.copy_from(&self.scratch);
-        if let Some(y) = y {
-            let innov = y - self.obs.ca.dot(&self.scratch);
-            self.xa.axpy(innov, &self.obs.l, 1.0);
+        match self.obs.design.form {
+            ObserverForm::Current => {
+                // x_{k|k} = xp + L (y_k - Ca xp)
+                self.xa.copy_from(&self.scratch);
+                if let Some(y) = y {
+                    let innov = y - self.obs.ca.dot(&self.scratch);
+                    self.xa.axpy(innov, &self.obs.l, 1.0);
+                }
+            }
+            ObserverForm::Prediction => {
+                // x_{k|k-1} = Aa x_{k-1|k-2} + Ba u_{k-1} + L (y_{k-1} - Ca x_{k-1|k-2}); y_k waits.
+                self.scratch.axpy(self.last_innov, &self.obs.l, 1.0);
+                self.xa.copy_from(&self.scratch);
+                self.last_innov = y.map_or(0.0, |y| y - self.obs.ca.dot(&self.xa));
+            }
         }
         let use_plant = self.cfg.full_state && self.has_plant_x;
         let d = if use_plant {
             self.update_full_state_disturbance(u_prev);
             self.x_buf.copy_from_slice(self.plant_x.as_slice());
-            self.d_full
+            match self.cfg.full_state_disturbance {
+                FullStateDisturbance::Residual => self.d_full,
+                FullStateDisturbance::Observer => self.xa[n],
+            }
         } else {
             self.x_buf.copy_from_slice(&self.xa.as_slice()[..n]);
             self.xa[n]
         };
         self.has_plant_x = false;
         let r = if input.r.is_finite() { input.r - y_op } else { self.model.c.dot(&self.scratch.rows(0, n)) };
-        let out = self.core.step(&self.x_buf, d, r, u_prev, 0.0, y.is_some(), input.budget);
-        let yhat = self.model.c.dot(&self.xa.rows(0, n)) + y_op;
+        let (d_in, d_out) = match (self.cfg.disturbance_hold, self.obs.design.disturbance) {
+            (DisturbanceHold::None, _) => (0.0, 0.0),
+            (DisturbanceHold::Held, DisturbanceEntry::Input) => (d, 0.0),
+            (DisturbanceHold::Held, DisturbanceEntry::Output) => (0.0, d),
+        };
+        let out = self.core.step_with_output_offset(&self.x_buf, d_in, d_out, r, u_prev, 0.0, y.is_some(), input.budget);
+        let d_y = if self.obs.design.disturbance == DisturbanceEntry::Output { self.xa[n] } else { 0.0 };
+        let yhat = self.model.c.dot(&self.xa.rows(0, n)) + d_y + y_op;
         StepOutput {
             u: out.u + u_op,
             u0: f64::NAN,

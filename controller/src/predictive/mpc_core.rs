@@ -177,10 +177,32 @@ impl MpcCore {
         measured: bool,
         budget: QpBudget,
     ) -> CoreOutput {
+        self.step_with_output_offset(x, free_input_offset, 0.0, r, u_prev, ur, measured, budget)
+    }
+
+    /// [`MpcCore::step`] with an offset added to every predicted output, held over the horizon
+    /// (OF-MPC's output-disturbance model, docs/method.md §6). With `output_offset = 0` it is
+    /// exactly `step`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn step_with_output_offset(
+        &mut self,
+        x: &[f64],
+        free_input_offset: f64,
+        output_offset: f64,
+        r: f64,
+        u_prev: f64,
+        ur: f64,
+        measured: bool,
+        budget: QpBudget,
+    ) -> CoreOutput {
         let c = self.pred.c;
         let u_in = self.u0_prev + free_input_offset;
         free_response(&self.pred.p_mat, &self.pred.v, x, u_in, &mut self.y_free);
         free_response(&self.pred.pt, &self.pred.vt, x, u_in, &mut self.yt_free);
+        let has_output_offset = output_offset != 0.0;
+        if has_output_offset {
+            self.y_free.iter_mut().chain(self.yt_free.iter_mut()).for_each(|y| *y += output_offset);
+        }
 
         let mut iterations = 0;
         let mut cost = f64::NAN;
@@ -200,7 +222,8 @@ impl MpcCore {
                 u0_prev: self.u0_prev,
                 u_applied_prev: u_prev,
                 ur,
-                state: Some((x, u_in)),
+                // The (r, x, u_in) map of q knows no output offset: use the free response then.
+                state: if has_output_offset { None } else { Some((x, u_in)) },
             };
             let nom = &mut self.nominal;
             nom.qp.fill_vectors(&sv, &mut nom.q, &mut nom.b_ineq, &mut nom.b_eq);

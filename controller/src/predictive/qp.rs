@@ -324,6 +324,7 @@ mod tests {
     use proptest::prelude::*;
 
     proptest! {
+        #![proptest_config(ProptestConfig { failure_persistence: None, .. ProptestConfig::default() })]
         /// The precomputed map of `(r, x, u_in)` gives the same `q` as `-2 gamma G'(r - y_free)`
         /// with the free response computed from the same state.
         #[test]
@@ -351,8 +352,27 @@ mod tests {
             for j in 0..n {
                 prop_assert!((q1[j] - q2[j]).abs() <= 1e-11 * scale, "q[{}]: {} vs {}", j, q1[j], q2[j]);
             }
-            prop_assert_eq!(b1, b2);
-            prop_assert_eq!(e1, e2);
+            // The right-hand sides do not depend on how q is formed; check them against the
+            // formulas of docs/method.md §5 (u0_{k-1} = u_in, u_{k-1} = 0, ur = 0: the first
+            // rate rows shift by -u_in), for both fillings.
+            let mut want = Vec::new();
+            want.extend(std::iter::repeat_n(5.0 - u_in, c));
+            want.extend(std::iter::repeat_n(5.0 + u_in, c));
+            want.push(1.0 - u_in);
+            want.extend(std::iter::repeat_n(1.0, c - 1));
+            want.push(1.0 + u_in);
+            want.extend(std::iter::repeat_n(1.0, c - 1));
+            want.extend(y_free.iter().map(|y| 2.0 - y));
+            want.push(0.0);
+            prop_assert_eq!(want.len(), b1.len());
+            for (i, w) in want.iter().enumerate() {
+                prop_assert!((b1[i] - w).abs() <= 1e-12 * (1.0 + w.abs()), "b_ineq[{}]: {} vs {}", i, b1[i], w);
+                prop_assert!((b2[i] - w).abs() <= 1e-12 * (1.0 + w.abs()), "b_ineq[{}] (state map): {} vs {}", i, b2[i], w);
+            }
+            for i in 0..2 {
+                prop_assert!((e1[i] - (r - yt[i])).abs() <= 1e-12 * (1.0 + r.abs() + yt[i].abs()));
+                prop_assert!((e2[i] - (r - yt[i])).abs() <= 1e-12 * (1.0 + r.abs() + yt[i].abs()));
+            }
         }
     }
 }

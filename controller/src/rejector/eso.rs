@@ -19,6 +19,9 @@ pub enum EsoError {
     NonFinite { ts: f64, tau: f64, wo: f64 },
 }
 
+/// Relative tolerance of the start-up polynomial check (times `1 + max|l_i| (|g1| + |g2| + 1)`).
+pub const POLYNOMIAL_TOLERANCE: f64 = 1e-12;
+
 /// The current ESO with all three error poles at `zo = exp(-wo Ts)`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CurrentEso {
@@ -64,9 +67,12 @@ impl CurrentEso {
         let got = characteristic_polynomial(&eso.error_matrix());
         let want = [-3.0 * zo, 3.0 * zo * zo, -zo.powi(3)];
         let deviation = got.iter().zip(want.iter()).map(|(g, w)| (g - w).abs()).fold(0.0, f64::max);
-        // The gains are O(1/(tau Ts (1-a))); rounding of the products scales with them.
+        // The gains are O(1/(tau Ts (1-a))); rounding of the products scales with them. Well-posed
+        // tunings match to a few ulp of `scale` (<= 4.4e-16 * scale, measured over Ts/tau from
+        // 1e-8 to 1 and wo Ts up to 2 pi); the deviation grows past 1e-12 * scale only when
+        // tau/Ts exceeds ~1e9 (a = exp(-Ts/tau) within 1e-10 of 1), where the gains are noise.
         let scale = 1.0 + l.amax() * (g1.abs() + g2.abs() + 1.0);
-        let tolerance = 1e-9 * scale;
+        let tolerance = POLYNOMIAL_TOLERANCE * scale;
         if !(deviation <= tolerance) {
             return Err(EsoError::PolynomialMismatch { ts, tau, wo, deviation, tolerance });
         }
@@ -221,8 +227,15 @@ mod tests {
 
     #[test]
     fn refuses_gains_that_fail_the_polynomial_check() {
-        // Ts/tau so small that 1-a and the gains lose all accuracy.
+        // tau/Ts = 1e10: a = exp(-Ts/tau) is within 1e-11 of 1, the gains are finite but their
+        // rounding puts the error polynomial ~1e-10 (relative) off the design: the polynomial
+        // branch, not the non-finite one.
+        let r = CurrentEso::new(ModifiedPlant::new(0.1, 1e9, 1.0), 0.5);
+        assert!(matches!(r, Err(EsoError::PolynomialMismatch { .. })), "{r:?}");
+        // Just inside: tau/Ts = 1e6 passes.
+        assert!(CurrentEso::new(ModifiedPlant::new(0.1, 1e5, 1.0), 0.5).is_ok());
+        // Ts/tau so small that tau (1 - a) underflows: the non-finite branch.
         let r = CurrentEso::new(ModifiedPlant::new(1e-300, 1.0, 1.0), 1.0);
-        assert!(r.is_err(), "{r:?}");
+        assert!(matches!(r, Err(EsoError::NonFinite { .. })), "{r:?}");
     }
 }

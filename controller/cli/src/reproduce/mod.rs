@@ -7,6 +7,7 @@
 pub mod checks;
 pub mod figures;
 pub mod report;
+pub mod variants;
 
 use crate::report as run_report;
 use madrpc::metrics::{self, Metrics};
@@ -62,6 +63,8 @@ pub struct Run {
 /// Everything `reproduce` computed.
 pub struct Outcome {
     pub runs: Vec<Run>,
+    /// The OF-MPC design variants (docs/method.md §6).
+    pub variants: Vec<variants::VariantRun>,
     pub rejector: Vec<checks::RejectorCheck>,
     pub stability: checks::StabilityCheck,
     pub cstr_open_loop: Vec<checks::OpenLoopResponse>,
@@ -125,7 +128,7 @@ pub fn run(opts: &Options) -> Result<Outcome, Box<dyn std::error::Error>> {
     let exps = experiments();
     let n_runs: usize = exps.iter().map(|e| e.1.len()).sum();
     // Runs, plus the three checks, plus the figures.
-    let mut progress = Progress { enabled: opts.progress, total: n_runs + 3 + 1, done: 0, start };
+    let mut progress = Progress { enabled: opts.progress, total: n_runs + 4 + 1, done: 0, start };
     progress.show("starting");
     let mut runs = Vec::new();
     for (name, kinds) in &exps {
@@ -157,10 +160,14 @@ pub fn run(opts: &Options) -> Result<Outcome, Box<dyn std::error::Error>> {
     let cstr_open_loop = checks::cstr_open_loop(&cstr, &[-6.0, -3.0, 3.0, 6.0, 12.0], if opts.quick { 10.0 } else { 30.0 })?;
     progress.tick("CSTR open loop");
 
+    progress.show("OF-MPC variants");
+    let variant_runs = variants::run_all()?;
+    progress.tick("OF-MPC variants");
+
     let figures = write_figures(&opts.out, &runs, &rejector, &stability, &cstr_open_loop)?;
     progress.tick("figures");
     progress.finish();
-    let mut outcome = Outcome { runs, rejector, stability, cstr_open_loop, figures, seconds: 0.0 };
+    let mut outcome = Outcome { runs, variants: variant_runs, rejector, stability, cstr_open_loop, figures, seconds: 0.0 };
     outcome.seconds = start.elapsed().as_secs_f64();
     std::fs::write(opts.out.join("report.md"), report::markdown(&outcome, opts))?;
     Ok(outcome)

@@ -59,6 +59,7 @@ pub fn markdown(o: &Outcome, opts: &Options) -> String {
     servo_tables(&mut s, &o.runs);
     regulatory_tables(&mut s, &o.runs);
     audit_table(&mut s, &o.runs);
+    variants_table(&mut s, o);
     checks(&mut s, o);
     cstr_linearisation(&mut s);
     parameters(&mut s, &o.runs);
@@ -168,6 +169,63 @@ fn audit_table(s: &mut String, runs: &[Run]) {
         );
     }
     s.push('\n');
+}
+
+fn variants_table(s: &mut String, o: &Outcome) {
+    use super::variants::{summary, DC_VARIANTS, VARIANTS};
+    let _ = writeln!(s, "## OF-MPC: the design choices side by side (docs/method.md §6)\n");
+    let _ = writeln!(
+        s,
+        "Each row is the scenario's OF-MPC tuning with the keys named set in `[controller.ofmpc]`. **The first row is the \
+         default and the paper's form** (the one in every table above): it is the only choice that moves the disturbance \
+         rejection of `G_F`/`G_R` by 10–30 % towards the paper (lower MD and ITAE, more input activity) — the per-row \
+         terminal slack used before is the choice that made our OF-MPC weaker. The observer choices move the rejection \
+         by a few % only and leave the servo response untouched (the observer sees no error before the disturbance); \
+         `output disturbance` gives exactly the default's loop: for one output, an observer with the same poles gives the \
+         same input–output predictor whichever way the disturbance enters. With model mismatch the paper's shared slack \
+         bang-bangs on `gr-uncertain` and does not settle on `gf-uncertain` (the `n − 1` differences of the terminal rows \
+         are hard equalities with tiny coefficients); `terminal_slack = \"auto\"` (per-row for `n >= 3`) is the robust \
+         choice there. Servo: first setpoint step; regulatory: the input-disturbance window.\n"
+    );
+    let _ = writeln!(s, "| variant | keys | scenario | t98 | OS % | TV servo | MD % | ITAE | TV reg. | slack fallbacks |");
+    let _ = writeln!(s, "|---|---|---|---:|---:|---:|---:|---:|---:|---:|");
+    for v in VARIANTS.iter().chain(DC_VARIANTS) {
+        for r in o.variants.iter().filter(|r| r.variant.name == v.name && r.variant.keys == v.keys) {
+            let keys = if v.keys.is_empty() {
+                "–".to_owned()
+            } else {
+                v.keys.iter().map(|(k, x)| format!("`{k} = {x}`")).collect::<Vec<_>>().join(", ")
+            };
+            match &r.metrics {
+                Ok(m) => {
+                    let (t98, os, tvs, md, itae, tvr) = summary(m);
+                    let _ = writeln!(
+                        s,
+                        "| {} | {keys} | {} | {} | {} | {} | {} | {} | {} | {} |",
+                        v.name,
+                        r.scenario,
+                        t98.map_or_else(|| "never".to_owned(), |v| f(v, 2)),
+                        f(os, 2),
+                        f(tvs, 2),
+                        f(md, 1),
+                        f(itae, 3),
+                        f(tvr, 2),
+                        m.audit.slack_fallbacks
+                    );
+                }
+                Err(e) => {
+                    let _ = writeln!(s, "| {} | {keys} | {} | refused: {e} | | | | | | |", v.name, r.scenario);
+                }
+            }
+        }
+    }
+    let _ = writeln!(
+        s,
+        "\nDC motor (`full_state = true`): the model state is read from the plant; `d` is the augmented observer's \
+         estimate by default (`full_state_disturbance = \"observer\"`), the same observer as without state access. \
+         `residual` is the one-pole filter of the one-step state residual used before. Without a disturbance both give \
+         the same nominal loop; on the uncertain motor the residual filter is faster.\n"
+    );
 }
 
 fn checks(s: &mut String, o: &Outcome) {
@@ -280,9 +338,9 @@ fn parameters(s: &mut String, runs: &[Run]) {
          rate then magnitude limiting, ESO fed the applied input; start `[y0, 0, −b0 u_ss]`.\n\
          - OF-MPC: the *nominal* plant model (`[controller.ofmpc.nominal_plant]`, or the scenario plant) with exact ZOH \
          (CSTR: linearised at the operating point), deviation variables around `(x_op, u_ss)`; MADRPC's QP with the rows \
-         without compensation and `n` = model order terminal samples (terminal slack `auto`: one shared slack, cost `n eps2 xi2^2`, for `n <= 2`; one per row for `n >= 3`); \
+         without compensation and `n` = model order terminal samples (terminal slack `shared` (the paper's [52]): one slack for the `n` rows, cost `n eps2 xi2^2`); \
          current Luenberger observer on `[x; d]`, poles below; DC motor: `full_state = true`, the model state read from the \
-         plant, `d` from the one-step state residual with pole exp(−wo Ts).\n\
+         plant, `d` from the augmented observer.\n\
          - PID: series SIMC form converted to parallel (`Kp = Kc (1 + TD/TI)`, `Ki = Kc/TI`, `Kd = Kc TD`), backward Euler, \
          derivative on the measurement filtered by `TD/N`, conditional-integration anti-windup, magnitude limits only.\n"
     );
