@@ -146,6 +146,10 @@ pub trait Controller: Send {
     fn set_plant_state(&mut self, x: &[f64]) {
         let _ = x;
     }
+    /// Solver outcomes the paths do not show, counted over the run (zero for the laws).
+    fn solver_counts(&self) -> crate::predictive::mpc_core::SolverCounts {
+        Default::default()
+    }
 }
 
 #[cfg(test)]

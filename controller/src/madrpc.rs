@@ -96,6 +96,10 @@ impl Controller for Madrpc {
         self.timing
     }
 
+    fn solver_counts(&self) -> crate::predictive::mpc_core::SolverCounts {
+        self.core.counts
+    }
+
     fn step(&mut self, input: &StepInput) -> StepOutput {
         let t_start = std::time::Instant::now();
         // The applied input echo must be usable; otherwise trust our own last output.
@@ -130,7 +134,7 @@ impl Controller for Madrpc {
 mod tests {
     use super::*;
     use crate::control::StepPath;
-    use crate::predictive::{ClarabelBackend, ClarabelSettings, QpBackend, QpBudget, QpStatus, QpStructure, StepVectors};
+    use crate::predictive::{ClarabelBackend, ClarabelSettings, QpBackend, QpBudget, QpStructure, StepVectors};
     use nalgebra::{DMatrix, DVector};
     use proptest::prelude::*;
     use shared_types::Limits;
@@ -207,7 +211,7 @@ mod tests {
             let mut b = ClarabelBackend::new(s, &ClarabelSettings::default()).unwrap();
             let mut z = vec![0.0; s.n()];
             let rep = b.solve(q, b_in, b_eq, None, FREE, &mut z);
-            assert_eq!(rep.status, QpStatus::Optimal);
+            assert!(rep.status.has_solution(), "{:?}", rep.status);
             assert_kkt(s, q, b_in, b_eq, &z);
             seen_active_rate |= (out.u - u).abs() > 5.0 - 1e-6;
             u = out.u;

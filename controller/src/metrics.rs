@@ -43,6 +43,22 @@ pub struct Audit {
     pub hold_uses: usize,
     pub rejected_samples: usize,
     pub plant_lost_steps: usize,
+    /// Solves accepted at reduced accuracy (clarabel's `AlmostSolved`).
+    pub almost_solved: u64,
+    /// Solves reported infeasible at reduced accuracy (clarabel's `AlmostPrimalInfeasible`).
+    pub almost_infeasible: u64,
+    /// Numerical failures of the active set re-solved by clarabel.
+    pub numerical_rescues: u64,
+}
+
+impl Audit {
+    /// Add the controller's solver counts (not visible in the trace).
+    pub fn with_solver_counts(mut self, c: crate::predictive::mpc_core::SolverCounts) -> Self {
+        self.almost_solved = c.almost_solved;
+        self.almost_infeasible = c.almost_infeasible;
+        self.numerical_rescues = c.numerical_rescues;
+        self
+    }
 }
 
 /// The content of `metrics.json`.

@@ -373,7 +373,7 @@ const LOOSE: Option<Compare> = Some(Compare { z_tol: 2e-3, f_tol: 1e-8, require_
 fn solve_and_verify(p: &Problem, settings: ActiveSetSettings, compare: Option<Compare>) -> Result<(), String> {
     let mut solver = DenseActiveSet::new(&p.s, settings).map_err(|e| e.to_string())?;
     let (rep, z) = solve(&mut solver, p);
-    if rep.status != QpStatus::Optimal {
+    if !rep.status.has_solution() {
         return Err(format!("status {:?} after {} iterations", rep.status, rep.iterations));
     }
     check_kkt(p, &solver, &z)?;
@@ -403,7 +403,7 @@ fn solve_and_verify(p: &Problem, settings: ActiveSetSettings, compare: Option<Co
     }
     // Solving the same data again (now warm) must give the same point.
     let (rep2, z2) = solve(&mut solver, p);
-    if rep2.status != QpStatus::Optimal {
+    if !rep2.status.has_solution() {
         return Err(format!("warm re-solve status {:?}", rep2.status));
     }
     let d = z.iter().zip(&z2).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
@@ -430,7 +430,7 @@ fn unconstrained_and_simple_box() {
     let mut solver = DenseActiveSet::new(&p.s, ActiveSetSettings::default()).unwrap();
     assert_eq!(solver.name(), "active_set");
     let (rep, z) = solve(&mut solver, &p);
-    assert_eq!(rep.status, QpStatus::Optimal);
+    assert!(rep.status.has_solution(), "{:?}", rep.status);
     assert_eq!(rep.iterations, 0);
     assert!((z[0] - 1.0).abs() < 1e-14 && (z[1] - 1.0).abs() < 1e-14);
     assert!((rep.objective + 3.0).abs() < 1e-12);
@@ -440,7 +440,7 @@ fn unconstrained_and_simple_box() {
     let p = Problem { s, q: vec![-2.0, -4.0], b_ineq: vec![0.5, 0.5], b_eq: vec![] };
     let mut solver = DenseActiveSet::new(&p.s, ActiveSetSettings::default()).unwrap();
     let (rep, z) = solve(&mut solver, &p);
-    assert_eq!(rep.status, QpStatus::Optimal);
+    assert!(rep.status.has_solution(), "{:?}", rep.status);
     assert!((z[0] - 0.5).abs() < 1e-14 && (z[1] - 0.5).abs() < 1e-14);
     let lam = solver.multipliers_ineq();
     assert!((lam[0] - 1.0).abs() < 1e-12 && (lam[1] - 2.0).abs() < 1e-12);
@@ -462,7 +462,7 @@ fn infeasible_bounds() {
     }
     // Feasible again with other b.
     let rep = solver.solve(&[0.0, 0.0], &[1.0, -0.5], &[], None, big(), &mut z);
-    assert_eq!(rep.status, QpStatus::Optimal);
+    assert!(rep.status.has_solution(), "{:?}", rep.status);
     assert!((z[0] - 0.5).abs() < 1e-12);
 }
 
@@ -562,7 +562,7 @@ fn iteration_and_time_limits() {
     let p = mpc_problem(20, 3);
     let mut solver = DenseActiveSet::new(&p.s, ActiveSetSettings::default()).unwrap();
     let (full, _) = solve(&mut solver, &p);
-    assert_eq!(full.status, QpStatus::Optimal);
+    assert!(full.status.has_solution(), "{:?}", full.status);
     assert!(full.iterations > 3, "test problem too easy: {}", full.iterations);
     for limit in [0u32, 1, 2, full.iterations / 2] {
         let mut cold = DenseActiveSet::new(&p.s, ActiveSetSettings::default()).unwrap();
@@ -591,7 +591,7 @@ fn iteration_and_time_limits() {
         QpBudget { max_iter: 1000, deadline: Some(Instant::now() + Duration::from_secs(60)) },
         &mut z,
     );
-    assert_eq!(rep.status, QpStatus::Optimal);
+    assert!(rep.status.has_solution(), "{:?}", rep.status);
 }
 
 #[test]
@@ -622,7 +622,7 @@ fn bad_inputs_never_panic() {
     assert!(matches!(rep.status, QpStatus::NumericalError | QpStatus::Optimal | QpStatus::Infeasible));
     // Still fine afterwards.
     let rep = solver.solve(&p.q, &p.b_ineq, &p.b_eq, None, big(), &mut z);
-    assert_eq!(rep.status, QpStatus::Optimal);
+    assert!(rep.status.has_solution(), "{:?}", rep.status);
 
     // Setup errors.
     let mut s = p.s.clone();

@@ -45,6 +45,13 @@ pub struct Scenario {
     /// Time unit of `ts`, `duration` and event times (`s` or `min`), for reports only.
     #[serde(default = "default_time_unit")]
     pub time_unit: String,
+    /// Unit of the output `y` and the reference (e.g. `deg`, `mol/L`), for figures and reports
+    /// only; empty when dimensionless or unknown. At most [`MAX_UNIT_CHARS`] printable characters.
+    #[serde(default)]
+    pub y_unit: String,
+    /// Unit of the input `u` (e.g. `V`, `L/min`), as `y_unit`.
+    #[serde(default)]
+    pub u_unit: String,
     /// Sample time `Ts`.
     pub ts: f64,
     /// Length of the run; the run has `round(duration/ts) + 1` samples.
@@ -132,6 +139,9 @@ pub const MAX_FILE_BYTES: u64 = 1 << 20;
 /// Largest number of samples a run may have (guards against absurd `duration/ts`).
 pub const MAX_SAMPLES: f64 = 1e8;
 
+/// Longest `y_unit` / `u_unit`, in characters.
+pub const MAX_UNIT_CHARS: usize = 24;
+
 /// The plant model name a loop file uses for a plant process of one's own.
 pub const EXTERNAL_MODEL: &str = "external";
 
@@ -206,6 +216,14 @@ impl Scenario {
         }
         if !matches!(self.time_unit.as_str(), "s" | "min") {
             return Err(invalid(o, "time_unit", &self.time_unit, "must be `s` or `min`"));
+        }
+        for (field, unit) in [("y_unit", &self.y_unit), ("u_unit", &self.u_unit)] {
+            if unit.chars().count() > MAX_UNIT_CHARS {
+                return Err(invalid(o, field, format!("{unit:?}"), format!("must be at most {MAX_UNIT_CHARS} characters")));
+            }
+            if unit.chars().any(|c| c.is_control()) {
+                return Err(invalid(o, field, format!("{unit:?}"), "must be printable (no control characters)"));
+            }
         }
         let check_time = |field: String, t: f64, prev: Option<f64>| -> Result<(), ScenarioError> {
             if !t.is_finite() {
@@ -340,8 +358,18 @@ mod tests {
         refused(&format!("u_ss = 5\n{MINIMAL}[limits]\nu_max = 1.0\n"), "u_ss");
         refused(&format!("{MINIMAL}[[events]]\nt = 2.0\nkind = \"marker\"\nlabel = \"late\"\n"), "events[0].t");
         refused(&format!("{MINIMAL}[[setpoints]]\nt = 0.5\nr = 1\n[[setpoints]]\nt = 0.2\nr = 2\n"), "setpoints[1].t");
+        refused(&format!("y_unit = \"{}\"\n{MINIMAL}", "m".repeat(MAX_UNIT_CHARS + 1)), "y_unit");
+        refused(&format!("u_unit = \"V\\n\"\n{MINIMAL}"), "u_unit");
         let e = Scenario::from_toml_str(&MINIMAL.replace("ts = 0.1", "ts = 1e-300"), "test").unwrap_err();
         assert!(e.to_string().len() < 200, "numbers print readably: {e}");
+    }
+
+    #[test]
+    fn units_are_optional_and_kept() {
+        let sc = Scenario::from_toml_str(MINIMAL, "test").unwrap();
+        assert_eq!((sc.y_unit.as_str(), sc.u_unit.as_str()), ("", ""));
+        let sc = Scenario::from_toml_str(&format!("y_unit = \"mol/L\"\nu_unit = \"L/min\"\n{MINIMAL}"), "test").unwrap();
+        assert_eq!((sc.y_unit.as_str(), sc.u_unit.as_str()), ("mol/L", "L/min"));
     }
 
     #[test]

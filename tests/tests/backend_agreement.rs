@@ -104,7 +104,7 @@ fn replay(label: &str, s: &QpStructure, c: usize, qps: &[Vectors], keep: &[bool]
         }
         let rc = clarabel.solve(q, b, e, None, FREE, &mut zc);
         assert_eq!(ra.status, rc.status, "{label} QP {k}: active set {:?}, clarabel {:?}", ra.status, rc.status);
-        if ra.status == QpStatus::Optimal {
+        if ra.status.has_solution() {
             let scale = 1.0 + zc[..c].iter().fold(0.0f64, |m, v| m.max(v.abs()));
             let raw = za[..c].iter().zip(&zc[..c]).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
             raw_worst = raw_worst.max(raw / scale);

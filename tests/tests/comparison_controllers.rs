@@ -230,3 +230,63 @@ fn ofmpc_refuses_bad_fields_by_name() {
         assert_eq!(err.field, format!("controller.ofmpc.{field}"), "{err}");
     }
 }
+
+/// Every observer variant of OF-MPC (docs/method.md §6) places the poles it is designed for:
+/// the error matrix (`Aa - L Ca Aa` current, `Aa - L Ca` prediction) has the characteristic
+/// polynomial of the mapped pole pattern, computed here independently.
+#[test]
+fn ofmpc_observer_variants_have_their_designed_poles() {
+    let sc = madrpc_cli::loops::builtin("gr").unwrap();
+    for (keys, tustin, repeated) in [
+        (vec![("observer", "prediction")], false, false),
+        (vec![("disturbance", "output")], false, false),
+        (vec![("pole_map", "tustin")], true, false),
+        (vec![("poles", "repeated")], false, true),
+    ] {
+        let mut t = tuning(&sc, "ofmpc").unwrap().clone();
+        for (k, v) in &keys {
+            t.insert((*k).into(), toml::Value::String((*v).into()));
+        }
+        let cfg = OfmpcConfig::from_table(&t).unwrap();
+        let wo = cfg.wo;
+        let model = madrpc_cli::loops::ofmpc_model(&sc, &cfg).unwrap();
+        let c = OfMpc::new(cfg, model, loop_setup(&sc, 0.0)).unwrap();
+        let n = c.model().a.nrows();
+        let s: Vec<Complex<f64>> = if repeated { vec![Complex::new(-wo, 0.0); n + 1] } else { butterworth_poles(n + 1, wo) };
+        let z: Vec<Complex<f64>> = s
+            .iter()
+            .map(|s| {
+                if tustin {
+                    (Complex::new(1.0, 0.0) + s * (sc.ts / 2.0)) / (Complex::new(1.0, 0.0) - s * (sc.ts / 2.0))
+                } else {
+                    (s * sc.ts).exp()
+                }
+            })
+            .collect();
+        let got = characteristic_polynomial(&c.observer().error_matrix());
+        let dev = polynomial_distance(&got, &expand(&z));
+        assert!(dev < 1e-7, "{keys:?}: error polynomial off by {dev:e}");
+    }
+}
+
+/// For one output, an observer with the same error poles gives the same input–output
+/// predictor whether the disturbance enters at the input or the output: the two OF-MPC loops
+/// are the same up to rounding (docs/method.md §6).
+#[test]
+fn ofmpc_input_and_output_disturbance_models_give_the_same_loop() {
+    for name in ["gf", "gr-uncertain"] {
+        let sc = madrpc_cli::loops::builtin(name).unwrap();
+        let mut out = sc.clone();
+        out.controller.get_mut("ofmpc").unwrap().insert("disturbance".into(), toml::Value::String("output".into()));
+        let (a, _) = run(&sc, ControllerKind::Ofmpc);
+        let (b, _) = run(&out, ControllerKind::Ofmpc);
+        let worst = a.rows.iter().zip(&b.rows).map(|(x, y)| (x.step.u - y.step.u).abs().max((x.y - y.y).abs())).fold(0.0, f64::max);
+        assert!(worst < 1e-6, "{name}: input vs output disturbance differ by {worst:e}");
+        // ... while a different observer (prediction form) does change the loop.
+        let mut pred = sc.clone();
+        pred.controller.get_mut("ofmpc").unwrap().insert("observer".into(), toml::Value::String("prediction".into()));
+        let (c, _) = run(&pred, ControllerKind::Ofmpc);
+        let diff = a.rows.iter().zip(&c.rows).map(|(x, y)| (x.step.u - y.step.u).abs()).fold(0.0, f64::max);
+        assert!(diff > 1e-3, "{name}: the prediction observer should change the loop");
+    }
+}

@@ -5,6 +5,7 @@
 use madrpc::comparison::ofmpc::{model_error, LinearModel, Linearisation, OfmpcConfig};
 use madrpc::config::ConfigError;
 use madrpc::factory::{self, ControllerKind};
+use madrpc::predictive::mpc_core::SolverCounts;
 use madrpc::sim::SimError;
 use madrpc::trace::Trace;
 use madrpc::Controller;
@@ -89,9 +90,15 @@ pub enum SimulateError {
 /// Simulate the loop with a controller of `kind` built from its tuning, in this process.
 /// Returns the trace and the controller's start-up warnings. An external plant is refused.
 pub fn simulate(scenario: &Scenario, kind: ControllerKind) -> Result<(Trace, Vec<String>), SimulateError> {
+    simulate_counted(scenario, kind).map(|(t, w, _)| (t, w))
+}
+
+/// [`simulate`], plus the controller's solver counts (for the audit).
+pub fn simulate_counted(scenario: &Scenario, kind: ControllerKind) -> Result<(Trace, Vec<String>, SolverCounts), SimulateError> {
     let plant_err = |message: String| SimulateError::Plant { scenario: scenario.name.clone(), message };
     let spec = plant_spec(scenario).map_err(|e| plant_err(e.to_string()))?;
     let mut plant = spec.build(scenario.ts, scenario.u_ss).map_err(|e| plant_err(e.to_string()))?;
     let (mut controller, warnings) = build_controller(kind, scenario, plant.output())?;
-    Ok((madrpc::sim::run_with(scenario, plant.as_mut(), controller.as_mut())?, warnings))
+    let trace = madrpc::sim::run_with(scenario, plant.as_mut(), controller.as_mut())?;
+    Ok((trace, warnings, controller.solver_counts()))
 }

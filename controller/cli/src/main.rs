@@ -32,6 +32,9 @@ enum Command {
         /// QP backend of MADRPC (overrides the scenario's `[controller.madrpc] backend`).
         #[arg(long)]
         backend: Option<BackendKind>,
+        /// Also write the closed-loop figure of the run, `fig.png` and `fig.svg`, into the folder.
+        #[arg(long)]
+        plot: bool,
     },
     /// Latency benchmarks.
     Bench {
@@ -114,6 +117,9 @@ struct RunArgs {
     /// Lock both processes' memory (mlockall), when permitted (reported when refused).
     #[arg(long)]
     mlock: bool,
+    /// Also write the closed-loop figure of the run, `fig.png` and `fig.svg`, into the folder.
+    #[arg(long)]
+    plot: bool,
 }
 
 fn main() -> ExitCode {
@@ -139,23 +145,27 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
         Command::Run(a) => madrpc_cli::runtime::cli::run(a.into_options()?),
         Command::Reproduce { out, quick } => madrpc_cli::reproduce::main(out, quick),
         Command::Bench { which } => bench::run(which),
-        Command::Sim { scenario, controller, out, backend } => {
+        Command::Sim { scenario, controller, out, backend, plot } => {
             let mut scenario = loops::load(&scenario)?;
             if let Some(b) = backend {
                 if !b.apply_to(&mut scenario) {
                     return Err(format!("--backend: scenario `{}` has no [controller.madrpc] table", scenario.name).into());
                 }
             }
-            let (trace, warnings) = loops::simulate(&scenario, controller)?;
+            let (trace, warnings, counts) = loops::simulate_counted(&scenario, controller)?;
             for w in warnings {
                 eprintln!("warning: {w}");
             }
-            let m = metrics::compute(&scenario, controller.as_str(), &trace);
+            let mut m = metrics::compute(&scenario, controller.as_str(), &trace);
+            m.audit = m.audit.with_solver_counts(counts);
             let dir = match out {
                 Some(d) => d,
                 None => report::fresh_run_dir(&format!("sim-{}-{}", scenario.name, controller.as_str()))?,
             };
             report::write_run(&dir, &trace, &m)?;
+            if plot {
+                madrpc_cli::reproduce::figures::closed_loop_figure(&dir.join("fig"), &scenario, &[(controller.as_str(), &trace)])?;
+            }
             print!("{}", report::metrics_table(&m, &scenario.time_unit));
             println!("wrote {}", dir.display());
             Ok(())
@@ -204,6 +214,7 @@ impl RunArgs {
             plant_cpu: self.plant_cpu,
             fifo: self.fifo,
             mlock: self.mlock,
+            plot: self.plot,
         })
     }
 }

@@ -111,13 +111,13 @@ fn realtime_run_completes_within_the_limits_and_reports_latency() {
     assert_eq!(plant["clamps"]["count"], 0, "the plant had to clamp the controller's input");
     let lat = json(&dir.join("latency.json"));
     assert_eq!(lat["ts_wall_ns"], 5_000_000);
-    for h in ["observer", "qp", "compute", "answer", "round_trip"] {
+    for h in ["read", "observer", "qp", "compute", "answer", "round_trip"] {
         for k in ["p50_ns", "p90_ns", "p99_ns", "p999_ns", "p9999_ns", "max_ns", "count"] {
             assert!(lat["histograms"][h][k].is_u64(), "latency.json lacks {h}.{k}");
         }
     }
     assert!(lat["deadline_misses"].is_u64() && lat["paths"].is_object());
-    for f in ["observer.hgrm", "qp.hgrm", "compute.hgrm", "answer.hgrm", "metrics.json"] {
+    for f in ["read.hgrm", "observer.hgrm", "qp.hgrm", "compute.hgrm", "answer.hgrm", "metrics.json"] {
         assert!(dir.join(f).is_file(), "{f} missing");
     }
     let m = json(&dir.join("metrics.json"));

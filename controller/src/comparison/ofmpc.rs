@@ -507,6 +507,10 @@ impl Controller for OfMpc {
         }
     }
 
+    fn solver_counts(&self) -> crate::predictive::mpc_core::SolverCounts {
+        self.core.counts
+    }
+
     fn step(&mut self, input: &StepInput) -> StepOutput {
         let (u_op, y_op) = (self.model.u_op, self.model.y_op);
         let n = self.x_buf.len();

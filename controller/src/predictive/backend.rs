@@ -62,6 +62,23 @@ pub enum QpStatus {
     TimeLimit,
     /// Numerical trouble (singular system, NaN, …).
     NumericalError,
+    /// Solved to a reduced accuracy (clarabel's `AlmostSolved`); `z` holds the solution, which
+    /// the controllers use as an optimum and count.
+    AlmostOptimal,
+    /// Infeasible to a reduced accuracy (clarabel's `AlmostPrimalInfeasible`); treated as
+    /// infeasible and counted.
+    AlmostInfeasible,
+}
+
+impl QpStatus {
+    /// `z` holds a solution: `Optimal` or `AlmostOptimal`.
+    pub fn has_solution(self) -> bool {
+        matches!(self, QpStatus::Optimal | QpStatus::AlmostOptimal)
+    }
+    /// `Infeasible` or `AlmostInfeasible`.
+    pub fn is_infeasible(self) -> bool {
+        matches!(self, QpStatus::Infeasible | QpStatus::AlmostInfeasible)
+    }
 }
 
 /// What one solve reports.

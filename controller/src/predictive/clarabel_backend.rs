@@ -140,15 +140,17 @@ impl QpBackend for ClarabelBackend {
         self.solver.solve();
         let sol = &self.solver.solution;
         let status = match sol.status {
-            SolverStatus::Solved | SolverStatus::AlmostSolved => QpStatus::Optimal,
-            SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => QpStatus::Infeasible,
+            SolverStatus::Solved => QpStatus::Optimal,
+            SolverStatus::AlmostSolved => QpStatus::AlmostOptimal,
+            SolverStatus::PrimalInfeasible => QpStatus::Infeasible,
+            SolverStatus::AlmostPrimalInfeasible => QpStatus::AlmostInfeasible,
             SolverStatus::MaxIterations => QpStatus::IterationLimit,
             SolverStatus::MaxTime => QpStatus::TimeLimit,
             SolverStatus::CallbackTerminated if self.budget.hit_deadline.load(Ordering::Relaxed) => QpStatus::TimeLimit,
             SolverStatus::CallbackTerminated => QpStatus::IterationLimit,
             _ => QpStatus::NumericalError,
         };
-        if status == QpStatus::Optimal {
+        if status.has_solution() {
             if sol.x.iter().any(|v| !v.is_finite()) {
                 return fail(QpStatus::NumericalError);
             }

@@ -115,7 +115,7 @@ mod tests {
         for k in 0..4 {
             let mut z = [0.0; 2];
             let rep = b.solve(&[-1.0, -1.0], &[0.5], &[1.5], None, budget, &mut z);
-            assert_eq!(rep.status, QpStatus::Optimal);
+            assert!(rep.status.has_solution(), "{:?}", rep.status);
             assert!((z[0] - 0.5).abs() < 1e-7 && (z[1] - 1.0).abs() < 1e-7, "{z:?}");
             let expected = if k % 2 == 1 { "clarabel" } else { "active_set" };
             assert_eq!(b.last_solver(), expected);

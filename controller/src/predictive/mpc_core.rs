@@ -53,6 +53,32 @@ pub struct SolverSettings {
     pub fallback_on_numerical_error: bool,
 }
 
+/// Solver outcomes the step paths do not show (counted over a run, reported in the audit):
+/// reduced-accuracy solutions and infeasibility certificates of clarabel, and numerical failures
+/// of the active set that clarabel re-solved.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct SolverCounts {
+    /// Solves accepted at reduced accuracy (`AlmostOptimal`).
+    pub almost_solved: u64,
+    /// Solves reported infeasible at reduced accuracy (`AlmostInfeasible`).
+    pub almost_infeasible: u64,
+    /// Numerical failures of the active set answered by its clarabel fallback.
+    pub numerical_rescues: u64,
+}
+
+impl SolverCounts {
+    fn count(&mut self, status: QpStatus, backend: &dyn QpBackend) {
+        match status {
+            QpStatus::AlmostOptimal => self.almost_solved += 1,
+            QpStatus::AlmostInfeasible => self.almost_infeasible += 1,
+            _ => {}
+        }
+        if backend.name() == "active_set" && backend.last_solver() == "clarabel" {
+            self.numerical_rescues += 1;
+        }
+    }
+}
+
 /// What one MPC step produced.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CoreOutput {
@@ -85,6 +111,8 @@ pub struct MpcCore {
     warm_applied: Vec<f64>,
     pub u0_prev: f64,
     pub u_prev: f64,
+    /// Solver outcomes over the run so far.
+    pub counts: SolverCounts,
 }
 
 impl MpcCore {
@@ -115,6 +143,7 @@ impl MpcCore {
             warm_applied: vec![0.0; c],
             u0_prev,
             u_prev,
+            counts: SolverCounts::default(),
         })
     }
 
@@ -238,9 +267,9 @@ impl MpcCore {
             // 4. Solve within the budget.
             let rep = nom.backend.solve(&nom.q, &nom.b_ineq, &nom.b_eq, warm, budget, &mut nom.z);
             iterations += rep.iterations;
-            let try_fallback =
-                rep.status == QpStatus::Infeasible || (rep.status == QpStatus::NumericalError && self.fallback_on_numerical_error);
-            path = if rep.status == QpStatus::Optimal {
+            self.counts.count(rep.status, nom.backend.as_ref());
+            let try_fallback = rep.status.is_infeasible() || (rep.status == QpStatus::NumericalError && self.fallback_on_numerical_error);
+            path = if rep.status.has_solution() {
                 self.du0.copy_from_slice(&nom.z[..c]);
                 cost = rep.objective + offset;
                 StepPath::Optimal
@@ -256,7 +285,8 @@ impl MpcCore {
                 };
                 let rep = fb.backend.solve(&fb.q, &fb.b_ineq, &fb.b_eq, warm, budget, &mut fb.z);
                 iterations += rep.iterations;
-                if rep.status == QpStatus::Optimal {
+                self.counts.count(rep.status, fb.backend.as_ref());
+                if rep.status.has_solution() {
                     self.du0.copy_from_slice(&fb.z[..c]);
                     cost = rep.objective + offset;
                     StepPath::SlackFallback

@@ -126,6 +126,7 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
                 // ms every second. So only the event-driven configurations run under FIFO.
                 fifo: (args.fifo > 0 && (wait == WaitStrategy::Event || !rt_runtime_limited())).then_some(args.fifo),
                 mlock: true,
+                plot: false,
             };
             let summary = runtime::run(&opts)?;
             outcomes.push(Outcome { ts_wall, wait, summary });

@@ -136,8 +136,10 @@ pub fn run(opts: &Options) -> Result<Outcome, Box<dyn std::error::Error>> {
         for &kind in kinds {
             progress.show(&format!("{name} / {}", kind.as_str()));
             let t0 = Instant::now();
-            let (trace, warnings) = crate::loops::simulate(&sc, kind).map_err(|e| format!("{name} / {}: {e}", kind.as_str()))?;
-            let m = metrics::compute(&sc, kind.as_str(), &trace);
+            let (trace, warnings, counts) =
+                crate::loops::simulate_counted(&sc, kind).map_err(|e| format!("{name} / {}: {e}", kind.as_str()))?;
+            let mut m = metrics::compute(&sc, kind.as_str(), &trace);
+            m.audit = m.audit.with_solver_counts(counts);
             run_report::write_run(&opts.out.join(name).join(kind.as_str()), &trace, &m)?;
             runs.push(Run { scenario: sc.clone(), controller: kind, trace, metrics: m, warnings, seconds: t0.elapsed().as_secs_f64() });
             progress.tick(&format!("{name} / {}", kind.as_str()));
@@ -180,89 +182,60 @@ fn write_figures(
     stability: &checks::StabilityCheck,
     cstr: &[checks::OpenLoopResponse],
 ) -> Result<Vec<PathBuf>, Box<dyn std::error::Error>> {
-    use figures::{controller_colour, Line, Panel, LIMIT, PALETTE, REFERENCE};
+    use figures::{Line, Panel, DASHES, PALETTE, REFERENCE};
     let mut written = Vec::new();
     let mut names: Vec<&str> = runs.iter().map(|r| r.scenario.name.as_str()).collect();
     names.dedup();
     for name in names {
-        let mut group: Vec<&Run> = runs.iter().filter(|r| r.scenario.name == name).collect();
-        // MADRPC drawn last, on top.
-        group.sort_by_key(|r| r.controller == ControllerKind::Madrpc);
+        let group: Vec<&Run> = runs.iter().filter(|r| r.scenario.name == name).collect();
         let sc = &group[0].scenario;
-        let (t0, t1) = (0.0, sc.duration);
-        let mut top = vec![Line::new("reference", REFERENCE, group[0].trace.rows.iter().map(|r| (r.t, r.r)).collect()).thin()];
-        let mut bottom = Vec::new();
-        let l = &sc.limits;
-        for (v, label) in [(l.y_max, "y limits"), (l.y_min, "")] {
-            if let Some(v) = v {
-                top.push(Line::horizontal(label, LIMIT, v, t0, t1));
-            }
-        }
-        for (v, label) in [(l.u_max, "u limits"), (l.u_min, "")] {
-            if let Some(v) = v {
-                bottom.push(Line::horizontal(label, LIMIT, v, t0, t1));
-            }
-        }
-        for r in &group {
-            let c = controller_colour(r.controller.as_str());
-            top.push(Line::new(r.controller.as_str(), c, r.trace.rows.iter().map(|x| (x.t, x.y)).collect()));
-            bottom.push(Line::new(r.controller.as_str(), c, r.trace.rows.iter().map(|x| (x.t, x.step.u)).collect()));
-        }
-        let tu = format!("t [{}]", sc.time_unit);
-        let path = out.join(format!("fig-{name}.png"));
-        figures::panels(
-            &path,
-            &format!("{name}: {}", sc.description),
-            &[Panel { x_label: tu.clone(), y_label: "y".into(), lines: top }, Panel { x_label: tu, y_label: "u".into(), lines: bottom }],
-            1100,
-            380,
-        )?;
-        written.push(path);
+        let traces: Vec<(&str, &Trace)> = group.iter().map(|r| (r.controller.as_str(), &r.trace)).collect();
+        written.extend(figures::closed_loop_figure(&out.join(format!("fig-{name}")), sc, &traces)?);
     }
     for chk in rejector {
-        let mut ytop = vec![Line::new("ideal FOPI", REFERENCE, chk.t.iter().copied().zip(chk.ideal_y.iter().copied()).collect())];
-        let mut ybot = vec![Line::new("ideal FOPI", REFERENCE, chk.t.iter().copied().zip(chk.ideal_rate.iter().copied()).collect())];
+        let sc = crate::loops::builtin(&chk.scenario)?;
+        let mut ytop = vec![Line::new("ideal FOPI", REFERENCE, chk.t.iter().copied().zip(chk.ideal_y.iter().copied()).collect()).width(3)];
+        let mut ybot =
+            vec![Line::new("ideal FOPI", REFERENCE, chk.t.iter().copied().zip(chk.ideal_rate.iter().copied()).collect()).width(3)];
         for (i, run) in chk.runs.iter().enumerate() {
-            let c = PALETTE[i % PALETTE.len()];
+            let (c, d) = (PALETTE[(i + 1) % PALETTE.len()], DASHES[(i + 1) % DASHES.len()]);
             let label = format!("wo = {} (err {:.1} %)", run.wo, 100.0 * run.error);
-            ytop.push(Line::new(label, c, chk.t.iter().copied().zip(run.y.iter().copied()).collect()));
-            ybot.push(Line::new(format!("wo = {}", run.wo), c, chk.t.iter().copied().zip(run.rate.iter().copied()).collect()));
+            ytop.push(Line::new(label, c, chk.t.iter().copied().zip(run.y.iter().copied()).collect()).dashed(d));
+            ybot.push(Line::new(format!("wo = {}", run.wo), c, chk.t.iter().copied().zip(run.rate.iter().copied()).collect()).dashed(d));
         }
-        let path = out.join(format!("fig-rejector-{}.png", chk.scenario));
-        figures::panels(
-            &path,
+        let tu = figures::with_unit("t", &sc.time_unit);
+        let rate_unit = if sc.y_unit.is_empty() { format!("1/{}", sc.time_unit) } else { format!("{}/{}", sc.y_unit, sc.time_unit) };
+        written.extend(figures::panels(
+            &out.join(format!("fig-rejector-{}", chk.scenario)),
             &format!("Rejector check on {}: unit u0 step, tau = {}, b0 = {}", chk.scenario, chk.tau, chk.b0),
             &[
-                Panel { x_label: "t".into(), y_label: "y - y0".into(), lines: ytop },
-                Panel { x_label: "t".into(), y_label: "rate of y".into(), lines: ybot },
+                Panel::new(tu.clone(), figures::with_unit("y − y0", &sc.y_unit), ytop),
+                Panel::new(tu, format!("rate of y [{rate_unit}]"), ybot),
             ],
-            1000,
+            1100,
             360,
-        )?;
-        written.push(path);
+        )?);
     }
     {
         let s = stability;
         let t_end = s.t.last().copied().unwrap_or(1.0) + s.snapshots.first().map_or(0.0, |x| x.1.len() as f64 * s.ts);
-        let mut top = vec![Line::horizontal("setpoint", REFERENCE, s.r, 0.0, t_end)];
+        let dc = crate::loops::builtin("dcmotor")?;
+        let mut top = vec![Line::horizontal("setpoint", REFERENCE, s.r, 0.0, t_end).thin()];
         for (i, (tk, traj)) in s.snapshots.iter().enumerate() {
             let pts = traj.iter().enumerate().map(|(j, y)| (tk + (j + 1) as f64 * s.ts, *y)).collect();
-            top.push(Line::new(format!("predicted at t = {tk:.2}"), PALETTE[i % PALETTE.len()], pts));
+            top.push(Line::new(format!("predicted at t = {tk:.2} s"), PALETTE[i % PALETTE.len()], pts).dashed(DASHES[i % DASHES.len()]));
         }
-        let cost =
-            vec![Line::new("log10 of the optimal cost J", PALETTE[0], s.t.iter().copied().zip(s.cost.iter().map(|c| c.log10())).collect())];
-        let path = out.join("fig-stability-dcmotor.png");
-        figures::panels(
-            &path,
+        let cost = vec![Line::new("optimal cost J", PALETTE[0], s.t.iter().copied().zip(s.cost.iter().map(|c| c.log10())).collect())];
+        written.extend(figures::panels(
+            &out.join("fig-stability-dcmotor"),
             "Stability check (nominal DC motor): p + 2 predicted outputs and optimal cost",
             &[
-                Panel { x_label: "t [s]".into(), y_label: "predicted y".into(), lines: top },
-                Panel { x_label: "t [s]".into(), y_label: "J".into(), lines: cost },
+                Panel::new("t [s]", figures::with_unit("predicted y", &dc.y_unit), top),
+                Panel::new("t [s]", "log10 J (log scale, J in deg²)", cost),
             ],
-            1000,
+            1100,
             360,
-        )?;
-        written.push(path);
+        )?);
     }
     {
         let lines = cstr
@@ -270,17 +243,16 @@ fn write_figures(
             .enumerate()
             .map(|(i, (dq, t, ca))| {
                 Line::new(format!("dq = {dq:+} L/min"), PALETTE[i % PALETTE.len()], t.iter().copied().zip(ca.iter().copied()).collect())
+                    .dashed(DASHES[i % DASHES.len()])
             })
             .collect();
-        let path = out.join("fig-cstr-open-loop.png");
-        figures::panels(
-            &path,
+        written.extend(figures::panels(
+            &out.join("fig-cstr-open-loop"),
             "CSTR open loop: coolant-flow steps from q0 = 103 L/min",
-            &[Panel { x_label: "t [min]".into(), y_label: "CA [mol/L]".into(), lines }],
-            1000,
+            &[Panel::new("t [min]", "CA [mol/L]", lines)],
+            1100,
             420,
-        )?;
-        written.push(path);
+        )?);
     }
     Ok(written)
 }

@@ -147,14 +147,14 @@ fn audit_table(s: &mut String, runs: &[Run]) {
     );
     let _ = writeln!(
         s,
-        "| scenario | controller | u viol. | du viol. | y viol. | guard clamps | slack fallbacks | warm points | holds | run time [s] |"
+        "| scenario | controller | u viol. | du viol. | y viol. | guard clamps | slack fallbacks | warm points | holds | almost solved | almost infeasible | clarabel rescues | run time [s] |"
     );
-    let _ = writeln!(s, "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let _ = writeln!(s, "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for r in runs {
         let a = &r.metrics.audit;
         let _ = writeln!(
             s,
-            "| {} | {} | {:.2e} | {:.2e}{} | {:.2e} | {} | {} | {} | {} | {:.2} |",
+            "| {} | {} | {:.2e} | {:.2e}{} | {:.2e} | {} | {} | {} | {} | {} | {} | {} | {:.2} |",
             r.scenario.name,
             r.controller.as_str(),
             a.u_violation_max,
@@ -165,6 +165,9 @@ fn audit_table(s: &mut String, runs: &[Run]) {
             a.slack_fallbacks,
             a.warm_point_uses,
             a.hold_uses,
+            a.almost_solved,
+            a.almost_infeasible,
+            a.numerical_rescues,
             r.seconds
         );
     }

@@ -10,6 +10,8 @@ use std::path::Path;
 
 /// The loop's histograms, allocated at start-up; recording never allocates.
 pub struct LatencySet {
+    /// Sample received → start of the control step (reading, checks, sequence handling).
+    pub read: Histogram<u64>,
     /// Observer update and compensation.
     pub observer: Histogram<u64>,
     /// QP solve(s).
@@ -23,7 +25,13 @@ pub struct LatencySet {
 
 impl Default for LatencySet {
     fn default() -> Self {
-        LatencySet { observer: latency_histogram(), qp: latency_histogram(), compute: latency_histogram(), answer: latency_histogram() }
+        LatencySet {
+            read: latency_histogram(),
+            observer: latency_histogram(),
+            qp: latency_histogram(),
+            compute: latency_histogram(),
+            answer: latency_histogram(),
+        }
     }
 }
 
@@ -163,7 +171,8 @@ impl LatencyReport {
 
 /// Write one `.hgrm` file per histogram (values in µs) into `dir`.
 pub fn write_hgrms(dir: &Path, set: &LatencySet) -> std::io::Result<()> {
-    for (name, h) in [("observer", &set.observer), ("qp", &set.qp), ("compute", &set.compute), ("answer", &set.answer)] {
+    for (name, h) in [("read", &set.read), ("observer", &set.observer), ("qp", &set.qp), ("compute", &set.compute), ("answer", &set.answer)]
+    {
         let mut f = std::io::BufWriter::new(std::fs::File::create(dir.join(format!("{name}.hgrm")))?);
         write_hgrm(&mut f, h, 1000.0)?;
     }

@@ -51,6 +51,8 @@ pub struct RunOptions {
     pub fifo: Option<i32>,
     /// mlockall in both processes, when permitted.
     pub mlock: bool,
+    /// Also write `fig.png` and `fig.svg` of the run into `out`.
+    pub plot: bool,
 }
 
 /// Errors that end `madrpc run`.
@@ -334,8 +336,13 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
     let last = Trace { rows: trace.rows[last_start..].to_vec() };
     let metrics = madrpc::metrics::compute(&scenario, opts.controller.as_str(), &last);
     crate::report::write_run(&opts.out, &last, &metrics)?;
+    if opts.plot {
+        crate::reproduce::figures::closed_loop_figure(&opts.out.join("fig"), &scenario, &[(opts.controller.as_str(), &last)])
+            .map_err(|e| std::io::Error::other(format!("--plot: {e}")))?;
+    }
 
     let mut histograms = vec![
+        ("read".to_owned(), Percentiles::of(&latency.read)),
         ("observer".to_owned(), Percentiles::of(&latency.observer)),
         ("qp".to_owned(), Percentiles::of(&latency.qp)),
         ("compute".to_owned(), Percentiles::of(&latency.compute)),

@@ -312,6 +312,7 @@ impl Session<'_> {
                 *self.late_answers += 1;
             }
             let timing = self.controller.last_timing();
+            self.latency.read.saturating_record(t0.saturating_sub(recv_ns).max(1));
             self.latency.compute.saturating_record((t1 - t0).max(1));
             self.latency.observer.saturating_record(timing.observer_ns.max(1));
             self.latency.qp.saturating_record(timing.qp_ns.max(1));
