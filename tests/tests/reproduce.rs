@@ -41,11 +41,24 @@ fn quick_reproduce_writes_every_row_and_figure() {
     let one: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("gf").join("ofmpc").join("metrics.json")).unwrap()).unwrap();
     assert_eq!(arr.iter().find(|m| m["scenario"] == "gf" && m["controller"] == "ofmpc").unwrap(), &one);
-    // One figure per scenario, the two rejector checks, the stability check, the CSTR open loop.
-    assert_eq!(o.figures.len(), exps.len() + 4);
-    for f in &o.figures {
+    // One figure per scenario, the CSTR's zoom panels, the two rejector checks, the stability
+    // check, the CSTR open loop; each as PNG and as SVG.
+    let png: Vec<_> = o.figures.iter().filter(|f| f.extension().is_some_and(|e| e == "png")).collect();
+    assert_eq!(png.len(), exps.len() + 1 + 4, "{:?}", o.figures);
+    assert_eq!(o.figures.len(), 2 * png.len());
+    for f in png {
         let bytes = std::fs::read(f).unwrap();
         assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n") && bytes.len() > 5000, "{}", f.display());
+        let svg = std::fs::read_to_string(f.with_extension("svg")).unwrap();
+        assert!(svg.contains("<svg") && svg.contains("</svg>") && svg.contains("<text"), "{}", f.display());
+    }
+    // Units from the loop file in the axis labels.
+    let cstr = std::fs::read_to_string(out.join("fig-cstr.svg")).unwrap();
+    assert!(cstr.contains("mol/L") && cstr.contains("L/min") && cstr.contains("t [min]"));
+    // The OF-MPC variants side by side.
+    assert!(report.contains("## OF-MPC: the design choices side by side"));
+    for v in madrpc_cli::reproduce::variants::VARIANTS {
+        assert!(report.contains(&format!("| {} | ", v.name)), "report lacks the variant {}", v.name);
     }
     let _ = std::fs::remove_dir_all(&out);
 }
