@@ -152,6 +152,10 @@ pub trait Controller: Send {
     fn finished(&self) -> bool {
         false
     }
+    /// Solver outcomes the paths do not show, counted over the run (zero for the laws).
+    fn solver_counts(&self) -> crate::predictive::mpc_core::SolverCounts {
+        Default::default()
+    }
 }
 
 #[cfg(test)]

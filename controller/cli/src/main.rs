@@ -36,6 +36,9 @@ enum Command {
         /// anything is allocated), e.g. `512M`, `8GiB`.
         #[arg(long, default_value = "2GiB", value_parser = shared_types::number::parse_bytes)]
         max_memory: u64,
+        /// Also write the closed-loop figure of the run, `fig.png` and `fig.svg`, into the folder.
+        #[arg(long)]
+        plot: bool,
     },
     /// Latency benchmarks.
     Bench {
@@ -196,6 +199,9 @@ struct RunArgs {
     /// anything is allocated), e.g. `512M`, `8GiB`.
     #[arg(long, default_value = "2GiB", value_parser = shared_types::number::parse_bytes)]
     max_memory: u64,
+    /// Also write the closed-loop figure of the run, `fig.png` and `fig.svg`, into the folder.
+    #[arg(long)]
+    plot: bool,
 }
 
 fn main() -> ExitCode {
@@ -267,7 +273,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
         }
         Command::Reproduce { out, quick } => madrpc_cli::reproduce::main(out, quick),
         Command::Bench { which } => bench::run(which),
-        Command::Sim { scenario, controller, out, backend, max_memory } => {
+        Command::Sim { scenario, controller, out, backend, max_memory, plot } => {
             loops::set_max_memory(max_memory);
             let mut scenario = loops::load(&scenario)?;
             if let Some(b) = backend {
@@ -275,16 +281,20 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
                     return Err(format!("--backend: scenario `{}` has no [controller.madrpc] table", scenario.name).into());
                 }
             }
-            let (trace, warnings) = loops::simulate(&scenario, controller)?;
+            let (trace, warnings, counts) = loops::simulate_counted(&scenario, controller)?;
             for w in warnings {
                 eprintln!("warning: {w}");
             }
-            let m = metrics::compute(&scenario, controller.as_str(), &trace);
+            let mut m = metrics::compute(&scenario, controller.as_str(), &trace);
+            m.audit = m.audit.with_solver_counts(counts);
             let dir = match out {
                 Some(d) => d,
                 None => report::fresh_run_dir(&format!("sim-{}-{}", scenario.name, controller.as_str()))?,
             };
             report::write_run(&dir, &trace, &m)?;
+            if plot {
+                madrpc_cli::reproduce::figures::closed_loop_figure(&dir.join("fig"), &scenario, &[(controller.as_str(), &trace)])?;
+            }
             print!("{}", report::metrics_table(&m, &scenario.time_unit));
             println!("wrote {}", dir.display());
             Ok(())
@@ -334,6 +344,7 @@ impl RunArgs {
             plant_cpu: self.plant_cpu,
             fifo: self.fifo,
             mlock: self.mlock,
+            plot: self.plot,
         })
     }
 }

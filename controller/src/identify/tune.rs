@@ -118,6 +118,8 @@ fn check_scenario(setup: &LoopSetup, step: f64, duration: f64, cfg: &MadrpcConfi
         name: "identify-check".into(),
         description: "closed-loop check of an identified tuning against the fitted model".into(),
         time_unit: "s".into(),
+        y_unit: String::new(),
+        u_unit: String::new(),
         ts: setup.ts,
         duration,
         u_ss: setup.u_ss,

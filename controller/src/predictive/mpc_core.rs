@@ -56,6 +56,32 @@ pub(crate) struct SolverSettings {
     pub fallback_on_numerical_error: bool,
 }
 
+/// Solver outcomes the step paths do not show (counted over a run, reported in the audit):
+/// reduced-accuracy solutions and infeasibility certificates of clarabel, and numerical failures
+/// of the active set that clarabel re-solved.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct SolverCounts {
+    /// Solves accepted at reduced accuracy (`AlmostOptimal`).
+    pub almost_solved: u64,
+    /// Solves reported infeasible at reduced accuracy (`AlmostInfeasible`).
+    pub almost_infeasible: u64,
+    /// Numerical failures of the active set answered by its clarabel fallback.
+    pub numerical_rescues: u64,
+}
+
+impl SolverCounts {
+    fn count(&mut self, status: QpStatus, backend: &dyn QpBackend) {
+        match status {
+            QpStatus::AlmostOptimal => self.almost_solved += 1,
+            QpStatus::AlmostInfeasible => self.almost_infeasible += 1,
+            _ => {}
+        }
+        if backend.name() == "active_set" && backend.last_solver() == "clarabel" {
+            self.numerical_rescues += 1;
+        }
+    }
+}
+
 /// What one MPC step produced.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct CoreOutput {
@@ -88,6 +114,8 @@ pub(crate) struct MpcCore {
     warm_applied: Vec<f64>,
     pub u0_prev: f64,
     pub u_prev: f64,
+    /// Solver outcomes over the run so far.
+    pub counts: SolverCounts,
 }
 
 impl MpcCore {
@@ -118,6 +146,7 @@ impl MpcCore {
             warm_applied: vec![0.0; c],
             u0_prev,
             u_prev,
+            counts: SolverCounts::default(),
         })
     }
 
@@ -180,10 +209,32 @@ impl MpcCore {
         measured: bool,
         budget: QpBudget,
     ) -> CoreOutput {
+        self.step_with_output_offset(x, free_input_offset, 0.0, r, u_prev, ur, measured, budget)
+    }
+
+    /// [`MpcCore::step`] with an offset added to every predicted output, held over the horizon
+    /// (OF-MPC's output-disturbance model, docs/method.md §6). With `output_offset = 0` it is
+    /// exactly `step`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn step_with_output_offset(
+        &mut self,
+        x: &[f64],
+        free_input_offset: f64,
+        output_offset: f64,
+        r: f64,
+        u_prev: f64,
+        ur: f64,
+        measured: bool,
+        budget: QpBudget,
+    ) -> CoreOutput {
         let c = self.pred.c;
         let u_in = self.u0_prev + free_input_offset;
         free_response(&self.pred.p_mat, &self.pred.v, x, u_in, &mut self.y_free);
         free_response(&self.pred.pt, &self.pred.vt, x, u_in, &mut self.yt_free);
+        let has_output_offset = output_offset != 0.0;
+        if has_output_offset {
+            self.y_free.iter_mut().chain(self.yt_free.iter_mut()).for_each(|y| *y += output_offset);
+        }
 
         let mut iterations = 0;
         let mut cost = f64::NAN;
@@ -203,7 +254,8 @@ impl MpcCore {
                 u0_prev: self.u0_prev,
                 u_applied_prev: u_prev,
                 ur,
-                state: Some((x, u_in)),
+                // The (r, x, u_in) map of q knows no output offset: use the free response then.
+                state: if has_output_offset { None } else { Some((x, u_in)) },
             };
             let nom = &mut self.nominal;
             nom.qp.fill_vectors(&sv, &mut nom.q, &mut nom.b_ineq, &mut nom.b_eq);
@@ -218,9 +270,9 @@ impl MpcCore {
             // 4. Solve within the budget.
             let rep = nom.backend.solve(&nom.q, &nom.b_ineq, &nom.b_eq, warm, budget, &mut nom.z);
             iterations += rep.iterations;
-            let try_fallback =
-                rep.status == QpStatus::Infeasible || (rep.status == QpStatus::NumericalError && self.fallback_on_numerical_error);
-            path = if rep.status == QpStatus::Optimal {
+            self.counts.count(rep.status, nom.backend.as_ref());
+            let try_fallback = rep.status.is_infeasible() || (rep.status == QpStatus::NumericalError && self.fallback_on_numerical_error);
+            path = if rep.status.has_solution() {
                 self.du0.copy_from_slice(&nom.z[..c]);
                 cost = rep.objective + offset;
                 StepPath::Optimal
@@ -236,7 +288,8 @@ impl MpcCore {
                 };
                 let rep = fb.backend.solve(&fb.q, &fb.b_ineq, &fb.b_eq, warm, budget, &mut fb.z);
                 iterations += rep.iterations;
-                if rep.status == QpStatus::Optimal {
+                self.counts.count(rep.status, fb.backend.as_ref());
+                if rep.status.has_solution() {
                     self.du0.copy_from_slice(&fb.z[..c]);
                     cost = rep.objective + offset;
                     StepPath::SlackFallback

@@ -5,6 +5,7 @@ use madrpc::identify::{Fit, Record};
 use shared_types::Scenario;
 use std::path::Path;
 
+/// Draw the measured response, the fitted models and the input into `path` (PNG and SVG).
 pub fn draw(path: &Path, sc: &Scenario, rec: &Record, fit: &Fit) -> Result<(), Box<dyn std::error::Error>> {
     let ts = rec.ts;
     let t = |k: usize| k as f64 * ts;
@@ -30,10 +31,20 @@ pub fn draw(path: &Path, sc: &Scenario, rec: &Record, fit: &Fit) -> Result<(), B
         path,
         &format!("{}: open-loop test and fit", sc.name),
         &[
-            Panel { x_label: format!("t [{}]", sc.time_unit), y_label: "y".into(), lines: top },
-            Panel { x_label: format!("t [{}]", sc.time_unit), y_label: "u".into(), lines: input },
+            Panel::new(format!("t [{}]", sc.time_unit), axis("y", &sc.y_unit), top),
+            Panel::new(format!("t [{}]", sc.time_unit), axis("u", &sc.u_unit), input),
         ],
         1000,
         380,
-    )
+    )?;
+    Ok(())
+}
+
+/// `y [unit]`, or `y` without a unit.
+fn axis(name: &str, unit: &str) -> String {
+    if unit.is_empty() {
+        name.to_owned()
+    } else {
+        format!("{name} [{unit}]")
+    }
 }

@@ -180,6 +180,7 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
                 plant_cpu: None,
                 fifo: None,
                 mlock: false,
+                plot: false,
             };
             let mut build = |_: &shared_types::PlantHello| -> Box<dyn Controller> { Box::new(Experiment::new(exp_cfg)) };
             let s = runtime::run_with(
@@ -278,6 +279,7 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
             plant_cpu: None,
             fifo: None,
             mlock: false,
+            plot: false,
         };
         let s = runtime::run(&run_opts)?;
         measured = Some(s.metrics);
