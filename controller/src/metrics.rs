@@ -182,7 +182,7 @@ fn total_variation(trace: &Trace, u_ss: f64, range: std::ops::Range<usize>) -> f
 /// let m = compute_metrics(&scenario, "example", &Trace { rows: rows.collect() });
 ///
 /// let Segment::Servo { t_start, t_end, t98, os_pct, tv, .. } = m.segments[0] else { unreachable!() };
-/// assert_eq!((t_start, t_end), (2.0, 6.0));
+/// assert_eq!((t_start, t_end), (2.0, 5.0)); // the segment ends at the last sample's time
 /// assert_eq!(t98, Some(2.0)); // inside ±0.02 from k = 4 on
 /// assert!((os_pct - 10.0).abs() < 1e-9); // y = 1.1 on a unit step
 /// assert_eq!(tv, 3.0); // |2 - 0| + |1 - 2|

@@ -109,6 +109,9 @@ fn the_control_step_allocates_nothing() {
 
 #[test]
 fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
+    // Real iceoryx2 services: serialised with the other real-process tests, whose nodes coming
+    // and going make iceoryx2 update its connections (and allocate) inside our counted window.
+    let _s = shared_types::testing::process_test_lock();
     let s = madrpc_cli::loops::builtin(SCENARIO).unwrap();
     let name = LoopName::new(&format!("alloc-{}-{}", std::process::id(), mono_ns() % 1_000_000)).unwrap();
     let n = s.n_samples() as u64;
