@@ -15,28 +15,15 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn madrpc_exe() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_madrpc"))
-}
-
-fn plant_exe() -> PathBuf {
-    let p = madrpc_exe().with_file_name("plant-process");
-    assert!(p.is_file(), "{} is missing: build it with `cargo build -p plant-process` (`cargo test --workspace` does)", p.display());
-    p
-}
+mod common;
+use common::{json, madrpc_exe, plant_exe};
 
 fn tmpdir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("madrpc-hostile-{tag}-{}-{}", std::process::id(), mono_ns()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::tmpdir("hostile", tag)
 }
 
 fn loop_name(tag: &str) -> String {
-    format!("thost-{tag}-{}-{}", std::process::id(), mono_ns() % 1_000_000_000)
-}
-
-fn json(path: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
+    common::loop_name("thost", tag)
 }
 
 fn madrpc_run(args: &[&str], out: &Path) -> Child {

@@ -17,34 +17,21 @@ use std::time::{Duration, Instant};
 
 use shared_types::testing::process_test_lock as serial;
 
-fn madrpc_exe() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_madrpc"))
-}
-
-fn plant_exe() -> PathBuf {
-    let p = madrpc_exe().with_file_name("plant-process");
-    assert!(p.is_file(), "{} is missing: build it with `cargo build -p plant-process` (`cargo test --workspace` does)", p.display());
-    p
-}
+mod common;
+use common::{json, madrpc_exe, plant_exe};
 
 fn tmpdir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("madrpc-2p-{tag}-{}-{}", std::process::id(), mono_ns()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::tmpdir("2p", tag)
 }
 
 fn loop_name(tag: &str) -> String {
-    format!("t2p-{tag}-{}-{}", std::process::id(), mono_ns() % 1_000_000_000)
+    common::loop_name("t2p", tag)
 }
 
 fn madrpc(args: &[&str], out: &Path) -> Command {
     let mut c = Command::new(madrpc_exe());
     c.arg("run").args(args).arg("--out").arg(out).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
     c
-}
-
-fn json(path: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
 }
 
 /// Rows of a trace.csv as (header, rows of fields).
