@@ -163,25 +163,7 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
                 y_max.map_or("+inf".into(), |v| v.to_string()),
                 scenario.time_unit
             );
-            let run_opts = RunOptions {
-                scenario_arg: file.display().to_string(),
-                controller: ControllerKind::Madrpc,
-                mode: opts.mode,
-                ts_wall: opts.ts_wall,
-                wait: opts.wait,
-                out: opts.out.join("experiment"),
-                external_plant: opts.external_plant,
-                loop_name: opts.loop_name.clone(),
-                settings: Default::default(),
-                connect_timeout: opts.connect_timeout,
-                max_restarts: 0,
-                plant_args: Vec::new(),
-                cpu: None,
-                plant_cpu: None,
-                fifo: None,
-                mlock: false,
-                plot: false,
-            };
+            let run_opts = run_options(opts, &file, "experiment");
             let mut build = |_: &shared_types::PlantHello| -> Box<dyn Controller> { Box::new(Experiment::new(exp_cfg)) };
             let s = runtime::run_with(
                 &run_opts,
@@ -262,25 +244,7 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
         if opts.external_plant {
             eprintln!("identify: closed-loop check with {}: start the plant again on loop `{}`", tuned_path.display(), opts.loop_name);
         }
-        let run_opts = RunOptions {
-            scenario_arg: tuned_path.display().to_string(),
-            controller: ControllerKind::Madrpc,
-            mode: opts.mode,
-            ts_wall: opts.ts_wall,
-            wait: opts.wait,
-            out: opts.out.join("verify"),
-            external_plant: opts.external_plant,
-            loop_name: opts.loop_name.clone(),
-            settings: Default::default(),
-            connect_timeout: opts.connect_timeout,
-            max_restarts: 0,
-            plant_args: Vec::new(),
-            cpu: None,
-            plant_cpu: None,
-            fifo: None,
-            mlock: false,
-            plot: false,
-        };
+        let run_opts = run_options(opts, &tuned_path, "verify");
         let s = runtime::run(&run_opts)?;
         measured = Some(s.metrics);
     }
@@ -373,4 +337,28 @@ pub fn main(opts: IdentifyOptions) -> Result<(), DynError> {
     }
     println!("wrote {}/{{tuned.toml, identification.json, identification.png}}", s.out.display());
     Ok(())
+}
+
+/// The `madrpc run` options of an identification run (the experiment, the closed-loop check):
+/// the command's loop, mode and timing, no real-time set-up, no restarts.
+fn run_options(opts: &IdentifyOptions, loop_file: &std::path::Path, sub: &str) -> RunOptions {
+    RunOptions {
+        scenario_arg: loop_file.display().to_string(),
+        controller: ControllerKind::Madrpc,
+        mode: opts.mode,
+        ts_wall: opts.ts_wall,
+        wait: opts.wait,
+        out: opts.out.join(sub),
+        external_plant: opts.external_plant,
+        loop_name: opts.loop_name.clone(),
+        settings: Default::default(),
+        connect_timeout: opts.connect_timeout,
+        max_restarts: 0,
+        plant_args: Vec::new(),
+        cpu: None,
+        plant_cpu: None,
+        fifo: None,
+        mlock: false,
+        plot: false,
+    }
 }
