@@ -59,23 +59,7 @@ pub fn discretise_poles_tustin(s: &[Complex<f64>], ts: f64) -> Vec<Complex<f64>>
 /// whose error matrix `A - L C` has the characteristic polynomial `desired`: Ackermann's formula
 /// `L = phi(A) O^{-1} e_n` with `O = [C; C A; ..; C A^{n-1}]`. `None` if `O` is singular.
 pub fn ackermann_prediction(a: &DMatrix<f64>, c: &DVector<f64>, desired: &[f64]) -> Option<DVector<f64>> {
-    let n = a.nrows();
-    assert_eq!(desired.len(), n + 1);
-    let mut obs = DMatrix::zeros(n, n);
-    let mut row = c.clone();
-    for i in 0..n {
-        obs.set_row(i, &row.transpose());
-        row = a.transpose() * row;
-    }
-    let mut phi = DMatrix::<f64>::identity(n, n) * desired[0];
-    for &coef in &desired[1..] {
-        phi = &phi * a + DMatrix::<f64>::identity(n, n) * coef;
-    }
-    let mut en = DVector::zeros(n);
-    en[n - 1] = 1.0;
-    let w = obs.lu().solve(&en)?;
-    let l = phi * w;
-    l.iter().all(|v| v.is_finite()).then_some(l)
+    ackermann(a, c.clone(), desired)
 }
 
 /// Gain `L` of the current observer `x_k = xp + L (y_k - C xp)`, `xp = A x_{k-1} + B u_{k-1}`,
@@ -84,10 +68,17 @@ pub fn ackermann_prediction(a: &DMatrix<f64>, c: &DVector<f64>, desired: &[f64])
 /// `L = phi(A) O^{-1} e_n` with `O = [C A; C A^2; ..; C A^n]`. `None` if `O` is singular
 /// (the augmented model is not observable).
 pub fn ackermann_current(a: &DMatrix<f64>, c: &DVector<f64>, desired: &[f64]) -> Option<DVector<f64>> {
+    ackermann(a, a.transpose() * c, desired)
+}
+
+/// Ackermann's formula `L = phi(A) O^{-1} e_n` with the observability rows
+/// `O = [r; r A; ..; r A^{n-1}]` starting from `first_row'` (`C` for the prediction observer,
+/// `C A` for the current one).
+fn ackermann(a: &DMatrix<f64>, first_row: DVector<f64>, desired: &[f64]) -> Option<DVector<f64>> {
     let n = a.nrows();
     assert_eq!(desired.len(), n + 1);
     let mut obs = DMatrix::zeros(n, n);
-    let mut row = a.transpose() * c; // (C A)'
+    let mut row = first_row;
     for i in 0..n {
         obs.set_row(i, &row.transpose());
         row = a.transpose() * row;
