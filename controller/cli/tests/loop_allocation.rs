@@ -13,37 +13,69 @@ use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 struct Counting;
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-static FREES: AtomicU64 = AtomicU64::new(0);
-static MAX_SIZE: AtomicU64 = AtomicU64::new(0);
-thread_local! { static WATCH: Cell<bool> = const { Cell::new(false) }; }
+/// Per-thread counts (the two tests of this file run in parallel).
+#[derive(Clone, Copy, Default)]
+struct Counts {
+    allocs: u64,
+    frees: u64,
+    max_size: u64,
+}
+thread_local! { static COUNTS: Cell<Counts> = const { Cell::new(Counts { allocs: 0, frees: 0, max_size: 0 }) }; }
+
+fn count(f: impl FnOnce(&mut Counts)) {
+    let _ = COUNTS.try_with(|c| {
+        let mut v = c.get();
+        f(&mut v);
+        c.set(v);
+    });
+}
+/// What the allocator counts on this thread.
+#[derive(Clone, Copy, PartialEq)]
+enum Watch {
+    Off,
+    /// Every allocation.
+    Always,
+    /// Only while [`ARMED`] is set.
+    WhileArmed,
+}
+thread_local! { static WATCH: Cell<Watch> = const { Cell::new(Watch::Off) }; }
 /// Set by the plant thread while the loop is in its steady state (after the first samples, in
-/// which iceoryx2 connects the new publisher's port; before the end of the run).
-static ARMED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+/// which iceoryx2 connects the new publisher's port; before the end of the run). Off until the
+/// plant arms it: the session may start receiving (and connect) before the plant has seen the
+/// controller's hello.
+static ARMED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 static SENDS: AtomicU64 = AtomicU64::new(0);
 
 fn counting() -> bool {
-    ARMED.load(Ordering::Relaxed) && WATCH.try_with(|w| w.get()).unwrap_or(false)
+    match WATCH.try_with(|w| w.get()).unwrap_or(Watch::Off) {
+        Watch::Off => false,
+        Watch::Always => true,
+        Watch::WhileArmed => ARMED.load(Ordering::Relaxed),
+    }
 }
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
         if counting() {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-            MAX_SIZE.fetch_max(l.size() as u64, Ordering::Relaxed);
+            count(|c| {
+                c.allocs += 1;
+                c.max_size = c.max_size.max(l.size() as u64);
+            });
         }
         unsafe { System.alloc(l) }
     }
     unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
         if counting() {
-            FREES.fetch_add(1, Ordering::Relaxed);
+            count(|c| c.frees += 1);
         }
         unsafe { System.dealloc(p, l) }
     }
     unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
         if counting() {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-            MAX_SIZE.fetch_max(n as u64, Ordering::Relaxed);
+            count(|c| {
+                c.allocs += 1;
+                c.max_size = c.max_size.max(n as u64);
+            });
         }
         unsafe { System.realloc(p, l, n) }
     }
@@ -63,14 +95,14 @@ use shared_types::{
     encode_name, measurement_flags, ControllerHello, Header, LoopName, Measurement, MessageKind, Mode, PlantHello, WaitStrategy,
 };
 
-fn watch<R>(f: impl FnOnce() -> R) -> (R, u64, u64, u64) {
-    ALLOCS.store(0, Ordering::SeqCst);
-    FREES.store(0, Ordering::SeqCst);
-    MAX_SIZE.store(0, Ordering::SeqCst);
-    WATCH.with(|w| w.set(true));
+/// Count the allocations of this thread (only) while `f` runs.
+fn watch<R>(mode: Watch, f: impl FnOnce() -> R) -> (R, u64, u64, u64) {
+    COUNTS.with(|c| c.set(Counts::default()));
+    WATCH.with(|w| w.set(mode));
     let r = f();
-    WATCH.with(|w| w.set(false));
-    (r, ALLOCS.load(Ordering::SeqCst), FREES.load(Ordering::SeqCst), MAX_SIZE.load(Ordering::SeqCst))
+    WATCH.with(|w| w.set(Watch::Off));
+    let c = COUNTS.with(|c| c.get());
+    (r, c.allocs, c.frees, c.max_size)
 }
 
 /// The scenario the loop runs (default backend: the dense active set).
@@ -97,7 +129,7 @@ fn the_control_step_allocates_nothing() {
     for k in 0..20 {
         step(k, &mut c, &mut plant, &mut u);
     }
-    let (_, allocs, _, _) = watch(|| {
+    let (_, allocs, _, _) = watch(Watch::Always, || {
         for k in 20..s.n_samples() {
             step(k, &mut c, &mut plant, &mut u);
         }
@@ -150,7 +182,6 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
         }
         let mut u = scen.u_ss;
         const STEADY: std::ops::Range<u64> = 20..280;
-        ARMED.store(false, Ordering::SeqCst);
         for k in 0..=n {
             // Arm the count for the answers to samples STEADY (the plant waits for each answer,
             // so the controller is idle when the flag flips).
@@ -211,11 +242,10 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
         late_answers: &mut late,
         plant_alive: &mut alive,
     };
-    let (end, allocs, frees, max_size) = watch(|| session.run().unwrap());
+    let (end, allocs, frees, max_size) = watch(Watch::WhileArmed, || session.run().unwrap());
     plant_thread.join().unwrap();
     assert_eq!(end, SessionEnd::Completed);
     assert_eq!(trace.rows.len() as u64, n);
-    ARMED.store(true, Ordering::SeqCst);
     let sends = SENDS.load(Ordering::SeqCst);
     eprintln!("session loop, steady state: {allocs} allocations, {frees} frees, largest {max_size} bytes, over {sends} samples");
     assert!(allocs <= sends, "{allocs} allocations over {sends} samples: more than iceoryx2's one block per send");
