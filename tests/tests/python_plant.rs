@@ -256,10 +256,12 @@ fn python_plant_realtime_watchdog_ramps_to_the_safe_input_at_the_rate_limit() {
         &py,
         sc.to_str().unwrap(),
         &name,
-        &["--mode", "realtime", "--ts-wall", "20ms", "--watchdog-misses", "3", "--safe-input", "-1.0"],
+        // 50 ms per sample: a loaded 2-core machine (a build beside the test) can delay a Python
+        // process by tens of ms, and this test needs every answer before 15 to be on time.
+        &["--mode", "realtime", "--ts-wall", "50ms", "--watchdog-misses", "3", "--safe-input", "-1.0"],
     );
     let mut c = TestController::connect(&name, WaitStrategy::Event);
-    assert_eq!(c.hello.ts_wall_ns, 20_000_000);
+    assert_eq!(c.hello.ts_wall_ns, 50_000_000);
     assert_eq!(c.hello.mode, 1);
     assert_eq!(c.hello.safe_input, -1.0);
     c.say_hello(|_| {});
