@@ -92,6 +92,9 @@ pub struct ServiceNames {
     /// `madrpc/<loop>/actuation_event` — event service, notified by the controller after every
     /// controller hello and actuation.
     pub actuation_event: String,
+    /// `madrpc/<loop>/command` — request-response, [`crate::CommandRequest`] → [`crate::CommandReply`]:
+    /// live commands to the controller (docs/protocol.md §11).
+    pub command: String,
 }
 
 impl ServiceNames {
@@ -104,6 +107,7 @@ impl ServiceNames {
             actuation: p("actuation"),
             measurement_event: p("measurement_event"),
             actuation_event: p("actuation_event"),
+            command: p("command"),
         }
     }
 }
@@ -128,5 +132,6 @@ mod tests {
         assert_eq!(n.controller_hello, "madrpc/gf/controller_hello");
         assert_eq!(n.measurement_event, "madrpc/gf/measurement_event");
         assert_eq!(n.actuation_event, "madrpc/gf/actuation_event");
+        assert_eq!(n.command, "madrpc/gf/command");
     }
 }

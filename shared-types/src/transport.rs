@@ -750,3 +750,133 @@ impl ControllerPorts {
         Ok(ControllerPorts { plant_hello, measurement, actuation, controller_hello, names, node })
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// Live commands: the request-response service `madrpc/<loop>/command` (docs/protocol.md §11)
+// ---------------------------------------------------------------------------------------------
+
+use crate::wire::{CommandReply, CommandRequest};
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::port::client::Client;
+use iceoryx2::port::server::Server;
+use iceoryx2::service::port_factory::request_response as rr_factory;
+
+/// Quality of service of the command service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CommandQos {
+    /// One controller answers a loop's commands.
+    pub max_servers: usize,
+    pub max_clients: usize,
+    pub max_nodes: usize,
+    /// Requests one client may have in flight (a client sends one and waits).
+    pub max_active_requests_per_client: usize,
+    pub max_response_buffer_size: usize,
+    pub max_loaned_requests: usize,
+}
+
+/// The controller creates the command service with these values; clients open it as it is.
+pub const COMMAND_QOS: CommandQos = CommandQos {
+    max_servers: 1,
+    max_clients: 8,
+    max_nodes: 16,
+    max_active_requests_per_client: 2,
+    max_response_buffer_size: 2,
+    max_loaned_requests: 2,
+};
+
+/// A received command, to be answered with [`reply`] (at once, or later: a tune is answered when
+/// the new controller is in place).
+pub type ActiveCommand = ActiveRequest<Ipc, CommandRequest, (), CommandReply, ()>;
+
+/// Answer `request` (one reply per request; the client stops waiting after it).
+pub fn reply(request: &ActiveCommand, reply: &CommandReply) -> Result<(), TransportError> {
+    request.send_copy(*reply).map_err(|e| terr("reply on", "command", e, ""))
+}
+
+/// The controller's end of `madrpc/<loop>/command`.
+pub struct CommandServer {
+    server: Server<Ipc, CommandRequest, (), CommandReply, ()>,
+    _service: rr_factory::PortFactory<Ipc, CommandRequest, (), CommandReply, ()>,
+    name: String,
+}
+
+impl CommandServer {
+    /// Create (or open) the service with [`COMMAND_QOS`] and its one server. A second controller
+    /// on the loop is refused here (`max_servers = 1`).
+    pub fn open(node: &Node<Ipc>, name: &str) -> Result<CommandServer, TransportError> {
+        let sname = service_name(name)?;
+        let q = COMMAND_QOS;
+        let mut attempt = 0;
+        let service = loop {
+            let r = node
+                .service_builder(&sname)
+                .request_response::<CommandRequest, CommandReply>()
+                .max_servers(q.max_servers)
+                .max_clients(q.max_clients)
+                .max_nodes(q.max_nodes)
+                .max_active_requests_per_client(q.max_active_requests_per_client)
+                .max_response_buffer_size(q.max_response_buffer_size)
+                .max_loaned_requests(q.max_loaned_requests)
+                .open_or_create();
+            match r {
+                Ok(f) => break f,
+                Err(_) if attempt < OPEN_RETRIES => {
+                    attempt += 1;
+                    std::thread::sleep(OPEN_RETRY_PAUSE);
+                }
+                Err(e) => return Err(terr("open or create request-response service", name, e, "")),
+            }
+        };
+        let server = service
+            .server_builder()
+            .create()
+            .map_err(|e| terr("create the command server of", name, e, "another controller serves this loop's commands"))?;
+        Ok(CommandServer { server, _service: service, name: name.to_owned() })
+    }
+
+    /// Take the oldest pending request, if any (non-blocking).
+    #[inline]
+    pub fn try_receive(&self) -> Result<Option<ActiveCommand>, TransportError> {
+        match self.server.receive() {
+            Ok(r) => Ok(r),
+            Err(e) => Err(terr("receive on", &self.name, e, "")),
+        }
+    }
+}
+
+/// A client of `madrpc/<loop>/command` (`madrpc ctl`).
+pub struct CommandClient {
+    client: Client<Ipc, CommandRequest, (), CommandReply, ()>,
+    _service: rr_factory::PortFactory<Ipc, CommandRequest, (), CommandReply, ()>,
+}
+
+impl CommandClient {
+    /// Open the existing service (the controller creates it; nothing is created here).
+    pub fn open(node: &Node<Ipc>, name: &str) -> Result<CommandClient, TransportError> {
+        let sname = service_name(name)?;
+        let service = node
+            .service_builder(&sname)
+            .request_response::<CommandRequest, CommandReply>()
+            .open()
+            .map_err(|e| terr("open request-response service", name, e, "no controller runs this loop (start `madrpc run --loop …`)"))?;
+        let client = service.client_builder().create().map_err(|e| terr("create a command client of", name, e, ""))?;
+        Ok(CommandClient { client, _service: service })
+    }
+
+    /// Send `request` and wait for its reply until `deadline_ns` (polled every 1 ms, ends early on
+    /// SIGINT/SIGTERM): `None` when no reply came.
+    pub fn request(&self, request: &CommandRequest, deadline_ns: u64) -> Result<Option<CommandReply>, TransportError> {
+        let pending = self.client.send_copy(*request).map_err(|e| terr("send a request on", "command", e, ""))?;
+        loop {
+            match pending.receive() {
+                Ok(Some(r)) => return Ok(Some(*r.payload())),
+                Ok(None) => {}
+                Err(e) => return Err(terr("receive a reply on", "command", e, "")),
+            }
+            if mono_ns() >= deadline_ns || crate::signal::termination_requested().is_some() {
+                return Ok(None);
+            }
+            std::thread::sleep(HANDSHAKE_POLL);
+        }
+    }
+}

@@ -894,3 +894,474 @@ mod tests {
         assert_eq!(PROTOCOL_MAGIC, 0x5052_444d);
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// The command protocol of a running loop (docs/protocol.md §11): request-response on
+// `madrpc/<loop>/command`, a fingerprint of its own so the sample protocol's is unchanged.
+// ---------------------------------------------------------------------------------------------
+
+/// [`Header::kind`] of a [`CommandRequest`].
+pub const KIND_COMMAND_REQUEST: u16 = 5;
+/// [`Header::kind`] of a [`CommandReply`].
+pub const KIND_COMMAND_REPLY: u16 = 6;
+/// Number of `f64` arguments of a [`CommandRequest`].
+pub const COMMAND_ARGS: usize = 6;
+/// Length of the NUL-padded UTF-8 reason / message of a [`CommandReply`].
+pub const COMMAND_MESSAGE_LEN: usize = 128;
+/// [`CommandReply::applied_k`] of a command that took no effect (refused, or `status`).
+pub const NOT_APPLIED: u64 = u64::MAX;
+
+/// What a [`CommandRequest`] asks for ([`CommandRequest::command`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum CommandKind {
+    /// The loop's state; changes nothing.
+    Status = 1,
+    /// `args[0]` = new reference `R`; `args[1]` (optional) = ramp rate, output units per time unit.
+    Setpoint = 2,
+    /// `args[0..4]` = `u_min, u_max, du_min, du_max` (each optional), inside the plant's hard limits.
+    Limits = 3,
+    /// `args[0..5]` = `wo, gamma, lambda, p, c` (each optional), the start-up rules apply.
+    Tune = 4,
+    /// Apply the last input from the next sample on; the observer keeps running.
+    Hold = 5,
+    /// End a hold: the controller decides again, from the held input.
+    Resume = 6,
+    /// End the run after the current sample (as SIGTERM).
+    Stop = 7,
+}
+
+impl CommandKind {
+    pub const ALL: [CommandKind; 7] = [
+        CommandKind::Status,
+        CommandKind::Setpoint,
+        CommandKind::Limits,
+        CommandKind::Tune,
+        CommandKind::Hold,
+        CommandKind::Resume,
+        CommandKind::Stop,
+    ];
+    pub const fn from_u32(v: u32) -> Option<CommandKind> {
+        match v {
+            1 => Some(CommandKind::Status),
+            2 => Some(CommandKind::Setpoint),
+            3 => Some(CommandKind::Limits),
+            4 => Some(CommandKind::Tune),
+            5 => Some(CommandKind::Hold),
+            6 => Some(CommandKind::Resume),
+            7 => Some(CommandKind::Stop),
+            _ => None,
+        }
+    }
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            CommandKind::Status => "status",
+            CommandKind::Setpoint => "setpoint",
+            CommandKind::Limits => "limits",
+            CommandKind::Tune => "tune",
+            CommandKind::Hold => "hold",
+            CommandKind::Resume => "resume",
+            CommandKind::Stop => "stop",
+        }
+    }
+    /// The argument names, by index (`present` bit `i` = `args[i]` given).
+    pub const fn arg_names(self) -> &'static [&'static str] {
+        match self {
+            CommandKind::Setpoint => &["r", "ramp"],
+            CommandKind::Limits => &["u_min", "u_max", "du_min", "du_max"],
+            CommandKind::Tune => &["wo", "gamma", "lambda", "p", "c"],
+            _ => &[],
+        }
+    }
+    /// Arguments that must be present.
+    pub const fn required_mask(self) -> u32 {
+        match self {
+            CommandKind::Setpoint => 1,
+            _ => 0,
+        }
+    }
+}
+
+/// Whether a [`CommandReply`] reports an accepted or a refused command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum ReplyStatus {
+    Accepted = 0,
+    Refused = 1,
+}
+
+/// Why a command was refused ([`CommandReply::code`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum RefusalCode {
+    /// Not refused.
+    None = 0,
+    /// Not a well-formed request of this protocol: magic, version, fingerprint, kind, unknown
+    /// command, reserved bits or argument slots set, a missing or non-finite argument.
+    Malformed = 1,
+    /// Well-formed, but an argument breaks a rule (a limit outside the plant's hard limits, a
+    /// tuning the start-up rules refuse, a negative ramp, …).
+    Forbidden = 2,
+    /// Another tune or limits command is still being built.
+    Busy = 3,
+    /// The running controller cannot do it (a tune of a controller other than MADRPC).
+    Unsupported = 4,
+    /// Too many requests arrived in one sample: dropped unanswered, counted (never replied with this
+    /// code; listed for completeness).
+    Overload = 5,
+}
+
+impl RefusalCode {
+    pub const fn from_u32(v: u32) -> Option<RefusalCode> {
+        match v {
+            0 => Some(RefusalCode::None),
+            1 => Some(RefusalCode::Malformed),
+            2 => Some(RefusalCode::Forbidden),
+            3 => Some(RefusalCode::Busy),
+            4 => Some(RefusalCode::Unsupported),
+            5 => Some(RefusalCode::Overload),
+            _ => None,
+        }
+    }
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            RefusalCode::None => "none",
+            RefusalCode::Malformed => "malformed",
+            RefusalCode::Forbidden => "forbidden",
+            RefusalCode::Busy => "busy",
+            RefusalCode::Unsupported => "unsupported",
+            RefusalCode::Overload => "overload",
+        }
+    }
+}
+
+/// Bits of [`CommandReply::state`].
+pub mod reply_state {
+    /// The loop holds its input (`hold`).
+    pub const HELD: u32 = 1 << 0;
+    /// The reference is ramping towards a commanded setpoint.
+    pub const RAMPING: u32 = 1 << 1;
+    /// A tune or limits command is being built.
+    pub const REBUILDING: u32 = 1 << 2;
+    /// The loop stops after this sample.
+    pub const STOPPING: u32 = 1 << 3;
+    /// The reference is the commanded one, not the loop file's schedule.
+    pub const SETPOINT_OVERRIDDEN: u32 = 1 << 4;
+    pub const ALL: u32 = (1 << 5) - 1;
+}
+
+/// Client → controller, one per command (96 bytes).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("madrpc::CommandRequest::v1")]
+#[repr(C)]
+pub struct CommandRequest {
+    /// `kind = 5`, `fingerprint` = [`COMMAND_FINGERPRINT`], `session` = 0 (any run) or the run's,
+    /// `seq` = the client's own request id (echoed), `stamp_ns` = client's send time.
+    pub header: Header,
+    /// [`CommandKind`].
+    pub command: u32,
+    /// Bit `i` set: `args[i]` is given. Other bits must be 0.
+    pub present: u32,
+    /// The arguments ([`CommandKind::arg_names`]); slots not given must be 0.
+    pub args: [f64; COMMAND_ARGS],
+}
+
+/// Controller → client, one per request answered (360 bytes).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("madrpc::CommandReply::v1")]
+#[repr(C)]
+pub struct CommandReply {
+    /// `kind = 6`, `fingerprint` = [`COMMAND_FINGERPRINT`], `session` = the run's, `seq` = the
+    /// request's `seq`, `stamp_ns` = controller's send time.
+    pub header: Header,
+    /// [`ReplyStatus`].
+    pub status: u32,
+    /// [`RefusalCode`] (0 when accepted).
+    pub code: u32,
+    /// The sample `k` from which the command is in effect (its first affected step), or
+    /// [`NOT_APPLIED`].
+    pub applied_k: u64,
+    /// The last sample answered (`NOT_APPLIED` before the first).
+    pub k: u64,
+    /// Output, reference and applied input of sample `k`.
+    pub y: f64,
+    pub r: f64,
+    pub u: f64,
+    /// [`reply_state`] bits.
+    pub state: u32,
+    /// 0.
+    pub _reserved0: u32,
+    /// Steps per `StepPath` discriminant ([`STEP_PATH_NAMES`]) of this session so far.
+    pub paths: [u64; 7],
+    /// Answer latency (measurement publish to actuation sent) over the interval since the
+    /// previous `status`: p50, p99, p99.9, max, ns.
+    pub latency_ns: [u64; 4],
+    /// Fault counters of the run: received, handled, rejected (NaN/Inf/implausible/bad header),
+    /// lost samples, time-outs, commands refused.
+    pub faults: [u64; 6],
+    /// The reason of a refusal, or what was done, UTF-8, NUL-padded.
+    pub message: [u8; COMMAND_MESSAGE_LEN],
+}
+
+pub const COMMAND_REQUEST_LAYOUT: StructLayout = layout!(CommandRequest, "madrpc::CommandRequest::v1", {
+    header: Header, command: u32, present: u32, args: [f64; 6],
+});
+
+pub const COMMAND_REPLY_LAYOUT: StructLayout = layout!(CommandReply, "madrpc::CommandReply::v1", {
+    header: Header, status: u32, code: u32, applied_k: u64, k: u64, y: f64, r: f64, u: f64,
+    state: u32, _reserved0: u32, paths: [u64; 7], latency_ns: [u64; 4], faults: [u64; 6],
+    message: [u8; 128],
+});
+
+/// The structs of the command protocol, in the order they enter [`COMMAND_FINGERPRINT`].
+pub const COMMAND_LAYOUTS: [StructLayout; 3] = [HEADER_LAYOUT, COMMAND_REQUEST_LAYOUT, COMMAND_REPLY_LAYOUT];
+
+/// Layout fingerprint of the command protocol (same canonical form and hash as
+/// [`LAYOUT_FINGERPRINT`], over [`COMMAND_LAYOUTS`]); carried in every command header.
+pub const COMMAND_FINGERPRINT: u64 = fingerprint_of(&COMMAND_LAYOUTS);
+
+/// The canonical text [`COMMAND_FINGERPRINT`] hashes.
+pub fn command_canonical_description() -> String {
+    use core::fmt::Write;
+    let mut out = String::new();
+    for l in &COMMAND_LAYOUTS {
+        let _ = writeln!(out, "struct {} size={} align={}", l.type_name, l.size, l.align);
+        for f in l.fields {
+            let _ = writeln!(out, "  {}: {} @{} +{}", f.name, f.ty, f.offset, f.size);
+        }
+    }
+    out
+}
+
+const _: () = {
+    assert!(check_layout(&COMMAND_REQUEST_LAYOUT) && check_layout(&COMMAND_REPLY_LAYOUT));
+    assert!(size_of::<CommandRequest>() == 96 && align_of::<CommandRequest>() == 8);
+    assert!(offset_of!(CommandRequest, command) == 40);
+    assert!(offset_of!(CommandRequest, present) == 44);
+    assert!(offset_of!(CommandRequest, args) == 48);
+    assert!(size_of::<CommandReply>() == 360 && align_of::<CommandReply>() == 8);
+    assert!(offset_of!(CommandReply, status) == 40);
+    assert!(offset_of!(CommandReply, applied_k) == 48);
+    assert!(offset_of!(CommandReply, state) == 88);
+    assert!(offset_of!(CommandReply, paths) == 96);
+    assert!(offset_of!(CommandReply, latency_ns) == 152);
+    assert!(offset_of!(CommandReply, faults) == 184);
+    assert!(offset_of!(CommandReply, message) == 232);
+};
+
+/// Why a request is malformed: the field and the rule (allocation-free).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MalformedRequest {
+    pub field: &'static str,
+    pub rule: &'static str,
+}
+
+impl core::fmt::Display for MalformedRequest {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "malformed request: `{}` {}", self.field, self.rule)
+    }
+}
+
+impl CommandRequest {
+    /// A request of this build's command protocol.
+    pub fn new(command: CommandKind, seq: u64, stamp_ns: u64) -> CommandRequest {
+        let mut header = Header::new(MessageKind::PlantHello, 0, seq, stamp_ns);
+        header.kind = KIND_COMMAND_REQUEST;
+        header.fingerprint = COMMAND_FINGERPRINT;
+        CommandRequest { header, command: command as u32, present: 0, args: [0.0; COMMAND_ARGS] }
+    }
+
+    /// Give argument `i`.
+    pub fn with_arg(mut self, i: usize, v: f64) -> CommandRequest {
+        self.args[i] = v;
+        self.present |= 1 << i;
+        self
+    }
+
+    /// Argument `i`, if given.
+    pub fn arg(&self, i: usize) -> Option<f64> {
+        (i < COMMAND_ARGS && self.present & (1 << i) != 0).then(|| self.args[i])
+    }
+
+    /// Check the header (magic, version, [`COMMAND_FINGERPRINT`], kind), a known command, the
+    /// `present` bits (only the command's arguments, the required ones), zero slots for absent
+    /// arguments and finite given ones. Not the rules of the values (the controller knows them).
+    pub fn check(&self) -> Result<CommandKind, MalformedRequest> {
+        let bad = |field, rule| Err(MalformedRequest { field, rule });
+        if self.header.magic != PROTOCOL_MAGIC {
+            return bad("header.magic", "must be PROTOCOL_MAGIC 0x5052444d");
+        }
+        if self.header.version != PROTOCOL_VERSION {
+            return bad("header.version", "must be PROTOCOL_VERSION 1");
+        }
+        if self.header.fingerprint != COMMAND_FINGERPRINT {
+            return bad("header.fingerprint", "must be COMMAND_FINGERPRINT (another layout of the command structs)");
+        }
+        if self.header.kind != KIND_COMMAND_REQUEST {
+            return bad("header.kind", "must be 5 (CommandRequest)");
+        }
+        let Some(kind) = CommandKind::from_u32(self.command) else {
+            return bad("command", "unknown command (must be 1..=7)");
+        };
+        let allowed = (1u32 << kind.arg_names().len()) - 1;
+        if self.present & !allowed != 0 {
+            return bad("present", "names an argument this command does not take");
+        }
+        if self.present & kind.required_mask() != kind.required_mask() {
+            return bad("present", "a required argument is missing");
+        }
+        for (i, v) in self.args.iter().enumerate() {
+            let given = self.present & (1 << i) != 0;
+            if !given && v.to_bits() != 0 {
+                return bad("args", "a slot not given must be 0");
+            }
+            if given && !v.is_finite() {
+                return bad("args", "must be finite");
+            }
+        }
+        Ok(kind)
+    }
+}
+
+impl CommandReply {
+    /// An empty reply to `request_seq` of session `session`.
+    pub fn new(session: u64, request_seq: u64, stamp_ns: u64) -> CommandReply {
+        let mut header = Header::new(MessageKind::PlantHello, session, request_seq, stamp_ns);
+        header.kind = KIND_COMMAND_REPLY;
+        header.fingerprint = COMMAND_FINGERPRINT;
+        CommandReply {
+            header,
+            status: ReplyStatus::Accepted as u32,
+            code: RefusalCode::None as u32,
+            applied_k: NOT_APPLIED,
+            k: NOT_APPLIED,
+            y: f64::NAN,
+            r: f64::NAN,
+            u: f64::NAN,
+            state: 0,
+            _reserved0: 0,
+            paths: [0; 7],
+            latency_ns: [0; 4],
+            faults: [0; 6],
+            message: [0; COMMAND_MESSAGE_LEN],
+        }
+    }
+
+    /// Check the header of a reply (client side).
+    pub fn check(&self) -> Result<(), MalformedRequest> {
+        let bad = |field, rule| Err(MalformedRequest { field, rule });
+        if self.header.magic != PROTOCOL_MAGIC || self.header.version != PROTOCOL_VERSION {
+            return bad("header", "not a MADRPC v1 reply");
+        }
+        if self.header.fingerprint != COMMAND_FINGERPRINT {
+            return bad("header.fingerprint", "the controller was built with another command protocol");
+        }
+        if self.header.kind != KIND_COMMAND_REPLY {
+            return bad("header.kind", "must be 6 (CommandReply)");
+        }
+        if ReplyStatus::Accepted as u32 != self.status && ReplyStatus::Refused as u32 != self.status {
+            return bad("status", "must be 0 or 1");
+        }
+        Ok(())
+    }
+
+    pub fn message_text(&self) -> &str {
+        decode_name(&self.message).unwrap_or("<invalid utf-8>")
+    }
+}
+
+/// A fixed-capacity UTF-8 text buffer for [`CommandReply::message`]: `write!` into it without
+/// allocating; what does not fit is cut at a character boundary.
+pub struct MessageBuf {
+    pub bytes: [u8; COMMAND_MESSAGE_LEN],
+    pub len: usize,
+}
+
+impl Default for MessageBuf {
+    fn default() -> Self {
+        MessageBuf { bytes: [0; COMMAND_MESSAGE_LEN], len: 0 }
+    }
+}
+
+impl core::fmt::Write for MessageBuf {
+    fn write_str(&mut self, s: &str) -> core::fmt::Result {
+        let room = COMMAND_MESSAGE_LEN - self.len;
+        let mut end = s.len().min(room);
+        while !s.is_char_boundary(end) {
+            end -= 1;
+        }
+        self.bytes[self.len..self.len + end].copy_from_slice(&s.as_bytes()[..end]);
+        self.len += end;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod command_tests {
+    use super::*;
+    use core::fmt::Write;
+
+    #[test]
+    fn command_fingerprint_is_the_hash_of_its_description_and_documented() {
+        let text = command_canonical_description();
+        assert_eq!(fnv1a64(text.as_bytes()), COMMAND_FINGERPRINT);
+        assert_ne!(COMMAND_FINGERPRINT, LAYOUT_FINGERPRINT);
+        let doc = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/protocol.md")).expect("docs/protocol.md");
+        let want = format!("COMMAND_FINGERPRINT = {COMMAND_FINGERPRINT:#018x}");
+        assert!(doc.contains(&want), "docs/protocol.md must contain `{want}`");
+        assert!(doc.contains(&text), "docs/protocol.md: the command structs' canonical description differs:\n{text}");
+        for l in &COMMAND_LAYOUTS[1..] {
+            let line = format!("`{}` — size {}, align {}", l.type_name, l.size, l.align);
+            assert!(doc.contains(&line), "docs/protocol.md must contain `{line}`");
+            for f in l.fields {
+                let row = format!("| {} | `{}` | {} | {} |", f.offset, f.name, f.ty, f.size);
+                assert!(doc.contains(&row), "docs/protocol.md, {}: missing row `{row}`", l.type_name);
+            }
+        }
+        // SAFETY: type_name() has no preconditions.
+        unsafe {
+            assert_eq!(CommandRequest::type_name(), COMMAND_REQUEST_LAYOUT.type_name);
+            assert_eq!(CommandReply::type_name(), COMMAND_REPLY_LAYOUT.type_name);
+        }
+    }
+
+    #[test]
+    fn requests_are_checked_field_by_field() {
+        let ok = CommandRequest::new(CommandKind::Setpoint, 1, 0).with_arg(0, 20.0).with_arg(1, 5.0);
+        assert_eq!(ok.check(), Ok(CommandKind::Setpoint));
+        assert_eq!(ok.arg(1), Some(5.0));
+        let field = |r: CommandRequest| r.check().unwrap_err().field;
+        assert_eq!(field(CommandRequest { command: 99, ..ok }), "command");
+        let mut h = ok;
+        h.header.fingerprint = LAYOUT_FINGERPRINT;
+        assert_eq!(field(h), "header.fingerprint");
+        let mut h = ok;
+        h.header.magic = 1;
+        assert_eq!(field(h), "header.magic");
+        let mut h = ok;
+        h.header.kind = KIND_COMMAND_REPLY;
+        assert_eq!(field(h), "header.kind");
+        // setpoint without R; an argument tune does not take; a non-finite or a stray slot
+        assert_eq!(field(CommandRequest::new(CommandKind::Setpoint, 1, 0)), "present");
+        assert_eq!(field(CommandRequest::new(CommandKind::Hold, 1, 0).with_arg(0, 1.0)), "present");
+        assert_eq!(field(CommandRequest::new(CommandKind::Tune, 1, 0).with_arg(0, f64::NAN)), "args");
+        let mut stray = CommandRequest::new(CommandKind::Tune, 1, 0).with_arg(0, 10.0);
+        stray.args[3] = 1.0;
+        assert_eq!(field(stray), "args");
+        assert_eq!(CommandRequest::new(CommandKind::Tune, 1, 0).with_arg(4, 3.0).check(), Ok(CommandKind::Tune));
+    }
+
+    #[test]
+    fn message_buffer_truncates_at_char_boundaries() {
+        let mut m = MessageBuf::default();
+        for _ in 0..70 {
+            let _ = write!(m, "é");
+        }
+        assert_eq!(m.len, 128);
+        assert!(decode_name(&m.bytes).is_some());
+        let mut r = CommandReply::new(1, 2, 3);
+        r.message = m.bytes;
+        assert_eq!(r.message_text().chars().count(), 64);
+        assert_eq!(r.check(), Ok(()));
+    }
+}
