@@ -97,6 +97,18 @@ pub struct StepOutput {
     pub guard_clamped: bool,
 }
 
+/// What a controller hands to its successor for a bumpless swap between two samples (a re-tune
+/// or new limits of a running loop, docs/method.md §5b): the observer estimate and the input
+/// applied last. The successor continues the estimate and starts its plan from that input, so
+/// its first input is within the rate limit of it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HandOver {
+    /// Observer estimate `xh = [y, y', f]` after the last step.
+    pub xh: [f64; 3],
+    /// The input applied over the last interval.
+    pub u_prev: f64,
+}
+
 /// Where the time of the last step went (ns), for the latency histograms of `madrpc run`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct StepTiming {
@@ -155,6 +167,26 @@ pub trait Controller: Send {
     /// Solver outcomes the paths do not show, counted over the run (zero for the laws).
     fn solver_counts(&self) -> crate::predictive::mpc_core::SolverCounts {
         Default::default()
+    }
+    /// The state a successor needs for a bumpless swap ([`HandOver`]); `None` when the
+    /// controller does not support it (only MADRPC does).
+    fn hand_over(&self) -> Option<HandOver> {
+        None
+    }
+    /// Continue from a predecessor's [`HandOver`] (before this controller's first step); false
+    /// when not supported.
+    fn take_over(&mut self, state: &HandOver) -> bool {
+        let _ = state;
+        false
+    }
+    /// One step whose input is decided elsewhere (`hold` of a running loop): the observer is
+    /// updated as in [`Controller::step`], `u_hold` is applied, and the next step starts its plan
+    /// from it. The default steps and replaces the input (exact for MADRPC's override).
+    fn hold(&mut self, input: &StepInput, u_hold: f64) -> StepOutput {
+        let mut out = self.step(input);
+        out.u = u_hold;
+        out.path = StepPath::Hold;
+        out
     }
 }
 

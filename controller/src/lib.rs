@@ -58,6 +58,6 @@ pub mod sim;
 pub mod trace;
 
 pub use config::{ConfigError, LoopSetup, MadrpcConfig};
-pub use control::{Controller, StepInput, StepOutput, StepPath, StepTiming};
+pub use control::{Controller, HandOver, StepInput, StepOutput, StepPath, StepTiming};
 pub use factory::{build_controller, ControllerKind};
 pub use madrpc::Madrpc;

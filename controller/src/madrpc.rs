@@ -5,7 +5,7 @@
 //! [`mpc_core`](crate::predictive::mpc_core) shared with the OF-MPC comparison controller.
 
 use crate::config::{ConfigError, LoopSetup, MadrpcConfig};
-use crate::control::{Controller, StepInput, StepOutput, StepTiming};
+use crate::control::{Controller, HandOver, StepInput, StepOutput, StepPath, StepTiming};
 pub use crate::predictive::mpc_core::GUARD_TOLERANCE;
 use crate::predictive::mpc_core::{MpcCore, SolverSettings};
 use crate::predictive::{MpcQp, PredictionMatrices, TerminalSlack, Weights};
@@ -113,6 +113,40 @@ impl Controller for Madrpc {
         self.core.counts
     }
 
+    fn hand_over(&self) -> Option<HandOver> {
+        let x = self.rejector.eso().state();
+        Some(HandOver { xh: [x[0], x[1], x[2]], u_prev: self.core.u_prev })
+    }
+
+    /// docs/method.md §5b: the estimate continues (same modified plant: `tau`, `b0` are not
+    /// re-tuned), the plan restarts from the applied input.
+    fn take_over(&mut self, state: &HandOver) -> bool {
+        self.rejector.set_estimate(nalgebra::Vector3::new(state.xh[0], state.xh[1], state.xh[2]));
+        let ur = self.rejector.compensation();
+        self.core.rebase(state.u_prev, ur);
+        true
+    }
+
+    fn hold(&mut self, input: &StepInput, u_hold: f64) -> StepOutput {
+        let t_start = std::time::Instant::now();
+        let u_prev = self.core.applied_prev(input.u_applied_prev);
+        let xh = self.rejector.observe(input.y.filter(|v| v.is_finite()), u_prev);
+        let ur = self.rejector.compensation();
+        self.core.rebase(u_hold, ur);
+        self.timing = StepTiming { observer_ns: t_start.elapsed().as_nanos() as u64, qp_ns: 0 };
+        StepOutput {
+            u: u_hold,
+            u0: u_hold + ur,
+            xh: [xh[0], xh[1], xh[2]],
+            path: StepPath::Hold,
+            qp_iterations: 0,
+            cost: f64::NAN,
+            terminal: [f64::NAN; 2],
+            du0_first: 0.0,
+            guard_clamped: false,
+        }
+    }
+
     fn step(&mut self, input: &StepInput) -> StepOutput {
         let t_start = std::time::Instant::now();
         // The applied input echo must be usable; otherwise trust our own last output.
@@ -146,7 +180,6 @@ impl Controller for Madrpc {
 #[allow(clippy::needless_range_loop)]
 mod tests {
     use super::*;
-    use crate::control::StepPath;
     use crate::predictive::{ClarabelBackend, ClarabelSettings, QpBackend, QpBudget, QpStructure, StepVectors};
     use nalgebra::{DMatrix, DVector};
     use proptest::prelude::*;
@@ -348,6 +381,83 @@ mod tests {
             paths.push(out.path);
         }
         assert!(paths.contains(&StepPath::SlackFallback), "{paths:?}");
+    }
+
+    /// The DC motor of docs/method.md §7 in fine sub-steps (independent of the controller).
+    fn motor_step(x: &mut [f64; 2], u: f64) -> f64 {
+        let (k_plant, t_plant, h) = (2.5, 0.9, 0.05 / 100.0);
+        for _ in 0..100 {
+            *x = [x[0] + h * x[1], x[1] + h * (-x[1] + k_plant * u) / t_plant];
+        }
+        x[0]
+    }
+
+    #[test]
+    fn a_swap_continues_the_estimate_and_respects_the_rate_limit() {
+        let (cfg, setup) = dc_motor_config();
+        let mut old = Madrpc::new(cfg.clone(), setup).unwrap();
+        let (mut x, mut y, mut u) = ([0.0f64; 2], 0.0, 0.0);
+        for _ in 0..30 {
+            u = old.step(&StepInput { y: Some(y), r: 15.0, u_applied_prev: u, budget: FREE }).u;
+            y = motor_step(&mut x, u);
+        }
+        // Mid-transient: the input moves; a new tuning (docs/method.md §9) takes over.
+        let tuned = MadrpcConfig { wo: 12.0, gamma: 3.0, lambda: 0.5, p: 30, c: 5, ..cfg.clone() };
+        let mut new = Madrpc::new(tuned.clone(), setup).unwrap();
+        let h = old.hand_over().unwrap();
+        assert_eq!(h.u_prev, u);
+        assert!(new.take_over(&h));
+        // Independent computation of the first estimate: the new observer's gains, started from
+        // the old estimate, updated with y and the applied input.
+        let mut eso = crate::rejector::CurrentEso::new(ModifiedPlant::new(setup.ts, cfg.tau, cfg.b0), 12.0).unwrap();
+        eso.reset(nalgebra::Vector3::from(h.xh));
+        let want = eso.update(y, u);
+        let out = new.step(&StepInput { y: Some(y), r: 30.0, u_applied_prev: u, budget: FREE });
+        for i in 0..3 {
+            assert!((out.xh[i] - want[i]).abs() <= 1e-9 * (1.0 + want[i].abs()), "xh{i}: {} vs {}", out.xh[i], want[i]);
+        }
+        assert_eq!(out.path, StepPath::Optimal);
+        assert!(!out.guard_clamped, "the plan itself must be admissible, not clamped");
+        assert!(hard_limits_hold(out.u, u, &setup.limits), "first input {} after {u}", out.u);
+        assert!((out.u0 - out.xh[2] / cfg.b0 - out.u).abs() <= 1e-9 * (1.0 + out.u0.abs()));
+        // Without the hand-over the new controller would start from rest: a different estimate
+        // (so the check above can fail).
+        let mut cold = Madrpc::new(tuned, setup).unwrap();
+        let cold_out = cold.step(&StepInput { y: Some(y), r: 30.0, u_applied_prev: u, budget: FREE });
+        assert!((cold_out.xh[1] - out.xh[1]).abs() > 1e-3, "{:?} vs {:?}", cold_out.xh, out.xh);
+        // ... and it keeps respecting the limits on the following steps.
+        let mut u = out.u;
+        for _ in 0..60 {
+            let y = motor_step(&mut x, u);
+            let o = new.step(&StepInput { y: Some(y), r: 30.0, u_applied_prev: u, budget: FREE });
+            assert!(hard_limits_hold(o.u, u, &setup.limits));
+            u = o.u;
+        }
+    }
+
+    #[test]
+    fn hold_applies_the_held_input_and_keeps_observing() {
+        let (cfg, setup) = dc_motor_config();
+        let mut c = Madrpc::new(cfg, setup).unwrap();
+        let (mut x, mut y, mut u) = ([0.0f64; 2], 0.0, 0.0);
+        for _ in 0..20 {
+            u = c.step(&StepInput { y: Some(y), r: 15.0, u_applied_prev: u, budget: FREE }).u;
+            y = motor_step(&mut x, u);
+        }
+        let held = u;
+        let mut eso = c.rejector().eso().clone();
+        for _ in 0..10 {
+            let want = eso.update(y, u);
+            let o = c.hold(&StepInput { y: Some(y), r: 15.0, u_applied_prev: u, budget: FREE }, held);
+            assert_eq!((o.u, o.path), (held, StepPath::Hold));
+            assert_eq!(o.xh, [want[0], want[1], want[2]]);
+            u = o.u;
+            y = motor_step(&mut x, u);
+        }
+        // Resume: the plan restarts from the held input, within the rate limit.
+        let o = c.step(&StepInput { y: Some(y), r: 15.0, u_applied_prev: u, budget: FREE });
+        assert_eq!(o.path, StepPath::Optimal);
+        assert!(hard_limits_hold(o.u, held, &setup.limits) && !o.guard_clamped);
     }
 
     #[test]

@@ -179,6 +179,17 @@ impl MpcCore {
         self.has_plan
     }
 
+    /// Start over from the applied input `u_prev` with compensation `ur` (a bumpless swap or a
+    /// held step, docs/method.md §5b): `u0_{k-1} = u_prev + ur`, no previous plan, so the next
+    /// warm point is the hold plan and the rate rows are relative to `u_prev`.
+    pub fn rebase(&mut self, u_prev: f64, ur: f64) {
+        self.u_prev = u_prev;
+        self.u0_prev = u_prev + ur;
+        self.plan_applied.fill(u_prev);
+        self.du0.fill(0.0);
+        self.has_plan = false;
+    }
+
     /// The hold plan: `u_k = u_{k-1}`, no further moves.
     pub fn hold_plan(&mut self, u_prev: f64, ur: f64) {
         self.du0.fill(0.0);

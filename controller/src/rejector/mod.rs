@@ -29,6 +29,11 @@ impl DisturbanceRejector {
         self.eso.reset(Vector3::new(y0, 0.0, -b0 * u_ss));
     }
 
+    /// Continue from another rejector's estimate (a bumpless swap, docs/method.md §5b).
+    pub fn set_estimate(&mut self, xh: Vector3<f64>) {
+        self.eso.reset(xh);
+    }
+
     /// Observer update with the measurement (or prediction only when it is missing), fed the
     /// input actually applied over the last interval. Returns the new estimate.
     pub fn observe(&mut self, y: Option<f64>, u_applied_prev: f64) -> Vector3<f64> {
