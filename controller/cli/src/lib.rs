@@ -14,6 +14,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod bench;
+pub mod ctl;
 pub mod identify;
 pub mod loops;
 pub mod report;

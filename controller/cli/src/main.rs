@@ -63,8 +63,92 @@ enum Command {
     /// from a recorded CSV), fit the modified plant, choose and check a tuning, and write
     /// DIR/tuned.toml, DIR/identification.json and DIR/identification.png.
     Identify(IdentifyArgs),
+    /// Live commands to a running loop (`madrpc run --loop NAME`): prints the reply as JSON.
+    Ctl(CtlArgs),
     /// List the built-in scenarios.
     Scenarios,
+}
+
+#[derive(clap::Args)]
+struct CtlArgs {
+    /// The loop to command (as given to `madrpc run --loop`).
+    #[arg(long = "loop", default_value = shared_types::DEFAULT_LOOP_NAME)]
+    loop_name: String,
+    /// How long to wait for the reply (a tune is answered when the new controller is in place).
+    #[arg(long, default_value = "5s", value_parser = shared_types::duration::parse_duration)]
+    timeout: std::time::Duration,
+    #[command(subcommand)]
+    command: CtlCommand,
+}
+
+#[derive(Subcommand)]
+enum CtlCommand {
+    /// The loop's state: k, y, r, u, path counts, the last interval's latency percentiles, faults.
+    Status,
+    /// Override the loop file's reference schedule from the next sample on.
+    Setpoint {
+        /// The new reference.
+        #[arg(allow_hyphen_values = true)]
+        r: f64,
+        /// Ramp to it at this rate (output units per time unit) instead of a step.
+        #[arg(long)]
+        ramp: Option<f64>,
+    },
+    /// New input limits `u_min=… u_max=… du_min=… du_max=…` (each optional), inside the plant's hard limits.
+    Limits {
+        #[arg(required = true, allow_hyphen_values = true)]
+        assignments: Vec<String>,
+    },
+    /// New tuning `wo=… gamma=… lambda=… p=… c=…` (each optional), checked by the start-up rules,
+    /// swapped in bumplessly.
+    Tune {
+        #[arg(required = true, allow_hyphen_values = true)]
+        assignments: Vec<String>,
+    },
+    /// Apply the last input from the next sample on (the observer keeps running).
+    Hold,
+    /// End a hold.
+    Resume,
+    /// End the run (as SIGTERM; the report is written).
+    Stop,
+}
+
+fn ctl(a: CtlArgs) -> u8 {
+    use madrpc_cli::ctl::{exit, request_from_assignments};
+    use shared_types::{CommandKind, CommandRequest};
+    let loop_name = match shared_types::LoopName::new(&a.loop_name) {
+        Ok(l) => l,
+        Err(e) => {
+            eprintln!("error: --loop: {e}");
+            return exit::USAGE;
+        }
+    };
+    let request = match a.command {
+        CtlCommand::Status => Ok(CommandRequest::new(CommandKind::Status, 0, 0)),
+        CtlCommand::Setpoint { r, ramp } => {
+            let req = CommandRequest::new(CommandKind::Setpoint, 0, 0).with_arg(0, r);
+            Ok(match ramp {
+                Some(v) => req.with_arg(1, v),
+                None => req,
+            })
+        }
+        CtlCommand::Limits { assignments } => request_from_assignments(CommandKind::Limits, &assignments),
+        CtlCommand::Tune { assignments } => request_from_assignments(CommandKind::Tune, &assignments),
+        CtlCommand::Hold => Ok(CommandRequest::new(CommandKind::Hold, 0, 0)),
+        CtlCommand::Resume => Ok(CommandRequest::new(CommandKind::Resume, 0, 0)),
+        CtlCommand::Stop => Ok(CommandRequest::new(CommandKind::Stop, 0, 0)),
+    };
+    match request {
+        Ok(r) if r.check().is_ok() => madrpc_cli::ctl::main(&loop_name, r, a.timeout),
+        Ok(r) => {
+            eprintln!("error: {}", r.check().unwrap_err());
+            exit::USAGE
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            exit::USAGE
+        }
+    }
 }
 
 #[derive(clap::Args)]
@@ -207,6 +291,9 @@ struct RunArgs {
 fn main() -> ExitCode {
     use madrpc_cli::runtime::cli::{exit, exit_code};
     let cli = Cli::parse();
+    if let Command::Ctl(a) = cli.command {
+        return ExitCode::from(ctl(a));
+    }
     if let Command::Run(a) = cli.command {
         let code = match a.into_options() {
             Ok(opts) => madrpc_cli::runtime::cli::run(opts).unwrap_or_else(|e| {
@@ -238,7 +325,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             }
             Ok(())
         }
-        Command::Run(_) => unreachable!("handled in main"),
+        Command::Run(_) | Command::Ctl(_) => unreachable!("handled in main"),
         Command::Identify(a) => {
             let loop_name = shared_types::LoopName::new(&a.loop_name).map_err(|e| format!("--loop: {e}"))?;
             if a.from_csv.is_some() && a.external_plant {

@@ -234,13 +234,14 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
         plant_origin: None,
         scenario: &s,
         settings: LoopSettings::default(),
-        controller: controller.as_mut(),
+        controller: &mut controller,
         trace: &mut trace,
         latency: &mut latency,
         faults: &mut faults,
         events: &mut events,
         late_answers: &mut late,
         plant_alive: &mut alive,
+        commands: None,
     };
     let (end, allocs, frees, max_size) = watch(Watch::WhileArmed, || session.run().unwrap());
     plant_thread.join().unwrap();

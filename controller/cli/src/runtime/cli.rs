@@ -39,7 +39,7 @@ pub fn run(opts: RunOptions) -> Result<u8, RunError> {
     print!("{}", s.latency.table());
     println!("sessions: {} · end: {} · wrote {}", s.sessions, s.end, s.out.display());
     Ok(match s.end {
-        "completed" | "signal" => exit::OK,
+        "completed" | "signal" | "stopped" => exit::OK,
         _ => {
             eprintln!("error: the run did not complete (end: {}); the report holds what ran", s.end);
             exit::PLANT_LOST

@@ -4,6 +4,7 @@
 //! and comes back), supervision of the plant child, and the run's report.
 
 pub mod cli;
+pub mod command;
 pub mod latency;
 pub mod session;
 pub mod supervisor;
@@ -261,6 +262,9 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         }
     }
 
+    // Live commands on madrpc/<loop>/command (docs/protocol.md §11).
+    let mut commands = command::LiveCommands::open(&ports.node.node, &ports.names.command, &scenario, opts.controller, custom.is_none())?;
+
     let plant_report = opts.out.join("plant.json");
     let mut child = if opts.external_plant {
         None
@@ -391,13 +395,14 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             plant_origin: Some(plant_origin),
             scenario: &scenario,
             settings: opts.settings,
-            controller: controller.as_mut(),
+            controller: &mut controller,
             trace: &mut trace,
             latency: &mut latency,
             faults: &mut faults,
             events: &mut events,
             late_answers: &mut late_answers,
             plant_alive: &mut alive,
+            commands: Some(&mut commands),
         };
         match session.run()? {
             SessionEnd::Completed => {
@@ -410,6 +415,10 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             }
             SessionEnd::Signal(_) => {
                 end = "signal";
+                break;
+            }
+            SessionEnd::Stopped => {
+                end = "stopped";
                 break;
             }
             SessionEnd::ControllerDone => {
@@ -437,7 +446,7 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
     if faults.foreign > 0 {
         eprintln!("madrpc: warning: {} measurement(s) from a node other than the plant's were ignored", faults.foreign);
     }
-    if end == "signal" || end == "controller_done" {
+    if end == "signal" || end == "controller_done" || end == "stopped" {
         if let Some(c) = child.as_mut() {
             c.terminate();
         }
@@ -478,6 +487,7 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         .map(|e| match e {
             LoopEvent::PlantLost { session, k, .. } => format!("plant lost (session {session:#x}) at sample {k}"),
             LoopEvent::PlantRecovered { session, k, .. } => format!("plant recovered (session {session:#x}) at sample {k}"),
+            LoopEvent::Command { session, kind, k, code, present, args, .. } => command::describe_event(*session, *kind, *k, *code, *present, args),
         })
         .collect();
     let report = LatencyReport {
@@ -496,6 +506,8 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             "plant_exit_status": plant_exit.flatten().map(|s| s.to_string()),
             "events": event_lines,
             "events_dropped": events.dropped,
+            "commands": commands.counters,
+            "every_command_counted": commands.counters.every_command_counted(),
             "end": end,
             "every_sample_counted": faults.received == faults.classified(),
             "notification_flood": faults.notification_flood(),

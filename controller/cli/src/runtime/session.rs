@@ -2,6 +2,7 @@
 //! PlantHello), answered one by one. After start-up this loop does not allocate, lock or print:
 //! histograms, the trace buffer and the event log are sized before the first sample.
 
+use super::command::{LiveCommands, PollContext};
 use super::latency::LatencySet;
 use madrpc::control::{Controller, StepInput, StepPath};
 use madrpc::predictive::QpBudget;
@@ -139,6 +140,17 @@ impl FaultCounters {
 pub enum LoopEvent {
     PlantLost { session: u64, k: u64, at_ns: u64 },
     PlantRecovered { session: u64, k: u64, at_ns: u64 },
+    /// A live command (docs/protocol.md §11): in effect from sample `k` (`NOT_APPLIED` when
+    /// refused with `code`).
+    Command {
+        session: u64,
+        kind: shared_types::CommandKind,
+        k: u64,
+        code: shared_types::RefusalCode,
+        present: u32,
+        args: [f64; shared_types::COMMAND_ARGS],
+        at_ns: u64,
+    },
 }
 
 /// A fixed-capacity event log (no allocation when full: later events are only counted).
@@ -151,7 +163,7 @@ impl EventLog {
     pub fn with_capacity(n: usize) -> Self {
         EventLog { events: Vec::with_capacity(n), dropped: 0 }
     }
-    fn push(&mut self, e: LoopEvent) {
+    pub(crate) fn push(&mut self, e: LoopEvent) {
         if self.events.len() < self.events.capacity() {
             self.events.push(e);
         } else {
@@ -174,6 +186,8 @@ pub enum SessionEnd {
     NewSession(PlantHello, Origin),
     /// The plant went silent (or its process died) and did not come back in time.
     PlantGone,
+    /// A `stop` command (docs/protocol.md §11).
+    Stopped,
     /// The controller has nothing more to do ([`Controller::finished`], the identification
     /// experiment): the loop stops answering.
     ControllerDone,
@@ -188,7 +202,8 @@ pub struct Session<'a> {
     pub plant_origin: Option<Origin>,
     pub scenario: &'a Scenario,
     pub settings: LoopSettings,
-    pub controller: &'a mut dyn Controller,
+    /// Boxed, so that a live `tune` or `limits` command can swap it between two samples.
+    pub controller: &'a mut Box<dyn Controller>,
     pub trace: &'a mut Trace,
     pub latency: &'a mut LatencySet,
     pub faults: &'a mut FaultCounters,
@@ -197,6 +212,8 @@ pub struct Session<'a> {
     pub late_answers: &'a mut u64,
     /// Whether the plant process is still alive (always true for external plants).
     pub plant_alive: &'a mut dyn FnMut() -> bool,
+    /// The loop's live commands, polled between two samples (`None`: no command service).
+    pub commands: Option<&'a mut LiveCommands>,
 }
 
 /// The budget of one step: deterministic (iterations only) in lockstep; in real time also a
@@ -233,9 +250,15 @@ impl Session<'_> {
         let echo_ok = |u: f64| u.is_finite() && limits.u_min.is_none_or(|v| u >= v - 1e-6) && limits.u_max.is_none_or(|v| u <= v + 1e-6);
         let n_samples = self.hello.n_samples;
         let plant_node = self.plant_origin.map(|o| o.node);
+        if let Some(c) = self.commands.as_deref_mut() {
+            c.start_session(session, y0);
+        }
         loop {
             if let Some(sig) = shared_types::signal::termination_requested() {
                 return Ok(SessionEnd::Signal(sig));
+            }
+            if self.commands.as_deref().is_some_and(|c| c.stopping()) {
+                return Ok(SessionEnd::Stopped);
             }
             // Every buffered sample is taken in arrival order, classified and counted; the first
             // one that is to be stepped (the expected sample or a later one of this run, or the
@@ -283,6 +306,7 @@ impl Session<'_> {
                         continue;
                     }
                     self.faults.timeouts += 1;
+                    self.poll_commands(expected, u_last)?;
                     consecutive_bad = consecutive_bad.saturating_add(1);
                     if consecutive_bad >= s.lost_after && !lost {
                         lost = true;
@@ -341,7 +365,7 @@ impl Session<'_> {
                     self.faults.plant_lost_events += 1;
                     self.events.push(LoopEvent::PlantLost { session, k: expected, at_ns: mono_ns() });
                 }
-                let r = self.scenario.reference_at(expected as usize, y0);
+                let r = self.reference(expected, y0);
                 let out =
                     self.controller.step(&StepInput { y: None, r, u_applied_prev: u_last, budget: madrpc::sim::DETERMINISTIC_BUDGET });
                 let mut out = out;
@@ -374,10 +398,13 @@ impl Session<'_> {
                 self.faults.bad_echo += 1;
                 u_last
             };
-            let r = self.scenario.reference_at(k as usize, y0);
+            let r = self.reference(k, y0);
             let b = budget(realtime, &s, ts_wall, recv_ns, m.deadline_ns);
+            let held = self.commands.as_deref().is_some_and(|c| c.held());
             let t0 = mono_ns();
-            let mut out = self.controller.step(&StepInput { y: y_ok.then_some(m.y), r, u_applied_prev: u_prev, budget: b });
+            let input = StepInput { y: y_ok.then_some(m.y), r, u_applied_prev: u_prev, budget: b };
+            // `hold` (docs/protocol.md §11): the applied input again, the observer keeps running.
+            let mut out = if held { self.controller.hold(&input, u_prev) } else { self.controller.step(&input) };
             let t1 = mono_ns();
             if y_ok {
                 consecutive_bad = 0;
@@ -419,10 +446,15 @@ impl Session<'_> {
             self.latency.observer.saturating_record(timing.observer_ns.max(1));
             self.latency.qp.saturating_record(timing.qp_ns.max(1));
             self.latency.answer.saturating_record(sent_ns.saturating_sub(m.header.stamp_ns).max(1));
+            if let Some(c) = self.commands.as_deref_mut() {
+                c.record_answer(sent_ns.saturating_sub(m.header.stamp_ns));
+            }
             self.record(TraceRow { k: k as usize, t: k as f64 * self.hello.ts, r, y: m.y, step: out });
             u_last = out.u;
             expected = k + 1;
             last_progress = sent_ns;
+            // Between two samples: live commands (bounded, after the answer was sent).
+            self.poll_commands(expected, u_last)?;
             if self.controller.finished() {
                 return Ok(SessionEnd::ControllerDone);
             }
@@ -441,7 +473,22 @@ impl Session<'_> {
         Ok(newest)
     }
 
+    /// The reference of sample `k`: the loop file's schedule unless a setpoint command overrides it.
+    fn reference(&self, k: u64, y0: f64) -> f64 {
+        let scheduled = self.scenario.reference_at(k as usize, y0);
+        self.commands.as_deref().map_or(scheduled, |c| c.reference(k, scheduled))
+    }
+
+    fn poll_commands(&mut self, next_k: u64, u_applied: f64) -> Result<(), TransportError> {
+        let Some(c) = self.commands.as_deref_mut() else { return Ok(()) };
+        let mut cx = PollContext { controller: self.controller, next_k, u_applied, faults: self.faults, events: self.events };
+        c.poll(&mut cx)
+    }
+
     fn record(&mut self, row: TraceRow) {
+        if let Some(c) = self.commands.as_deref_mut() {
+            c.observe(row.k as u64, row.y, row.r, row.step.u, row.step.path);
+        }
         if self.trace.rows.len() < self.trace.rows.capacity() {
             self.trace.rows.push(row);
         } else {
