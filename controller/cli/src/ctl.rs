@@ -5,6 +5,7 @@ use serde_json::{json, Value};
 use shared_types::clock::mono_ns;
 use shared_types::transport::{open_node, CommandClient};
 use shared_types::{reply_state, CommandKind, CommandReply, CommandRequest, LoopName, RefusalCode, ReplyStatus, NOT_APPLIED, STEP_PATH_NAMES};
+use std::io::Write as _;
 use std::time::Duration;
 
 /// Exit codes of `madrpc ctl` (the README lists them).
@@ -119,7 +120,9 @@ pub fn main(loop_name: &LoopName, request: CommandRequest, timeout: Duration) ->
                 eprintln!("error: {e}");
                 return exit::ERROR;
             }
-            println!("{}", serde_json::to_string_pretty(&reply_json(loop_name.as_str(), kind, &r)).unwrap_or_default());
+            // A closed stdout (`| head`) is not an error of the command.
+            let text = serde_json::to_string_pretty(&reply_json(loop_name.as_str(), kind, &r)).unwrap_or_default();
+            let _ = writeln!(std::io::stdout(), "{text}");
             if r.status == ReplyStatus::Accepted as u32 {
                 exit::ACCEPTED
             } else {
