@@ -854,11 +854,10 @@ impl CommandClient {
     /// Open the existing service (the controller creates it; nothing is created here).
     pub fn open(node: &Node<Ipc>, name: &str) -> Result<CommandClient, TransportError> {
         let sname = service_name(name)?;
-        let service = node
-            .service_builder(&sname)
-            .request_response::<CommandRequest, CommandReply>()
-            .open()
-            .map_err(|e| terr("open request-response service", name, e, "no controller runs this loop (start `madrpc run --loop …`)"))?;
+        let service =
+            node.service_builder(&sname).request_response::<CommandRequest, CommandReply>().open().map_err(|e| {
+                terr("open request-response service", name, e, "no controller runs this loop (start `madrpc run --loop …`)")
+            })?;
         let client = service.client_builder().create().map_err(|e| terr("create a command client of", name, e, ""))?;
         Ok(CommandClient { client, _service: service })
     }

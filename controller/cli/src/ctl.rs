@@ -4,7 +4,9 @@
 use serde_json::{json, Value};
 use shared_types::clock::mono_ns;
 use shared_types::transport::{open_node, CommandClient};
-use shared_types::{reply_state, CommandKind, CommandReply, CommandRequest, LoopName, RefusalCode, ReplyStatus, NOT_APPLIED, STEP_PATH_NAMES};
+use shared_types::{
+    reply_state, CommandKind, CommandReply, CommandRequest, LoopName, RefusalCode, ReplyStatus, NOT_APPLIED, STEP_PATH_NAMES,
+};
 use std::io::Write as _;
 use std::time::Duration;
 
@@ -40,7 +42,11 @@ pub fn request_from_assignments(kind: CommandKind, assignments: &[String]) -> Re
         req = req.with_arg(i, v);
     }
     if assignments.is_empty() {
-        return Err(format!("`{}` needs at least one of {}", kind.as_str(), names.iter().map(|n| format!("{n}=…")).collect::<Vec<_>>().join(", ")));
+        return Err(format!(
+            "`{}` needs at least one of {}",
+            kind.as_str(),
+            names.iter().map(|n| format!("{n}=…")).collect::<Vec<_>>().join(", ")
+        ));
     }
     Ok(req)
 }

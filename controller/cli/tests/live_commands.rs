@@ -26,7 +26,8 @@ fn repo_root() -> PathBuf {
 /// The DC motor loop (Ts = 0.05 s, |u| <= 24, |du| <= 5) with a run far longer than the test.
 fn long_loop_file(dir: &Path) -> PathBuf {
     let text = std::fs::read_to_string(repo_root().join("plant-process/scenarios/dcmotor.toml")).unwrap();
-    let text: String = text.lines().map(|l| if l.starts_with("duration") { "duration = 40000.0" } else { l }).collect::<Vec<_>>().join("\n");
+    let text: String =
+        text.lines().map(|l| if l.starts_with("duration") { "duration = 40000.0" } else { l }).collect::<Vec<_>>().join("\n");
     let p = dir.join("long-dcmotor.toml");
     std::fs::write(&p, text + "\n").unwrap();
     p
@@ -214,10 +215,22 @@ fn ctl_changes_setpoint_tuning_and_limits_of_a_running_loop() {
 
     // Every acknowledgement is in the event log at its sample; refusals too; every request counted.
     let events = event_lines(&latency);
-    for (name, k) in [("setpoint", k_ramp), ("tune", k_tune), ("limits", k_limits), ("setpoint", k_step), ("hold", k_hold), ("resume", k_resume), ("stop", k_stop)] {
+    for (name, k) in [
+        ("setpoint", k_ramp),
+        ("tune", k_tune),
+        ("limits", k_limits),
+        ("setpoint", k_step),
+        ("hold", k_hold),
+        ("resume", k_resume),
+        ("stop", k_stop),
+    ] {
         assert_logged(&events, name, k);
     }
-    assert_eq!(events.iter().filter(|e| e.starts_with("command tune") && e.contains("in effect")).count(), 1, "only the valid tune: {events:#?}");
+    assert_eq!(
+        events.iter().filter(|e| e.starts_with("command tune") && e.contains("in effect")).count(),
+        1,
+        "only the valid tune: {events:#?}"
+    );
     assert!(events.iter().any(|e| e.starts_with("command tune wo=-1") && e.ends_with("refused: forbidden")), "{events:#?}");
     let c = &latency["faults"]["commands"];
     assert_eq!(c["malformed"], 3, "{c}");
@@ -236,7 +249,8 @@ fn venv_python() -> Option<PathBuf> {
             eprintln!("SKIPPED: `python3 -m venv` is unavailable; the Python client test needs Python >= 3.11 with venv");
             return None;
         }
-        let out = Command::new("bash").arg(repo_root().join("plant-process/python/setup_venv.sh")).stderr(Stdio::inherit()).output().unwrap();
+        let out =
+            Command::new("bash").arg(repo_root().join("plant-process/python/setup_venv.sh")).stderr(Stdio::inherit()).output().unwrap();
         assert!(out.status.success(), "setup_venv.sh failed");
         Some(PathBuf::from(String::from_utf8(out.stdout).unwrap().lines().last().unwrap().trim()))
     })

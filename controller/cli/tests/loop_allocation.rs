@@ -141,6 +141,19 @@ fn the_control_step_allocates_nothing() {
 
 #[test]
 fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
+    session_allocations(false);
+}
+
+/// The same with the live-command server polled after every sample and a client asking
+/// `status` all the time: the commands add only iceoryx2 0.10's own blocks, at most two per
+/// command (the `Arc` loan counter of each received request, `Server::create_active_request`,
+/// and the block of the reply sent), all freed in the loop; nothing of ours.
+#[test]
+fn the_command_server_allocates_only_iceoryx2_send_blocks() {
+    session_allocations(true);
+}
+
+fn session_allocations(with_commands: bool) {
     // Real iceoryx2 services: serialised with the other real-process tests, whose nodes coming
     // and going make iceoryx2 update its connections (and allocate) inside our counted window.
     let _s = shared_types::testing::process_test_lock();
@@ -203,6 +216,10 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
                 break;
             }
             ports.measurement.send(&m).unwrap();
+            if with_commands {
+                // Slow enough for the client to ask many times within the steady state.
+                std::thread::sleep(std::time::Duration::from_micros(500));
+            }
             let a = ports.actuation.receive_until(mono_ns() + 10_000_000_000).unwrap().sample().expect("no answer");
             u = a.u;
             plant.advance(u);
@@ -228,6 +245,30 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
     let mut events = EventLog::with_capacity(16);
     let mut late = 0;
     let mut alive = || true;
+    let mut live = with_commands.then(|| {
+        madrpc_cli::runtime::command::LiveCommands::open(&ports.node.node, &ports.names.command, &s, ControllerKind::Madrpc, true).unwrap()
+    });
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let client_thread = with_commands.then(|| {
+        let (name, done) = (name.clone(), done.clone());
+        let (ready_tx, ready) = std::sync::mpsc::channel();
+        let t = std::thread::spawn(move || {
+            let node = shared_types::transport::open_node(&format!("alloc-ctl-{}", std::process::id())).unwrap();
+            let client = shared_types::transport::CommandClient::open(&node.node, &name.services().command).unwrap();
+            ready_tx.send(()).unwrap();
+            let mut replies = 0u64;
+            while !done.load(Ordering::SeqCst) {
+                let req = shared_types::CommandRequest::new(shared_types::CommandKind::Status, replies, mono_ns());
+                if client.request(&req, mono_ns() + 2_000_000_000).unwrap().is_some_and(|r| r.status == 0 && r.k != u64::MAX) {
+                    replies += 1;
+                }
+            }
+            replies
+        });
+        // The client exists before the loop starts (its connection is set up outside the count).
+        ready.recv().unwrap();
+        t
+    });
     let mut session = Session {
         ports: &ports,
         hello,
@@ -241,15 +282,28 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
         events: &mut events,
         late_answers: &mut late,
         plant_alive: &mut alive,
-        commands: None,
+        commands: live.as_mut(),
     };
     let (end, allocs, frees, max_size) = watch(Watch::WhileArmed, || session.run().unwrap());
     plant_thread.join().unwrap();
+    // SENDS is shared by the two tests of this binary; they take the process lock in turn.
+    let sends = SENDS.swap(0, Ordering::SeqCst);
+    done.store(true, Ordering::SeqCst);
+    let replies = client_thread.map_or(0, |t| t.join().unwrap());
+    let commands = live.as_ref().map_or(0, |l| l.counters.received);
+    if with_commands {
+        assert!(replies > 10, "the client got {replies} status replies: the server was not polled");
+        assert_eq!(live.as_ref().unwrap().counters.accepted, commands, "every status accepted");
+    }
     assert_eq!(end, SessionEnd::Completed);
     assert_eq!(trace.rows.len() as u64, n);
-    let sends = SENDS.load(Ordering::SeqCst);
-    eprintln!("session loop, steady state: {allocs} allocations, {frees} frees, largest {max_size} bytes, over {sends} samples");
-    assert!(allocs <= sends, "{allocs} allocations over {sends} samples: more than iceoryx2's one block per send");
+    eprintln!(
+        "session loop (commands: {with_commands}), steady state: {allocs} allocations, {frees} frees, largest {max_size} bytes, over {sends} samples and {commands} commands"
+    );
+    assert!(
+        allocs <= sends + 2 * commands,
+        "{allocs} allocations over {sends} samples and {commands} commands: more than iceoryx2's blocks per send, request and reply"
+    );
     assert!(max_size <= 64, "an allocation of {max_size} bytes is not iceoryx2's per-send block");
     assert_eq!(allocs, frees, "every block allocated in the loop must be freed in the loop");
 }

@@ -467,7 +467,12 @@ impl LiveCommands {
     ) -> Result<Option<Limits>, (RefusalCode, MessageBuf)> {
         let mut e = MessageBuf::default();
         if !self.rebuildable || cx.controller.hand_over().is_none() {
-            let _ = write!(e, "{} needs a controller that supports the bumpless hand-over (madrpc); this loop runs `{}`", kind.as_str(), cx.controller.name());
+            let _ = write!(
+                e,
+                "{} needs a controller that supports the bumpless hand-over (madrpc); this loop runs `{}`",
+                kind.as_str(),
+                cx.controller.name()
+            );
             return Err((RefusalCode::Unsupported, e));
         }
         if self.pending.is_some() {
@@ -608,7 +613,14 @@ impl LiveCommands {
 }
 
 /// One line of the event log for a command (report `faults.events`).
-pub fn describe_event(session: u64, kind: CommandKind, k: u64, code: RefusalCode, present: u32, args: &[f64; shared_types::COMMAND_ARGS]) -> String {
+pub fn describe_event(
+    session: u64,
+    kind: CommandKind,
+    k: u64,
+    code: RefusalCode,
+    present: u32,
+    args: &[f64; shared_types::COMMAND_ARGS],
+) -> String {
     let mut a = String::new();
     for (i, name) in kind.arg_names().iter().enumerate() {
         if present & (1 << i) != 0 {

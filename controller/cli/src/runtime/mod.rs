@@ -487,7 +487,9 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         .map(|e| match e {
             LoopEvent::PlantLost { session, k, .. } => format!("plant lost (session {session:#x}) at sample {k}"),
             LoopEvent::PlantRecovered { session, k, .. } => format!("plant recovered (session {session:#x}) at sample {k}"),
-            LoopEvent::Command { session, kind, k, code, present, args, .. } => command::describe_event(*session, *kind, *k, *code, *present, args),
+            LoopEvent::Command { session, kind, k, code, present, args, .. } => {
+                command::describe_event(*session, *kind, *k, *code, *present, args)
+            }
         })
         .collect();
     let report = LatencyReport {

@@ -138,8 +138,16 @@ impl FaultCounters {
 /// A state change worth reporting; kept in a fixed log and printed after the run.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum LoopEvent {
-    PlantLost { session: u64, k: u64, at_ns: u64 },
-    PlantRecovered { session: u64, k: u64, at_ns: u64 },
+    PlantLost {
+        session: u64,
+        k: u64,
+        at_ns: u64,
+    },
+    PlantRecovered {
+        session: u64,
+        k: u64,
+        at_ns: u64,
+    },
     /// A live command (docs/protocol.md §11): in effect from sample `k` (`NOT_APPLIED` when
     /// refused with `code`).
     Command {
