@@ -8,6 +8,10 @@
 //! swaps the new controller in between two samples, after handing it the observer estimate and
 //! the applied input (docs/method.md §5b), and only then answers the request.
 
+// A refusal carries its reason in a fixed 128-byte buffer, so that it is answered from the loop
+// without allocating: a large `Err` on purpose (boxing it would allocate).
+#![allow(clippy::result_large_err)]
+
 use super::session::{EventLog, FaultCounters, LoopEvent};
 use hdrhistogram::Histogram;
 use madrpc::control::{Controller, StepPath};
