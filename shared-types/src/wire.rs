@@ -1272,9 +1272,17 @@ impl CommandReply {
 
 /// A fixed-capacity UTF-8 text buffer for [`CommandReply::message`]: `write!` into it without
 /// allocating; what does not fit is cut at a character boundary.
+#[derive(Debug, Clone, Copy)]
 pub struct MessageBuf {
     pub bytes: [u8; COMMAND_MESSAGE_LEN],
     pub len: usize,
+}
+
+impl MessageBuf {
+    /// The text written so far.
+    pub fn as_str(&self) -> &str {
+        core::str::from_utf8(&self.bytes[..self.len]).unwrap_or("")
+    }
 }
 
 impl Default for MessageBuf {

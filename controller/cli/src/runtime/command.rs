@@ -498,7 +498,7 @@ impl LiveCommands {
                 return Err((RefusalCode::Forbidden, e));
             }
         } else {
-            let limits = self.checked_limits(req, cx.u_applied)?;
+            let limits = checked_limits(&self.hard, &self.limits, req, cx.u_applied)?;
             rebuild.limits = Some(limits);
         }
         let limits = rebuild.limits;
@@ -507,53 +507,6 @@ impl LiveCommands {
             return Err((RefusalCode::Busy, e));
         }
         Ok(limits)
-    }
-
-    /// New soft limits: each inside the plant's hard limits, consistent, and containing the
-    /// applied input (a limit that excludes it would make the input jump past the rate limit).
-    fn checked_limits(&self, req: &CommandRequest, u_applied: f64) -> Result<Limits, (RefusalCode, MessageBuf)> {
-        let mut e = MessageBuf::default();
-        if req.present == 0 {
-            let _ = write!(e, "limits: give at least one of u_min, u_max, du_min, du_max");
-            return Err((RefusalCode::Forbidden, e));
-        }
-        let h = self.hard.bounds();
-        let mut l = self.limits;
-        let names = CommandKind::Limits.arg_names();
-        let hard = [h.u_min, h.u_max, h.du_min, h.du_max];
-        for (i, name) in names.iter().enumerate() {
-            let Some(v) = req.arg(i) else { continue };
-            let inside = if i % 2 == 0 { v >= hard[i] } else { v <= hard[i] };
-            if !inside {
-                let _ = write!(e, "`{name}` = {v}: outside the plant's hard limit {name} = {}", hard[i]);
-                return Err((RefusalCode::Forbidden, e));
-            }
-            match i {
-                0 => l.u_min = Some(v),
-                1 => l.u_max = Some(v),
-                2 => l.du_min = Some(v),
-                _ => l.du_max = Some(v),
-            }
-        }
-        let b = l.bounds();
-        if b.u_min >= b.u_max {
-            let _ = write!(e, "`u_min` = {}: must be < u_max = {}", b.u_min, b.u_max);
-            return Err((RefusalCode::Forbidden, e));
-        }
-        if b.du_min >= 0.0 || b.du_max <= 0.0 {
-            let _ = write!(e, "`du_min` = {}, `du_max` = {}: need du_min < 0 < du_max", b.du_min, b.du_max);
-            return Err((RefusalCode::Forbidden, e));
-        }
-        if u_applied < b.u_min || u_applied > b.u_max {
-            let _ = write!(
-                e,
-                "the applied input u = {u_applied} is outside [{}, {}]: it would jump past the rate limit",
-                finite_or_inf(l.u_min, f64::NEG_INFINITY),
-                finite_or_inf(l.u_max, f64::INFINITY)
-            );
-            return Err((RefusalCode::Forbidden, e));
-        }
-        Ok(l)
     }
 
     /// Swap in a built controller (or refuse the command the builder refused).
@@ -616,6 +569,53 @@ impl LiveCommands {
     }
 }
 
+/// New soft limits: each inside the plant's hard limits, consistent, and containing the
+/// applied input (a limit that excludes it would make the input jump past the rate limit).
+pub fn checked_limits(hard: &Limits, current: &Limits, req: &CommandRequest, u_applied: f64) -> Result<Limits, (RefusalCode, MessageBuf)> {
+    let mut e = MessageBuf::default();
+    if req.present == 0 {
+        let _ = write!(e, "limits: give at least one of u_min, u_max, du_min, du_max");
+        return Err((RefusalCode::Forbidden, e));
+    }
+    let h = hard.bounds();
+    let mut l = *current;
+    let names = CommandKind::Limits.arg_names();
+    let hard = [h.u_min, h.u_max, h.du_min, h.du_max];
+    for (i, name) in names.iter().enumerate() {
+        let Some(v) = req.arg(i) else { continue };
+        let inside = if i % 2 == 0 { v >= hard[i] } else { v <= hard[i] };
+        if !inside {
+            let _ = write!(e, "`{name}` = {v}: outside the plant's hard limit {name} = {}", hard[i]);
+            return Err((RefusalCode::Forbidden, e));
+        }
+        match i {
+            0 => l.u_min = Some(v),
+            1 => l.u_max = Some(v),
+            2 => l.du_min = Some(v),
+            _ => l.du_max = Some(v),
+        }
+    }
+    let b = l.bounds();
+    if b.u_min >= b.u_max {
+        let _ = write!(e, "`u_min` = {}: must be < u_max = {}", b.u_min, b.u_max);
+        return Err((RefusalCode::Forbidden, e));
+    }
+    if b.du_min >= 0.0 || b.du_max <= 0.0 {
+        let _ = write!(e, "`du_min` = {}, `du_max` = {}: need du_min < 0 < du_max", b.du_min, b.du_max);
+        return Err((RefusalCode::Forbidden, e));
+    }
+    if u_applied < b.u_min || u_applied > b.u_max {
+        let _ = write!(
+            e,
+            "the applied input u = {u_applied} is outside [{}, {}]: it would jump past the rate limit",
+            finite_or_inf(l.u_min, f64::NEG_INFINITY),
+            finite_or_inf(l.u_max, f64::INFINITY)
+        );
+        return Err((RefusalCode::Forbidden, e));
+    }
+    Ok(l)
+}
+
 /// One line of the event log for a command (report `faults.events`).
 pub fn describe_event(
     session: u64,
@@ -653,6 +653,31 @@ mod tests {
         assert!((down.at(0) + 0.4).abs() < 1e-12 && (down.at(1) + 0.8).abs() < 1e-12 && down.at(2) == -1.0);
         let step = SetpointOverride { start_k: 5, from: 0.0, target: 3.0, rate_per_sample: f64::INFINITY };
         assert_eq!((step.at(4), step.at(5)), (0.0, 3.0));
+    }
+
+    #[test]
+    fn limits_stay_inside_the_hard_limits_and_around_the_applied_input() {
+        let hard = Limits { u_min: Some(-24.0), u_max: Some(24.0), du_min: Some(-5.0), du_max: Some(5.0), y_min: None, y_max: None };
+        let req = |args: &[(usize, f64)]| args.iter().fold(CommandRequest::new(CommandKind::Limits, 0, 0), |r, (i, v)| r.with_arg(*i, *v));
+        let ok = checked_limits(&hard, &hard, &req(&[(1, 20.0), (3, 2.0)]), 3.0).unwrap();
+        assert_eq!((ok.u_min, ok.u_max, ok.du_min, ok.du_max), (Some(-24.0), Some(20.0), Some(-5.0), Some(2.0)));
+        // Built on the limits in effect, not on the hard ones.
+        let again = checked_limits(&hard, &ok, &req(&[(0, -10.0)]), 3.0).unwrap();
+        assert_eq!((again.u_min, again.u_max), (Some(-10.0), Some(20.0)));
+        let refused = |r: CommandRequest, u: f64| {
+            let (code, m) = checked_limits(&hard, &hard, &r, u).unwrap_err();
+            assert_eq!(code, RefusalCode::Forbidden);
+            m.as_str().to_owned()
+        };
+        assert!(refused(req(&[(1, 25.0)]), 0.0).contains("hard limit u_max = 24"));
+        assert!(refused(req(&[(2, -6.0)]), 0.0).contains("hard limit du_min = -5"));
+        assert!(refused(req(&[(0, 5.0), (1, 4.0)]), 4.5).contains("must be < u_max"));
+        assert!(refused(req(&[(3, 0.0)]), 0.0).contains("du_min < 0 < du_max"));
+        assert!(refused(req(&[(1, 10.0)]), 12.0).contains("rate limit"), "the applied input 12 is outside [.., 10]");
+        assert!(refused(req(&[]), 0.0).contains("at least one"));
+        // Without a hard limit any value is inside it.
+        let open = Limits::default();
+        assert!(checked_limits(&open, &open, &req(&[(1, 1e6), (2, -1.0), (3, 1.0)]), 0.0).is_ok());
     }
 
     #[test]

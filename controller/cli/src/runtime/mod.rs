@@ -263,7 +263,15 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
     }
 
     // Live commands on madrpc/<loop>/command (docs/protocol.md §11).
-    let mut commands = command::LiveCommands::open(&ports.node.node, &ports.names.command, &scenario, opts.controller, custom.is_none())?;
+    // Without them (another process holds the loop's command server) the loop still runs.
+    let mut commands =
+        match command::LiveCommands::open(&ports.node.node, &ports.names.command, &scenario, opts.controller, custom.is_none()) {
+            Ok(c) => Some(c),
+            Err(e) => {
+                eprintln!("madrpc: warning: no live commands on loop `{}`: {e}", opts.loop_name);
+                None
+            }
+        };
 
     let plant_report = opts.out.join("plant.json");
     let mut child = if opts.external_plant {
@@ -402,7 +410,7 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             events: &mut events,
             late_answers: &mut late_answers,
             plant_alive: &mut alive,
-            commands: Some(&mut commands),
+            commands: commands.as_mut(),
         };
         match session.run()? {
             SessionEnd::Completed => {
@@ -508,8 +516,8 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             "plant_exit_status": plant_exit.flatten().map(|s| s.to_string()),
             "events": event_lines,
             "events_dropped": events.dropped,
-            "commands": commands.counters,
-            "every_command_counted": commands.counters.every_command_counted(),
+            "commands": commands.as_ref().map(|c| c.counters),
+            "every_command_counted": commands.as_ref().is_none_or(|c| c.counters.every_command_counted()),
             "end": end,
             "every_sample_counted": faults.received == faults.classified(),
             "notification_flood": faults.notification_flood(),
