@@ -56,6 +56,7 @@ pub mod prelude;
 pub mod rejector;
 pub mod sim;
 pub mod trace;
+pub mod trace_binary;
 
 pub use config::{ConfigError, LoopSetup, MadrpcConfig};
 pub use control::{Controller, StepInput, StepOutput, StepPath, StepTiming};

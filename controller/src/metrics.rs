@@ -2,7 +2,7 @@
 //! (docs/method.md §8), computed from the samples of a run.
 
 use crate::control::StepPath;
-use crate::trace::Trace;
+use crate::trace::{Trace, TraceRow};
 use serde::Serialize;
 use shared_types::{Limits, Scenario};
 
@@ -267,6 +267,16 @@ fn start(s: &Segment) -> f64 {
 /// The constraint audit of docs/method.md §8.
 pub fn audit(limits: &Limits, u_ss: f64, trace: &Trace) -> Audit {
     let mut a = Audit::default();
+    let mut prev = u_ss;
+    for row in &trace.rows {
+        audit_row(&mut a, limits, prev, row);
+        prev = row.step.u;
+    }
+    a
+}
+
+/// Account one row in the audit; `prev` is the applied input of the row before (`u_ss` first).
+fn audit_row(a: &mut Audit, limits: &Limits, prev: f64, row: &TraceRow) {
     let over = |v: f64, lo: Option<f64>, hi: Option<f64>| {
         let mut worst: f64 = 0.0;
         if let Some(hi) = hi {
@@ -277,24 +287,214 @@ pub fn audit(limits: &Limits, u_ss: f64, trace: &Trace) -> Audit {
         }
         worst
     };
-    let mut prev = u_ss;
-    for row in &trace.rows {
-        let u = row.step.u;
-        a.u_violation_max = a.u_violation_max.max(over(u, limits.u_min, limits.u_max));
-        a.du_violation_max = a.du_violation_max.max(over(u - prev, limits.du_min, limits.du_max));
-        a.y_violation_max = a.y_violation_max.max(over(row.y, limits.y_min, limits.y_max));
-        prev = u;
-        a.guard_clamps += row.step.guard_clamped as usize;
-        match row.step.path {
-            StepPath::SlackFallback => a.slack_fallbacks += 1,
-            StepPath::WarmPoint => a.warm_point_uses += 1,
-            StepPath::Hold => a.hold_uses += 1,
-            StepPath::RejectedSample => a.rejected_samples += 1,
-            StepPath::PlantLost => a.plant_lost_steps += 1,
-            StepPath::Optimal | StepPath::Law => {}
+    let u = row.step.u;
+    a.u_violation_max = a.u_violation_max.max(over(u, limits.u_min, limits.u_max));
+    a.du_violation_max = a.du_violation_max.max(over(u - prev, limits.du_min, limits.du_max));
+    a.y_violation_max = a.y_violation_max.max(over(row.y, limits.y_min, limits.y_max));
+    a.guard_clamps += row.step.guard_clamped as usize;
+    match row.step.path {
+        StepPath::SlackFallback => a.slack_fallbacks += 1,
+        StepPath::WarmPoint => a.warm_point_uses += 1,
+        StepPath::Hold => a.hold_uses += 1,
+        StepPath::RejectedSample => a.rejected_samples += 1,
+        StepPath::PlantLost => a.plant_lost_steps += 1,
+        StepPath::Optimal | StepPath::Law => {}
+    }
+}
+
+/// One servo segment being accumulated by [`OnlineMetrics`] (row indices, as [`compute`]).
+#[derive(Debug, Clone, Copy)]
+struct ServoAcc {
+    ks: usize,
+    /// The next boundary of any kind after `ks` (unbounded: `usize::MAX`), before the run's end.
+    next: usize,
+    r_from: f64,
+    r_to: f64,
+    os: f64,
+    us: f64,
+    tv: f64,
+    /// The last row inside `[ks, next)` outside the 2 % band.
+    last_out: Option<usize>,
+}
+
+/// One regulatory window being accumulated by [`OnlineMetrics`].
+#[derive(Debug, Clone, Copy)]
+struct RegAcc {
+    kd: usize,
+    /// The next setpoint step after `kd` (`usize::MAX`: none).
+    next: usize,
+    r_ref: f64,
+    md: f64,
+    itae: f64,
+    tv: f64,
+}
+
+/// The metrics of [`compute`], accumulated one row at a time, so a run of any length needs no
+/// trace in memory: [`OnlineMetrics::push`] every row in order, [`OnlineMetrics::finish`] at the
+/// end gives exactly (bit for bit) the [`Metrics`] that [`compute`] gives on the same rows. The
+/// schedule is read once in [`OnlineMetrics::new`] (every buffer is sized there); `push` does not
+/// allocate.
+#[derive(Debug, Clone)]
+pub struct OnlineMetrics {
+    scenario: String,
+    controller: String,
+    ts: f64,
+    limits: Limits,
+    /// The setpoint schedule `(sample, r)`, sorted by sample (stable).
+    sched: Vec<(usize, f64)>,
+    /// Samples of events, sorted, without repeats.
+    disturbances: Vec<usize>,
+    servo: Vec<ServoAcc>,
+    reg: Vec<RegAcc>,
+    /// Scratch for the boundaries, sized in `new`.
+    bounds: Vec<usize>,
+    rows: usize,
+    prev_u: f64,
+    audit: Audit,
+}
+
+impl OnlineMetrics {
+    /// An accumulator for a run of `scenario` (its schedule and limits); `controller` is only
+    /// recorded.
+    pub fn new(scenario: &Scenario, controller: &str) -> OnlineMetrics {
+        let mut sched: Vec<(usize, f64)> = scenario.setpoints.iter().map(|s| (scenario.sample_of(s.t), s.r)).collect();
+        sched.sort_by_key(|s| s.0);
+        let mut disturbances: Vec<usize> = scenario.events.iter().map(|e| scenario.sample_of(e.t)).collect();
+        disturbances.sort_unstable();
+        disturbances.dedup();
+        let (ns, nd) = (sched.len(), disturbances.len());
+        OnlineMetrics {
+            scenario: scenario.name.clone(),
+            controller: controller.to_owned(),
+            ts: scenario.ts,
+            limits: scenario.limits,
+            sched,
+            disturbances,
+            servo: Vec::with_capacity(ns),
+            reg: Vec::with_capacity(nd),
+            bounds: Vec::with_capacity(ns + nd),
+            rows: 0,
+            prev_u: scenario.u_ss,
+            audit: Audit::default(),
         }
     }
-    a
+
+    /// Rows pushed so far.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// The segments, from the first row's output (the reference before the first setpoint, as
+    /// in [`boundaries`]); fills the buffers sized in `new`.
+    fn open_segments(&mut self, y_first: f64) {
+        let mut current = y_first;
+        let mut i = 0;
+        while i < self.sched.len() {
+            let k = self.sched[i].0;
+            while i + 1 < self.sched.len() && self.sched[i + 1].0 == k {
+                i += 1;
+            }
+            let r = self.sched[i].1;
+            if r != current {
+                self.servo.push(ServoAcc {
+                    ks: k,
+                    next: usize::MAX,
+                    r_from: current,
+                    r_to: r,
+                    os: 0.0,
+                    us: 0.0,
+                    tv: 0.0,
+                    last_out: None,
+                });
+                self.bounds.push(k);
+            }
+            current = r;
+            i += 1;
+        }
+        self.bounds.extend_from_slice(&self.disturbances);
+        self.bounds.sort_unstable();
+        let bounds = &self.bounds;
+        for s in &mut self.servo {
+            s.next = bounds.iter().copied().find(|&b| b > s.ks).unwrap_or(usize::MAX);
+        }
+        for &kd in &self.disturbances {
+            let next = self.servo.iter().map(|s| s.ks).find(|&b| b > kd).unwrap_or(usize::MAX);
+            self.reg.push(RegAcc { kd, next, r_ref: f64::NAN, md: 0.0, itae: 0.0, tv: 0.0 });
+        }
+    }
+
+    /// Account one row (the next one of the run, in order).
+    pub fn push(&mut self, row: &TraceRow) {
+        let i = self.rows;
+        if i == 0 {
+            self.open_segments(row.y);
+        }
+        let u = row.step.u;
+        let du = (u - self.prev_u).abs();
+        for s in &mut self.servo {
+            if i >= s.ks && i < s.next {
+                let dir = (s.r_to - s.r_from).signum();
+                s.os = s.os.max(dir * (row.y - s.r_to));
+                s.us = s.us.max(-dir * (row.y - s.r_from));
+                s.tv += du;
+                if (row.y - s.r_to).abs() > 0.02 * (s.r_to - s.r_from).abs() || row.y.is_nan() {
+                    s.last_out = Some(i);
+                }
+            }
+        }
+        let ts = self.ts;
+        for w in &mut self.reg {
+            if i == w.kd {
+                w.r_ref = row.r;
+            }
+            if i >= w.kd && i < w.next {
+                let e = (row.y - row.r).abs();
+                w.md = w.md.max(e);
+                w.itae += (row.t - w.kd as f64 * ts) * e * ts;
+                w.tv += du;
+            }
+        }
+        audit_row(&mut self.audit, &self.limits, self.prev_u, row);
+        self.prev_u = u;
+        self.rows += 1;
+    }
+
+    /// The metrics of the rows pushed (as [`compute`] on them).
+    pub fn finish(&self) -> Metrics {
+        let n = self.rows;
+        let ts = self.ts;
+        let t_end_of = |ke: usize| ke.min(n.saturating_sub(1)) as f64 * ts;
+        let mut segments = Vec::new();
+        for s in self.servo.iter().filter(|s| s.ks < n) {
+            let ke = s.next.min(n);
+            let k98 = match s.last_out {
+                None if ke > s.ks => Some(s.ks),
+                Some(k) if k + 1 < ke => Some(k + 1),
+                _ => None,
+            };
+            segments.push(Segment::Servo {
+                t_start: s.ks as f64 * ts,
+                t_end: t_end_of(ke),
+                r_from: s.r_from,
+                r_to: s.r_to,
+                t98: k98.map(|k| (k - s.ks) as f64 * ts),
+                os_pct: 100.0 * s.os / (s.r_to - s.r_from).abs(),
+                us: s.us,
+                tv: s.tv,
+            });
+        }
+        for w in self.reg.iter().filter(|w| w.kd < n) {
+            segments.push(Segment::Regulatory {
+                t_start: w.kd as f64 * ts,
+                t_end: t_end_of(w.next.min(n)),
+                md_pct: if w.r_ref != 0.0 { 100.0 * w.md / w.r_ref.abs() } else { f64::NAN },
+                itae: w.itae,
+                tv: w.tv,
+            });
+        }
+        segments.sort_by(|a, b| start(a).total_cmp(&start(b)));
+        Metrics { scenario: self.scenario.clone(), controller: self.controller.clone(), segments, audit: self.audit.clone() }
+    }
 }
 
 #[cfg(test)]

@@ -37,36 +37,49 @@ fn num(out: &mut String, v: f64) {
     }
 }
 
+/// The header line of `trace.csv` ([`TRACE_COLUMNS`] and a newline).
+pub fn csv_header() -> String {
+    let mut s = TRACE_COLUMNS.join(",");
+    s.push('\n');
+    s
+}
+
+/// Append one line of `trace.csv` for `row` (the one formatting rule of the trace: used by
+/// [`Trace::to_csv`], the streamed trace of `madrpc run` and the binary trace's converter).
+/// Numbers are written at full precision (they round-trip); a NaN (a column the controller does
+/// not have) is an empty field, `qp_iterations` is empty on the `law` path, `path` is
+/// [`StepPath::as_str`] and `guard_clamped` is `0` or `1`. Appending to a `String` with enough
+/// capacity does not allocate.
+pub fn write_csv_row(s: &mut String, row: &TraceRow) {
+    let o = &row.step;
+    for (i, v) in [row.t, row.r, row.y, o.u, o.u0, o.xh[0], o.xh[1], o.xh[2]].into_iter().enumerate() {
+        if i > 0 {
+            s.push(',');
+        }
+        num(s, v);
+    }
+    s.push(',');
+    s.push_str(o.path.as_str());
+    s.push(',');
+    if o.path != StepPath::Law {
+        let _ = write!(s, "{}", o.qp_iterations);
+    }
+    for v in [o.cost, o.terminal[0], o.terminal[1]] {
+        s.push(',');
+        num(s, v);
+    }
+    s.push(',');
+    s.push_str(if o.guard_clamped { "1" } else { "0" });
+    s.push('\n');
+}
+
 impl Trace {
-    /// The text of `trace.csv`: a header of [`TRACE_COLUMNS`], then one line per row. Numbers are
-    /// written at full precision (they round-trip); a NaN (a column the controller does not
-    /// have) is an empty field, `qp_iterations` is empty on the `law` path, `path` is
-    /// [`StepPath::as_str`] and `guard_clamped` is `0` or `1`.
+    /// The text of `trace.csv`: [`csv_header`], then one line per row ([`write_csv_row`]).
     pub fn to_csv(&self) -> String {
         let mut s = String::with_capacity(self.rows.len() * 160 + 128);
-        s.push_str(&TRACE_COLUMNS.join(","));
-        s.push('\n');
+        s.push_str(&csv_header());
         for row in &self.rows {
-            let o = &row.step;
-            for (i, v) in [row.t, row.r, row.y, o.u, o.u0, o.xh[0], o.xh[1], o.xh[2]].into_iter().enumerate() {
-                if i > 0 {
-                    s.push(',');
-                }
-                num(&mut s, v);
-            }
-            s.push(',');
-            s.push_str(o.path.as_str());
-            s.push(',');
-            if o.path != StepPath::Law {
-                let _ = write!(s, "{}", o.qp_iterations);
-            }
-            for v in [o.cost, o.terminal[0], o.terminal[1]] {
-                s.push(',');
-                num(&mut s, v);
-            }
-            s.push(',');
-            s.push_str(if o.guard_clamped { "1" } else { "0" });
-            s.push('\n');
+            write_csv_row(&mut s, row);
         }
         s
     }

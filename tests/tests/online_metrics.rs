@@ -1,0 +1,61 @@
+//! The online metrics accumulator (`madrpc::metrics::OnlineMetrics`, used by `madrpc run` so a
+//! run of any length keeps no trace in memory) gives exactly the metrics of the batch
+//! computation (`madrpc::metrics::compute`, docs/method.md §8) on every built-in scenario with
+//! every controller it runs, on the whole run, on runs cut short at any boundary, and on traces
+//! with rejected (NaN) samples.
+
+use madrpc::metrics::{compute, Metrics, OnlineMetrics};
+use madrpc::trace::Trace;
+use madrpc::ControllerKind;
+
+/// Bit-exact comparison (NaN equal to NaN): the Debug text prints every f64 in full.
+fn same(a: &Metrics, b: &Metrics) -> bool {
+    format!("{a:?}") == format!("{b:?}")
+}
+
+fn online(s: &shared_types::Scenario, name: &str, trace: &Trace) -> Metrics {
+    let mut m = OnlineMetrics::new(s, name);
+    for row in &trace.rows {
+        m.push(row);
+    }
+    assert_eq!(m.rows(), trace.rows.len());
+    m.finish()
+}
+
+#[test]
+fn online_metrics_equal_the_batch_metrics_on_every_builtin_scenario() {
+    let mut checked = 0;
+    for &name in plant_process::scenarios::builtin_names() {
+        let sc = madrpc_cli::loops::builtin(name).unwrap();
+        for k in ControllerKind::ALL {
+            if !sc.controller.contains_key(k.as_str()) {
+                continue;
+            }
+            let (trace, _) = madrpc_cli::loops::simulate(&sc, k).unwrap();
+            let batch = compute(&sc, k.as_str(), &trace);
+            assert!(!batch.segments.is_empty(), "{name}/{}", k.as_str());
+            let on = online(&sc, k.as_str(), &trace);
+            assert!(same(&batch, &on), "{name}/{}:\nbatch  {batch:?}\nonline {on:?}", k.as_str());
+            // cut short (a run stopped by a signal): before, at and after every boundary
+            let n = trace.rows.len();
+            let mut cuts: Vec<usize> = vec![1, 2, n / 3, n - 1];
+            for s in sc.setpoints.iter().map(|s| sc.sample_of(s.t)).chain(sc.events.iter().map(|e| sc.sample_of(e.t))) {
+                cuts.extend([s.saturating_sub(1).max(1), s.max(1), s + 1, s + 2]);
+            }
+            for cut in cuts.into_iter().filter(|c| *c >= 1 && *c <= n) {
+                let part = Trace { rows: trace.rows[..cut].to_vec() };
+                let (b, o) = (compute(&sc, "x", &part), online(&sc, "x", &part));
+                assert!(same(&b, &o), "{name}/{} cut at {cut}:\nbatch  {b:?}\nonline {o:?}", k.as_str());
+            }
+            // rejected samples (no y) in the middle of segments
+            let mut holed = trace.clone();
+            for i in (3..n).step_by(37) {
+                holed.rows[i].y = f64::NAN;
+            }
+            let (b, o) = (compute(&sc, "x", &holed), online(&sc, "x", &holed));
+            assert!(same(&b, &o), "{name}/{} with NaN rows:\nbatch  {b:?}\nonline {o:?}", k.as_str());
+            checked += 1;
+        }
+    }
+    assert!(checked >= 20, "{checked}");
+}
