@@ -279,6 +279,11 @@ pub struct Actuation {
     pub flags: u32,
 }
 
+/// `PlantHello::n_samples` of an open-ended run (`plant-process --duration unbounded`): the
+/// plant serves samples until it is stopped, then sends its end-of-run message as usual
+/// (docs/protocol.md §6). Every `seq` below it is within the run.
+pub const UNBOUNDED_SAMPLES: u64 = u64::MAX;
+
 /// Plant → controller, once per run on the hello service (history 1, so a late controller still
 /// gets it) (224 bytes).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -291,7 +296,8 @@ pub struct PlantHello {
     pub ts: f64,
     /// Realtime: wall-clock sample period in ns. Lockstep: 0.
     pub ts_wall_ns: u64,
-    /// Number of samples the controller will be asked to answer (`k = 0 .. n_samples-1`).
+    /// Number of samples the controller will be asked to answer (`k = 0 .. n_samples-1`);
+    /// [`UNBOUNDED_SAMPLES`] announces an open-ended run (until the plant ends it or a signal).
     pub n_samples: u64,
     /// Hard actuator limits; `-inf` / `+inf` = absent.
     pub u_min: f64,

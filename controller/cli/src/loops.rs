@@ -29,6 +29,15 @@ pub fn max_memory() -> u64 {
     MAX_MEMORY.load(std::sync::atomic::Ordering::Relaxed)
 }
 
+static TRACE_STREAMED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Whether the run streams its trace to disk (`madrpc run` without `--plot`): its memory then
+/// does not grow with the number of samples, so `duration / ts` is not counted against
+/// `--max-memory`.
+pub fn set_trace_streamed(streamed: bool) {
+    TRACE_STREAMED.store(streamed, std::sync::atomic::Ordering::Relaxed);
+}
+
 /// Model order assumed for the OF-MPC's memory (the largest a `transfer_function` plant may have).
 const OFMPC_ORDER_BOUND: usize = 16;
 
@@ -36,7 +45,10 @@ const OFMPC_ORDER_BOUND: usize = 16;
 /// each MPC tuning's horizons (docs/method.md §2's bounds keep each of them small). Tables that
 /// do not parse are left to their own validation.
 pub fn memory_estimate(s: &Scenario) -> Vec<(String, u64)> {
-    let mut parts = vec![shared_types::loop_file::sample_memory(s)];
+    let mut parts = Vec::new();
+    if !TRACE_STREAMED.load(std::sync::atomic::Ordering::Relaxed) {
+        parts.push(shared_types::loop_file::sample_memory(s));
+    }
     if let Some(t) = s.controller.get("madrpc") {
         if let Ok(c) = madrpc::config::MadrpcConfig::from_table(t) {
             parts.push(("controller.madrpc.p".to_owned(), c.memory_estimate()));

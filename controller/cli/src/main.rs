@@ -40,6 +40,14 @@ enum Command {
         #[arg(long)]
         plot: bool,
     },
+    /// Convert a binary trace (`madrpc run --trace-format bin`: trace.bin) into the trace.csv the
+    /// CSV writer would have written.
+    TraceConvert {
+        /// The binary trace.
+        input: PathBuf,
+        /// The CSV to write (`-`: standard output).
+        output: PathBuf,
+    },
     /// Latency benchmarks.
     Bench {
         #[command(subcommand)]
@@ -199,9 +207,41 @@ struct RunArgs {
     /// anything is allocated), e.g. `512M`, `8GiB`.
     #[arg(long, default_value = "2GiB", value_parser = shared_types::number::parse_bytes)]
     max_memory: u64,
-    /// Also write the closed-loop figure of the run, `fig.png` and `fig.svg`, into the folder.
+    /// Also write the closed-loop figure of the run, `fig.png` and `fig.svg`, into the folder
+    /// (keeps the trace in memory: bounded runs only).
     #[arg(long)]
     plot: bool,
+    /// `unbounded`: an open-ended run (the plant child is started with `--duration unbounded`;
+    /// an external plant must announce one); it runs until SIGINT/SIGTERM or the plant's end.
+    #[arg(long, value_parser = parse_run_length)]
+    duration: Option<RunLength>,
+    /// File format of the streamed trace: `csv` (trace.csv) or `bin` (trace.bin, compact;
+    /// `madrpc trace-convert` makes the CSV).
+    #[arg(long, default_value = "csv")]
+    trace_format: madrpc_cli::runtime::stream::TraceFormat,
+    /// Start a new trace file (trace.1.csv, trace.2.csv, …) when one would exceed this many MB
+    /// (10^6 bytes); default: one file.
+    #[arg(long)]
+    trace_max_mb: Option<f64>,
+    /// Interval of the latency snapshots while the run runs (latency.json, latency.hlog).
+    #[arg(long, default_value = "10s", value_parser = shared_types::duration::parse_duration)]
+    report_every: std::time::Duration,
+    /// No status line on stderr while the loop runs.
+    #[arg(long)]
+    quiet: bool,
+}
+
+/// `--duration` of `madrpc run`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum RunLength {
+    Unbounded,
+}
+
+fn parse_run_length(s: &str) -> Result<RunLength, String> {
+    match s {
+        "unbounded" => Ok(RunLength::Unbounded),
+        _ => Err(format!("--duration {s:?}: only `unbounded` (the loop file's duration is the default)")),
+    }
 }
 
 fn main() -> ExitCode {
@@ -271,6 +311,20 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
                 connect_timeout: a.connect_timeout,
             })
         }
+        Command::TraceConvert { input, output } => {
+            let mut r = std::io::BufReader::new(std::fs::File::open(&input).map_err(|e| format!("{}: {e}", input.display()))?);
+            let rows = if output.as_os_str() == "-" {
+                madrpc::trace_binary::to_csv(&mut r, &mut std::io::BufWriter::new(std::io::stdout().lock()))
+            } else {
+                let f = std::fs::File::create(&output).map_err(|e| format!("{}: {e}", output.display()))?;
+                madrpc::trace_binary::to_csv(&mut r, &mut std::io::BufWriter::new(f))
+            }
+            .map_err(|e| format!("{}: {e}", input.display()))?;
+            if output.as_os_str() != "-" {
+                eprintln!("{rows} rows: {} -> {}", input.display(), output.display());
+            }
+            Ok(())
+        }
         Command::Reproduce { out, quick } => madrpc_cli::reproduce::main(out, quick),
         Command::Bench { which } => bench::run(which),
         Command::Sim { scenario, controller, out, backend, max_memory, plot } => {
@@ -306,6 +360,12 @@ impl RunArgs {
     fn into_options(self) -> Result<madrpc_cli::runtime::RunOptions, Box<dyn std::error::Error>> {
         let loop_name = shared_types::LoopName::new(&self.loop_name).map_err(|e| format!("--loop: {e}"))?;
         madrpc_cli::loops::set_max_memory(self.max_memory);
+        madrpc_cli::loops::set_trace_streamed(!self.plot);
+        let max_part_bytes = match self.trace_max_mb {
+            None => None,
+            Some(mb) if mb.is_finite() && mb > 0.0 && mb * 1e6 >= 4096.0 => Some((mb * 1e6) as u64),
+            Some(mb) => return Err(format!("--trace-max-mb = {mb}: must be a number >= 0.004096 (4096 bytes)").into()),
+        };
         if !(self.qp_budget > 0.0 && self.qp_budget <= 1.0) {
             return Err(format!("--qp-budget = {}: must be in (0, 1] (a share of Ts_wall)", self.qp_budget).into());
         }
@@ -345,6 +405,14 @@ impl RunArgs {
             fifo: self.fifo,
             mlock: self.mlock,
             plot: self.plot,
+            unbounded: self.duration == Some(RunLength::Unbounded),
+            stream: madrpc_cli::runtime::stream::StreamOptions {
+                format: self.trace_format,
+                max_part_bytes,
+                report_every: self.report_every,
+                quiet: self.quiet,
+                ..Default::default()
+            },
         })
     }
 }

@@ -2,8 +2,9 @@
 //! watches the controller thread while it runs a real session against a plant thread over real
 //! iceoryx2 services.
 //!
-//! What it pins down: the control step, the latency histograms, the trace buffer and the fault
-//! bookkeeping allocate nothing; in the steady state the only allocations are iceoryx2 0.10's own, one small block
+//! What it pins down: the control step, the latency histograms, the push into the streamed
+//! trace's ring (a writer thread turns the rows into trace.csv meanwhile), the online metrics
+//! and the fault bookkeeping allocate nothing; in the steady state the only allocations are iceoryx2 0.10's own, one small block
 //! per sample sent (its sample's shared state, freed at send; the public API offers no way
 //! around it), so the count must equal the number of actuations sent and every block must be
 //! freed.
@@ -84,7 +85,8 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static A: Counting = Counting;
 
-use madrpc::trace::Trace;
+use madrpc::metrics::OnlineMetrics;
+use madrpc_cli::runtime::stream::{StreamOptions, TraceWriter};
 use madrpc::{Controller, ControllerKind, StepInput};
 use madrpc_cli::loops::build_controller;
 use madrpc_cli::runtime::latency::LatencySet;
@@ -222,7 +224,10 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
         .unwrap();
     let (mut controller, _) = build_controller(ControllerKind::Madrpc, &s, hello.y0).unwrap();
     // Everything the loop needs is allocated here, before it starts.
-    let mut trace = Trace { rows: Vec::with_capacity(s.n_samples() + 16) };
+    let dir = std::env::temp_dir().join(format!("madrpc-alloc-{}-{}", std::process::id(), mono_ns()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (mut trace, writer) = TraceWriter::start(&dir, StreamOptions { keep_rows: true, ..Default::default() }).unwrap();
+    let mut metrics = OnlineMetrics::new(&s, "madrpc");
     let mut latency = LatencySet::default();
     let mut faults = FaultCounters::default();
     let mut events = EventLog::with_capacity(16);
@@ -236,6 +241,7 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
         settings: LoopSettings::default(),
         controller: controller.as_mut(),
         trace: &mut trace,
+        metrics: &mut metrics,
         latency: &mut latency,
         faults: &mut faults,
         events: &mut events,
@@ -245,7 +251,14 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
     let (end, allocs, frees, max_size) = watch(Watch::WhileArmed, || session.run().unwrap());
     plant_thread.join().unwrap();
     assert_eq!(end, SessionEnd::Completed);
-    assert_eq!(trace.rows.len() as u64, n);
+    assert_eq!(faults.trace_dropped, 0);
+    let outcome = writer.finish(trace);
+    assert_eq!(outcome.rows_written, n);
+    assert_eq!(metrics.rows() as u64, n);
+    let csv = std::fs::read_to_string(dir.join("trace.csv")).unwrap();
+    assert_eq!(csv, madrpc::trace::Trace { rows: outcome.kept }.to_csv(), "the streamed trace.csv is the in-memory trace's CSV");
+    assert_eq!(csv.lines().count() as u64, n + 1);
+    std::fs::remove_dir_all(&dir).unwrap();
     let sends = SENDS.load(Ordering::SeqCst);
     eprintln!("session loop, steady state: {allocs} allocations, {frees} frees, largest {max_size} bytes, over {sends} samples");
     assert!(allocs <= sends, "{allocs} allocations over {sends} samples: more than iceoryx2's one block per send");

@@ -137,6 +137,8 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
                 fifo: (args.fifo > 0 && (wait == WaitStrategy::Event || !rt_runtime_limited())).then_some(args.fifo),
                 mlock: true,
                 plot: false,
+        unbounded: false,
+        stream: crate::runtime::stream::StreamOptions::default(),
             };
             // The floor first: a timed sleep on the controller's core under the loop's policy.
             let floor_cycles = (args.steps as f64 * args.floor_share.clamp(0.0, 10.0)) as usize;
@@ -196,7 +198,7 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
             .find(|b| b.ts_wall == o.ts_wall && b.wait == WaitStrategy::Spin)
             .map(|b| pct(&b.summary.latency.histograms, "round_trip"));
         let misses = o.summary.latency.deadline_misses();
-        let steps = o.summary.trace.rows.len().max(1);
+        let steps = (o.summary.samples as usize).max(1);
         // The deadline for this benchmark: the answer within half of Ts_wall after the
         // measurement was published (controller's view of the round trip), or no answer at all.
         let half = (o.ts_wall.as_nanos() / 2) as u64;

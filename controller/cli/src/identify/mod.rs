@@ -360,5 +360,7 @@ fn run_options(opts: &IdentifyOptions, loop_file: &std::path::Path, sub: &str) -
         fifo: None,
         mlock: false,
         plot: false,
+        unbounded: false,
+        stream: crate::runtime::stream::StreamOptions { keep_rows: true, ..Default::default() },
     }
 }

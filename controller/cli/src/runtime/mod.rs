@@ -6,11 +6,13 @@
 pub mod cli;
 pub mod latency;
 pub mod session;
+pub mod stream;
 pub mod supervisor;
 
 use crate::loops::build_controller;
 use latency::{LatencyReport, LatencySet, Percentiles};
 use madrpc::control::StepPath;
+use madrpc::metrics::OnlineMetrics;
 use madrpc::trace::Trace;
 use madrpc::ControllerKind;
 use serde_json::{json, Value};
@@ -53,6 +55,12 @@ pub struct RunOptions {
     pub mlock: bool,
     /// Also write `fig.png` and `fig.svg` of the run into `out`.
     pub plot: bool,
+    /// An open-ended run (`--duration unbounded`): the plant announces
+    /// [`shared_types::UNBOUNDED_SAMPLES`] and the loop runs until a signal or the plant's end.
+    pub unbounded: bool,
+    /// The streamed trace and the watch of the run (`--trace-format`, `--trace-max-mb`,
+    /// `--report-every`, `--quiet`).
+    pub stream: stream::StreamOptions,
 }
 
 /// Errors that end `madrpc run`.
@@ -80,6 +88,8 @@ pub enum RunError {
         "scenario `{scenario}` has `model = \"external\"`: there is no plant to start; start your plant process and pass --external-plant"
     )]
     ExternalModel { scenario: String },
+    #[error("{option} cannot be used with an open-ended run (--duration unbounded): {why}")]
+    UnboundedOption { option: &'static str, why: &'static str },
     #[error("{0}")]
     Io(#[from] std::io::Error),
 }
@@ -88,7 +98,13 @@ pub enum RunError {
 pub struct RunSummary {
     pub out: PathBuf,
     pub time_unit: String,
+    /// The last session's rows, kept in memory only when asked ([`stream::StreamOptions::keep_rows`],
+    /// `--plot`); else empty (the trace is on disk).
     pub trace: Trace,
+    /// Rows of the last session (steps answered or predicted through).
+    pub samples: u64,
+    /// What the trace writer did (rows written and dropped, the files).
+    pub stream: stream::StreamOutcome,
     pub metrics: madrpc::metrics::Metrics,
     pub latency: LatencyReport,
     pub faults: FaultCounters,
@@ -104,16 +120,26 @@ fn same(a: f64, b: f64) -> bool {
 }
 
 /// The plant must run the scenario the controller was configured for.
-fn check_hello_matches(h: &PlantHello, s: &Scenario) -> Result<(), RunError> {
+fn check_hello_matches(h: &PlantHello, s: &Scenario, unbounded: bool) -> Result<(), RunError> {
+    let expected = if unbounded { shared_types::UNBOUNDED_SAMPLES } else { s.n_samples() as u64 };
+    if h.n_samples != expected {
+        let show = |n: u64| if n == shared_types::UNBOUNDED_SAMPLES { "unbounded (an open-ended run)".to_owned() } else { n.to_string() };
+        let hint = if unbounded { " (this run was started with --duration unbounded)" } else if h.n_samples == shared_types::UNBOUNDED_SAMPLES { " (pass --duration unbounded to control an open-ended run)" } else { "" };
+        return Err(RunError::ScenarioMismatch {
+            scenario: s.name.clone(),
+            field: "n_samples",
+            plant: show(h.n_samples),
+            ours: format!("{}{hint}", show(expected)),
+        });
+    }
     let l = s.limits.bounds();
-    let checks: [(&'static str, f64, f64); 7] = [
+    let checks: [(&'static str, f64, f64); 6] = [
         ("ts", h.ts, s.ts),
         ("u_ss", h.u_ss, s.u_ss),
         ("u_min", h.u_min, l.u_min),
         ("u_max", h.u_max, l.u_max),
         ("du_min", h.du_min, l.du_min),
         ("du_max", h.du_max, l.du_max),
-        ("n_samples", h.n_samples as f64, s.n_samples() as f64),
     ];
     for (field, plant, ours) in checks {
         if !same(plant, ours) {
@@ -131,6 +157,7 @@ fn handshake(
     scenario: &Scenario,
     controller_name: &str,
     any_length: bool,
+    unbounded: bool,
     wait: WaitStrategy,
     previous: Option<u64>,
     pending: Option<(PlantHello, Origin)>,
@@ -166,11 +193,11 @@ fn handshake(
         }
     }
     hello.check().map_err(RunError::IncompatiblePlant)?;
-    if any_length {
+    if any_length && hello.n_samples != shared_types::UNBOUNDED_SAMPLES {
         let s = Scenario { duration: (hello.n_samples.max(1) - 1) as f64 * scenario.ts, ..scenario.clone() };
-        check_hello_matches(&hello, &s)?;
+        check_hello_matches(&hello, &s, false)?;
     } else {
-        check_hello_matches(&hello, scenario)?;
+        check_hello_matches(&hello, scenario, unbounded || any_length)?;
     }
     let ch = ControllerHello {
         header: Header::new(MessageKind::ControllerHello, hello.header.session, 0, mono_ns()),
@@ -244,6 +271,9 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             eprintln!("warning: {w}");
         }
     }
+    if opts.unbounded && opts.plot {
+        return Err(RunError::UnboundedOption { option: "--plot", why: "the figure needs the whole trace in memory; plot the trace files instead" });
+    }
     let controller_name = custom.as_ref().map_or(opts.controller.as_str(), |c| c.name);
     let any_length = custom.as_ref().is_some_and(|c| c.any_length);
     std::fs::create_dir_all(&opts.out)?;
@@ -292,18 +322,25 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         if opts.mlock {
             args.push("--mlock".into());
         }
+        if opts.unbounded {
+            args.push("--duration".into());
+            args.push("unbounded".into());
+        }
         args.extend(opts.plant_args.iter().cloned());
         Some(PlantChild::spawn(supervisor::plant_executable(), args, opts.max_restarts)?)
     };
 
-    let capacity = scenario.n_samples() * (opts.max_restarts as usize + 2) + 16;
-    let mut trace = Trace { rows: Vec::with_capacity(capacity) };
+    // The trace streams to disk (never preallocated from the run's length); the writer thread
+    // and its ring are set up here, before the first sample.
+    let mut stream_opts = opts.stream.clone();
+    stream_opts.keep_rows |= opts.plot;
+    let (mut sink, writer) = stream::TraceWriter::start(&opts.out, stream_opts)?;
+    let mut metrics = OnlineMetrics::new(&scenario, opts.controller.as_str());
     let mut latency = LatencySet::default();
     let mut faults = FaultCounters::default();
     let mut events = EventLog::with_capacity(256);
     let mut late_answers = 0u64;
     let mut sessions = 0u32;
-    let mut session_starts: Vec<usize> = Vec::new();
     let mut previous: Option<u64> = None;
     let mut pending: Option<(PlantHello, Origin)> = None;
     let mut foreign_subscribers: Vec<i32> = Vec::new();
@@ -318,6 +355,7 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             &scenario,
             controller_name,
             any_length,
+            opts.unbounded,
             opts.wait,
             previous,
             pending.take(),
@@ -368,7 +406,9 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         sessions += 1;
         previous = Some(hello.header.session);
         first_hello.get_or_insert(hello);
-        session_starts.push(trace.rows.len());
+        sink.session = sessions;
+        // The metrics are the last session's (a new plant run starts from its initial state).
+        metrics = OnlineMetrics::new(&scenario, opts.controller.as_str());
         // A fresh controller per plant run: the new plant starts from its initial state.
         let mut controller = match custom.as_mut() {
             Some(c) => (c.build)(&hello),
@@ -392,7 +432,8 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             scenario: &scenario,
             settings: opts.settings,
             controller: controller.as_mut(),
-            trace: &mut trace,
+            trace: &mut sink,
+            metrics: &mut metrics,
             latency: &mut latency,
             faults: &mut faults,
             events: &mut events,
@@ -446,15 +487,18 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
     let plant_json: Option<Value> =
         if child.is_some() { std::fs::read_to_string(&plant_report).ok().and_then(|t| serde_json::from_str(&t).ok()) } else { None };
 
-    // The report: the last session's rows are the run; earlier sessions are kept beside it.
-    let last_start = session_starts.last().copied().unwrap_or(0);
-    for (i, w) in session_starts.windows(2).enumerate() {
-        let part = Trace { rows: trace.rows[w[0]..w[1]].to_vec() };
-        std::fs::write(opts.out.join(format!("trace-session{}.csv", i + 1)), part.to_csv())?;
+    // The report: the last session's rows are the run (trace.csv); the writer renamed earlier
+    // sessions' files to trace-session<N>.csv.
+    let path_counts_all = sink.paths;
+    let outcome = writer.finish(sink);
+    if let Some(e) = &outcome.write_error {
+        eprintln!("madrpc: warning: {e}");
     }
-    let last = Trace { rows: trace.rows[last_start..].to_vec() };
-    let metrics = madrpc::metrics::compute(&scenario, opts.controller.as_str(), &last);
-    crate::report::write_run(&opts.out, &last, &metrics)?;
+    let last = Trace { rows: outcome.kept.clone() };
+    let metrics_rows = metrics.rows() as u64;
+    let metrics = metrics.finish();
+    let json = serde_json::to_string_pretty(&metrics).map_err(std::io::Error::other)?;
+    std::fs::write(opts.out.join("metrics.json"), json + "\n")?;
     if opts.plot {
         crate::reproduce::figures::closed_loop_figure(&opts.out.join("fig"), &scenario, &[(opts.controller.as_str(), &last)])
             .map_err(|e| std::io::Error::other(format!("--plot: {e}")))?;
@@ -470,8 +514,7 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
     if let Some(p) = plant_json.as_ref().and_then(|j| Percentiles::from_plant_json(&j["round_trip_ns"])) {
         histograms.push(("round_trip".to_owned(), p));
     }
-    let counts = trace.path_counts();
-    let path_counts: Vec<(StepPath, u64)> = StepPath::ALL.iter().map(|p| (*p, counts[*p as usize] as u64)).collect();
+    let path_counts: Vec<(StepPath, u64)> = StepPath::ALL.iter().map(|p| (*p, path_counts_all[*p as usize])).collect();
     let event_lines: Vec<String> = events
         .events
         .iter()
@@ -502,6 +545,14 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             "foreign_subscribers": foreign_subscribers,
             "plant_watchdog": plant_json.as_ref().map(|j| j["watchdog"].clone()),
             "controller_rt": rt.as_ref().map(|r| r.to_string()),
+            "trace": {
+                "format": opts.stream.format.ext(),
+                "rows_written": outcome.rows_written,
+                "rows_dropped": outcome.rows_dropped,
+                "files": outcome.files.iter().map(|f| f.file_name().map(|n| n.to_string_lossy().into_owned())).collect::<Vec<_>>(),
+                "snapshots": outcome.snapshots,
+                "write_error": outcome.write_error,
+            },
         }),
     };
     std::fs::write(opts.out.join("latency.json"), serde_json::to_string_pretty(&report.to_json()).map_err(std::io::Error::other)? + "\n")?;
@@ -509,7 +560,9 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
     Ok(RunSummary {
         out: opts.out.clone(),
         time_unit: scenario.time_unit.clone(),
+        samples: metrics_rows,
         trace: last,
+        stream: outcome,
         metrics,
         latency: report,
         faults,

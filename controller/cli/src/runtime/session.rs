@@ -1,11 +1,14 @@
 //! One session of the deadline-aware control loop: the measurements of one plant run (one
 //! PlantHello), answered one by one. After start-up this loop does not allocate, lock or print:
-//! histograms, the trace buffer and the event log are sized before the first sample.
+//! histograms, the trace ring ([`super::stream`]), the online metrics and the event log are sized
+//! before the first sample.
 
 use super::latency::LatencySet;
 use madrpc::control::{Controller, StepInput, StepPath};
 use madrpc::predictive::QpBudget;
-use madrpc::trace::{Trace, TraceRow};
+use super::stream::{StreamRow, TraceSink, LATE_ANSWER, PLANT_MISS};
+use madrpc::metrics::OnlineMetrics;
+use madrpc::trace::TraceRow;
 use shared_types::clock::mono_ns;
 use shared_types::transport::{ControllerPorts, Origin, Received, TransportError};
 use shared_types::Scenario;
@@ -95,8 +98,9 @@ pub struct FaultCounters {
     pub bad_echo: u64,
     pub plant_lost_events: u64,
     pub plant_recoveries: u64,
-    /// Trace rows that did not fit the preallocated buffer.
-    pub trace_overflow: u64,
+    /// Trace rows the writer could not keep up with (the ring was full): not in the trace
+    /// files, but in the metrics and the histograms.
+    pub trace_dropped: u64,
 }
 
 impl FaultCounters {
@@ -189,7 +193,10 @@ pub struct Session<'a> {
     pub scenario: &'a Scenario,
     pub settings: LoopSettings,
     pub controller: &'a mut dyn Controller,
-    pub trace: &'a mut Trace,
+    /// The streamed trace (rows to the writer thread).
+    pub trace: &'a mut TraceSink,
+    /// The session's metrics, accumulated row by row (docs/method.md §8).
+    pub metrics: &'a mut OnlineMetrics,
     pub latency: &'a mut LatencySet,
     pub faults: &'a mut FaultCounters,
     pub events: &'a mut EventLog,
@@ -348,7 +355,16 @@ impl Session<'_> {
                 if lost {
                     out.path = StepPath::PlantLost;
                 }
-                self.record(TraceRow { k: expected as usize, t: expected as f64 * self.hello.ts, r, y: f64::NAN, step: out });
+                self.record(StreamRow {
+                    session: 0,
+                    flags: 0,
+                    row: TraceRow { k: expected as usize, t: expected as f64 * self.hello.ts, r, y: f64::NAN, step: out },
+                    read_ns: 0,
+                    observer_ns: 0,
+                    qp_ns: 0,
+                    compute_ns: 0,
+                    answer_ns: 0,
+                });
                 u_last = out.u;
                 expected += 1;
             }
@@ -413,13 +429,27 @@ impl Session<'_> {
             if realtime && m.deadline_ns != 0 && sent_ns > m.deadline_ns {
                 *self.late_answers += 1;
             }
+            let late = realtime && m.deadline_ns != 0 && sent_ns > m.deadline_ns;
             let timing = self.controller.last_timing();
-            self.latency.read.saturating_record(t0.saturating_sub(recv_ns).max(1));
-            self.latency.compute.saturating_record((t1 - t0).max(1));
-            self.latency.observer.saturating_record(timing.observer_ns.max(1));
-            self.latency.qp.saturating_record(timing.qp_ns.max(1));
-            self.latency.answer.saturating_record(sent_ns.saturating_sub(m.header.stamp_ns).max(1));
-            self.record(TraceRow { k: k as usize, t: k as f64 * self.hello.ts, r, y: m.y, step: out });
+            let (read_ns, compute_ns, answer_ns) =
+                (t0.saturating_sub(recv_ns).max(1), (t1 - t0).max(1), sent_ns.saturating_sub(m.header.stamp_ns).max(1));
+            let (observer_ns, qp_ns) = (timing.observer_ns.max(1), timing.qp_ns.max(1));
+            self.latency.read.saturating_record(read_ns);
+            self.latency.compute.saturating_record(compute_ns);
+            self.latency.observer.saturating_record(observer_ns);
+            self.latency.qp.saturating_record(qp_ns);
+            self.latency.answer.saturating_record(answer_ns);
+            let plant_miss = header_ok && m.flags & measurement_flags::DEADLINE_MISS != 0;
+            self.record(StreamRow {
+                session: 0,
+                flags: if late { LATE_ANSWER } else { 0 } | if plant_miss { PLANT_MISS } else { 0 },
+                row: TraceRow { k: k as usize, t: k as f64 * self.hello.ts, r, y: m.y, step: out },
+                read_ns,
+                observer_ns,
+                qp_ns,
+                compute_ns,
+                answer_ns,
+            });
             u_last = out.u;
             expected = k + 1;
             last_progress = sent_ns;
@@ -441,11 +471,12 @@ impl Session<'_> {
         Ok(newest)
     }
 
-    fn record(&mut self, row: TraceRow) {
-        if self.trace.rows.len() < self.trace.rows.capacity() {
-            self.trace.rows.push(row);
-        } else {
-            self.faults.trace_overflow += 1;
+    /// Account the step in the metrics and hand it to the trace writer (never waits for it: a
+    /// full ring drops the row and counts it).
+    fn record(&mut self, row: StreamRow) {
+        self.metrics.push(&row.row);
+        if !self.trace.push(row) {
+            self.faults.trace_dropped += 1;
         }
     }
 }

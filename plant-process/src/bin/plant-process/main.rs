@@ -4,6 +4,7 @@
 //! plant-process --scenario NAME|PATH [--loop NAME] [--mode lockstep|realtime] [--ts-wall DUR]
 //!               [--wait spin|event] [--watchdog-misses N] [--safe-input U] [--session ID]
 //!               [--give-up DUR] [--start-timeout DUR] [--spin-margin DUR] [--report FILE]
+//!               [--duration unbounded]
 //! ```
 //!
 //! Exit codes: 0 run completed (or stopped by SIGINT/SIGTERM), 1 set-up error, 2 usage,
@@ -81,10 +82,27 @@ struct Args {
     /// is allocated), e.g. `512M`, `8GiB`.
     #[arg(long, default_value = "2GiB", value_parser = shared_types::number::parse_bytes)]
     max_memory: u64,
+    /// `unbounded`: an open-ended run (the hello announces it, docs/protocol.md §6), served until
+    /// SIGINT/SIGTERM; the setpoints and events of the loop file happen as scheduled, the last
+    /// ones stay in force. Default: the loop file's `duration`.
+    #[arg(long, value_parser = parse_run_length)]
+    duration: Option<Unbounded>,
 }
 
-/// Bytes the plant server keeps per sample (the answered table, the event schedule's share).
-const PLANT_BYTES_PER_SAMPLE: u64 = 16;
+/// `--duration unbounded`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Unbounded;
+
+fn parse_run_length(s: &str) -> Result<Unbounded, String> {
+    match s {
+        "unbounded" => Ok(Unbounded),
+        _ => Err(format!("--duration {s:?}: only `unbounded` (the loop file's duration is the default)")),
+    }
+}
+
+/// Bytes the plant server keeps per event of the schedule (its share of the memory estimate; the
+/// server keeps nothing per sample).
+const PLANT_BYTES_PER_EVENT: u64 = 64;
 
 fn parse_session(s: &str) -> Result<u64, String> {
     let v = if let Some(hex) = s.strip_prefix("0x").or_else(|| s.strip_prefix("0X")) { u64::from_str_radix(hex, 16) } else { s.parse() };
@@ -110,13 +128,18 @@ fn main() -> ExitCode {
         }
     };
     let scenario = &lp.scenario;
-    let parts = [("duration".to_owned(), (scenario.n_samples() as u64).saturating_mul(PLANT_BYTES_PER_SAMPLE))];
+    let parts = [("events".to_owned(), (scenario.events.len() as u64).saturating_mul(PLANT_BYTES_PER_EVENT))];
     if let Err(e) = shared_types::loop_file::check_memory(&format!("`{}`", args.scenario), &parts, args.max_memory) {
         eprintln!("plant-process: {e}");
         return ExitCode::from(1);
     }
     let spec = match RunSpec::from_scenario(scenario) {
-        Ok(s) => s,
+        Ok(mut s) => {
+            if args.duration.is_some() {
+                s.n_samples = shared_types::UNBOUNDED_SAMPLES;
+            }
+            s
+        }
         Err(e) => {
             eprintln!("plant-process: {e}");
             return ExitCode::from(e.exit_code() as u8);

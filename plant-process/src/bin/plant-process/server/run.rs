@@ -21,7 +21,8 @@ use shared_types::{Plant, PlantError, PlantEvent};
 pub struct RunSpec {
     pub scenario: String,
     pub ts: f64,
-    /// Samples `k = 0 .. n_samples-1` (docs/method.md §7: `round(duration/Ts) + 1`).
+    /// Samples `k = 0 .. n_samples-1` (docs/method.md §7: `round(duration/Ts) + 1`);
+    /// [`shared_types::UNBOUNDED_SAMPLES`]: an open-ended run.
     pub n_samples: u64,
     pub u_ss: f64,
     pub limits: Limits,
@@ -279,7 +280,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
     let mut rtt = latency_histogram();
     let mut lateness = latency_histogram();
     let mut rej = Rejections::default();
-    let mut answered = vec![false; spec.n_samples as usize];
+    let mut answered = AnsweredWindow::default();
     let mut plant_late = 0u64;
     let mut accepted = 0u64;
     let mut next_event = 0usize;
@@ -308,6 +309,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
     }
 
     'samples: for k in 0..spec.n_samples {
+        answered.begin(k);
         // events of sample k
         let mut flags = prev_flags;
         while next_event < spec.events.len() && spec.events[next_event].0 == k {
@@ -388,7 +390,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
             }
             if a.answers_seq > k {
                 rej.future += 1;
-            } else if answered[a.answers_seq as usize] {
+            } else if answered.contains(k, a.answers_seq) {
                 rej.duplicate += 1;
             } else {
                 rej.stale += 1;
@@ -450,7 +452,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
         let applied = match answer {
             Some((a, recv_ns)) => {
                 accepted += 1;
-                answered[k as usize] = true;
+                answered.insert(k);
                 rtt.saturating_record(recv_ns.saturating_sub(t_pub).max(1));
                 actuator.on_actuation(a.u)
             }
@@ -518,6 +520,46 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
         foreign_subscribers,
     };
     Ok(RunOutcome { report })
+}
+
+/// Which of the last [`AnsweredWindow::SPAN`] samples were answered (a duplicate answer is told
+/// from a stale one within it; an older answer counts as stale): fixed size, whatever the length
+/// of the run.
+#[derive(Default)]
+struct AnsweredWindow {
+    bits: [u64; AnsweredWindow::WORDS],
+}
+
+impl AnsweredWindow {
+    const WORDS: usize = 16;
+    /// Samples remembered.
+    const SPAN: u64 = 64 * Self::WORDS as u64;
+
+    fn slot(k: u64) -> (usize, u64) {
+        let i = k % Self::SPAN;
+        ((i / 64) as usize, 1u64 << (i % 64))
+    }
+
+    /// Sample `k` was answered (the current sample; it clears the slot's previous owner).
+    fn insert(&mut self, k: u64) {
+        let (w, b) = Self::slot(k);
+        self.bits[w] |= b;
+    }
+
+    /// Whether `seq` (before the current sample `k`) was answered.
+    fn contains(&self, k: u64, seq: u64) -> bool {
+        if seq >= k || k - seq > Self::SPAN - 1 {
+            return false;
+        }
+        let (w, b) = Self::slot(seq);
+        self.bits[w] & b != 0
+    }
+
+    /// Forget the slot of the current sample `k` before it is served.
+    fn begin(&mut self, k: u64) {
+        let (w, b) = Self::slot(k);
+        self.bits[w] &= !b;
+    }
 }
 
 /// Subscriber pids other than ours and the controller's.
