@@ -396,16 +396,7 @@ impl OnlineMetrics {
             }
             let r = self.sched[i].1;
             if r != current {
-                self.servo.push(ServoAcc {
-                    ks: k,
-                    next: usize::MAX,
-                    r_from: current,
-                    r_to: r,
-                    os: 0.0,
-                    us: 0.0,
-                    tv: 0.0,
-                    last_out: None,
-                });
+                self.servo.push(ServoAcc { ks: k, next: usize::MAX, r_from: current, r_to: r, os: 0.0, us: 0.0, tv: 0.0, last_out: None });
                 self.bounds.push(k);
             }
             current = r;

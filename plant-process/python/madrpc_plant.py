@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import dataclasses
 import json
 import math
 import os
@@ -48,6 +49,8 @@ EXIT_OK, EXIT_SETUP, EXIT_USAGE, EXIT_INCOMPATIBLE, EXIT_NO_CONTROLLER = 0, 1, 2
 CLAMP_TOLERANCE = 1e-9
 STOP_CHECK_NS = 100_000_000  # longest blocking wait between checks of the termination flag
 HANDSHAKE_POLL_S = 0.001
+UNBOUNDED_SAMPLES = (1 << 64) - 1  # PlantHello.n_samples of an open-ended run (docs/protocol.md §6a)
+ANSWERED_SPAN = 1024  # samples whose answered flag is remembered (duplicate vs stale)
 MAX_ORDER = 16
 
 
@@ -748,7 +751,9 @@ def serve(spec: RunSpec, args, iox2) -> dict:
 
     # 3. the loop
     rej = Rejections()
-    answered = [False] * spec.n_samples
+    # answered flags of the last ANSWERED_SPAN samples only (an open-ended run keeps nothing per
+    # sample; an answer to an older sample counts as stale), docs/protocol.md §6a
+    answered = [False] * ANSWERED_SPAN
     rtt = []
     plant_late = 0
     accepted = 0
@@ -788,7 +793,7 @@ def serve(spec: RunSpec, args, iox2) -> dict:
             return True
         if s > k:
             rej.future += 1
-        elif answered[s]:
+        elif k - s < ANSWERED_SPAN and answered[s % ANSWERED_SPAN]:
             rej.duplicate += 1
         else:
             rej.stale += 1
@@ -823,6 +828,7 @@ def serve(spec: RunSpec, args, iox2) -> dict:
                 time.sleep(min(rem - margin_ns, STOP_CHECK_NS) * 1e-9)
 
     for k in range(spec.n_samples):
+        answered[k % ANSWERED_SPAN] = False  # the slot's previous owner is ANSWERED_SPAN samples old
         flags = prev_flags
         while next_event < len(events) and events[next_event][0] == k:
             plant.apply(events[next_event][1])
@@ -896,7 +902,7 @@ def serve(spec: RunSpec, args, iox2) -> dict:
         if answer is not None:
             a, recv_ns = answer
             accepted += 1
-            answered[k] = True
+            answered[k % ANSWERED_SPAN] = True
             rtt.append(max(recv_ns - t_pub, 1))
             u, prev_source, prev_flags = act.on_actuation(a.u)
         else:
@@ -944,7 +950,7 @@ def summary(r: dict) -> str:
     bad = {k: v for k, v in rej.items() if k != "first_error" and v}
     st = r["actuator"]
     parts = [
-        f"{r['samples_published']} / {r['n_samples']} samples, {'completed' if r['completed'] else 'stopped: ' + r['stop']}",
+        f"{r['samples_published']} / {'unbounded' if r['n_samples'] == UNBOUNDED_SAMPLES else r['n_samples']} samples, {'completed' if r['completed'] else 'stopped: ' + r['stop']}",
         f"{r['actuations']['accepted']} actuations accepted",
         f"{st['clamps']} clamped, {st['misses']} missed",
     ]
@@ -970,6 +976,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--give-up", type=parse_duration_ns, default=parse_duration_ns("10s"), help="lockstep: give up waiting for one actuation (default 10s)")
     p.add_argument("--start-timeout", type=parse_duration_ns, default=parse_duration_ns("60s"), help="wait for the controller hello (default 60s)")
     p.add_argument("--spin-margin", type=parse_duration_ns, default=parse_duration_ns("200us"), help="realtime, event: spin this long before each deadline (default 200us)")
+    p.add_argument("--duration", choices=("unbounded",), default=None, help="unbounded: an open-ended run (n_samples = UNBOUNDED_SAMPLES in the hello), served until SIGINT/SIGTERM (default: the scenario's duration)")
     p.add_argument("--report", type=Path, default=None, help="write a JSON summary (with round-trip percentiles) here")
     return p
 
@@ -990,6 +997,8 @@ def main(argv=None) -> int:
     iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
     try:
         spec = load_scenario(args.scenario)
+        if args.duration == "unbounded":
+            spec = dataclasses.replace(spec, n_samples=UNBOUNDED_SAMPLES)
         eprint(
             f"serving scenario `{spec.name}` ({spec.model}) on loop `{args.loop}`, {args.mode} / {args.wait}; waiting for a controller"
         )

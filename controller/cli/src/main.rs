@@ -410,6 +410,7 @@ impl RunArgs {
                 format: self.trace_format,
                 max_part_bytes,
                 report_every: self.report_every,
+                status_every: self.report_every.min(madrpc_cli::runtime::stream::STATUS_EVERY),
                 quiet: self.quiet,
                 ..Default::default()
             },

@@ -86,11 +86,11 @@ unsafe impl GlobalAlloc for Counting {
 static A: Counting = Counting;
 
 use madrpc::metrics::OnlineMetrics;
-use madrpc_cli::runtime::stream::{StreamOptions, TraceWriter};
 use madrpc::{Controller, ControllerKind, StepInput};
 use madrpc_cli::loops::build_controller;
 use madrpc_cli::runtime::latency::LatencySet;
 use madrpc_cli::runtime::session::{EventLog, FaultCounters, LoopSettings, Session, SessionEnd};
+use madrpc_cli::runtime::stream::{StreamOptions, TraceWriter};
 use shared_types::clock::mono_ns;
 use shared_types::transport::{ControllerPorts, PlantPorts};
 use shared_types::{

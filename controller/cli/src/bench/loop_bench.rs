@@ -137,8 +137,8 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
                 fifo: (args.fifo > 0 && (wait == WaitStrategy::Event || !rt_runtime_limited())).then_some(args.fifo),
                 mlock: true,
                 plot: false,
-        unbounded: false,
-        stream: crate::runtime::stream::StreamOptions::default(),
+                unbounded: false,
+                stream: crate::runtime::stream::StreamOptions::default(),
             };
             // The floor first: a timed sleep on the controller's core under the loop's policy.
             let floor_cycles = (args.steps as f64 * args.floor_share.clamp(0.0, 10.0)) as usize;

@@ -124,7 +124,13 @@ fn check_hello_matches(h: &PlantHello, s: &Scenario, unbounded: bool) -> Result<
     let expected = if unbounded { shared_types::UNBOUNDED_SAMPLES } else { s.n_samples() as u64 };
     if h.n_samples != expected {
         let show = |n: u64| if n == shared_types::UNBOUNDED_SAMPLES { "unbounded (an open-ended run)".to_owned() } else { n.to_string() };
-        let hint = if unbounded { " (this run was started with --duration unbounded)" } else if h.n_samples == shared_types::UNBOUNDED_SAMPLES { " (pass --duration unbounded to control an open-ended run)" } else { "" };
+        let hint = if unbounded {
+            " (this run was started with --duration unbounded)"
+        } else if h.n_samples == shared_types::UNBOUNDED_SAMPLES {
+            " (pass --duration unbounded to control an open-ended run)"
+        } else {
+            ""
+        };
         return Err(RunError::ScenarioMismatch {
             scenario: s.name.clone(),
             field: "n_samples",
@@ -272,7 +278,10 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         }
     }
     if opts.unbounded && opts.plot {
-        return Err(RunError::UnboundedOption { option: "--plot", why: "the figure needs the whole trace in memory; plot the trace files instead" });
+        return Err(RunError::UnboundedOption {
+            option: "--plot",
+            why: "the figure needs the whole trace in memory; plot the trace files instead",
+        });
     }
     let controller_name = custom.as_ref().map_or(opts.controller.as_str(), |c| c.name);
     let any_length = custom.as_ref().is_some_and(|c| c.any_length);

@@ -4,10 +4,10 @@
 //! before the first sample.
 
 use super::latency::LatencySet;
-use madrpc::control::{Controller, StepInput, StepPath};
-use madrpc::predictive::QpBudget;
 use super::stream::{StreamRow, TraceSink, LATE_ANSWER, PLANT_MISS};
+use madrpc::control::{Controller, StepInput, StepPath};
 use madrpc::metrics::OnlineMetrics;
+use madrpc::predictive::QpBudget;
 use madrpc::trace::TraceRow;
 use shared_types::clock::mono_ns;
 use shared_types::transport::{ControllerPorts, Origin, Received, TransportError};

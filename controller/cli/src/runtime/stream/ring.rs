@@ -41,8 +41,14 @@ pub struct Consumer<T> {
 pub fn ring<T: Copy + Send>(capacity: usize) -> (Producer<T>, Consumer<T>) {
     let n = capacity.max(2).next_power_of_two();
     let slots: Box<[UnsafeCell<MaybeUninit<T>>]> = (0..n).map(|_| UnsafeCell::new(MaybeUninit::uninit())).collect();
-    let shared =
-        Arc::new(Shared { slots, mask: n - 1, head: AtomicUsize::new(0), tail: AtomicUsize::new(0), dropped: AtomicU64::new(0), closed: AtomicBool::new(false) });
+    let shared = Arc::new(Shared {
+        slots,
+        mask: n - 1,
+        head: AtomicUsize::new(0),
+        tail: AtomicUsize::new(0),
+        dropped: AtomicU64::new(0),
+        closed: AtomicBool::new(false),
+    });
     (Producer { shared: shared.clone() }, Consumer { shared })
 }
 

@@ -43,7 +43,8 @@ pub fn status_line(
     interval_misses: u64,
     dropped: u64,
 ) -> String {
-    let p: Vec<String> = StepPath::ALL.iter().filter(|s| paths[**s as usize] > 0).map(|s| format!("{} {}", s.as_str(), paths[*s as usize])).collect();
+    let p: Vec<String> =
+        StepPath::ALL.iter().filter(|s| paths[**s as usize] > 0).map(|s| format!("{} {}", s.as_str(), paths[*s as usize])).collect();
     format!(
         "madrpc: {:.0} s · {samples} samples (k = {last_k}) · paths {} · answer p50 {:.1} µs p99.9 {:.1} µs · deadline misses {misses} (+{interval_misses}) · trace rows dropped {dropped}",
         elapsed.as_secs_f64(),
@@ -85,7 +86,9 @@ impl Watch {
                 let wall = SystemTime::now();
                 let mut ser = V2DeflateSerializer::new();
                 let head = IntervalLogWriterBuilder::new()
-                    .add_comment("madrpc run: control-loop latency (ns) per --report-every interval; tags read, observer, qp, compute, answer")
+                    .add_comment(
+                        "madrpc run: control-loop latency (ns) per --report-every interval; tags read, observer, qp, compute, answer",
+                    )
                     .with_start_time(wall)
                     .with_base_time(wall)
                     .begin_log_with(&mut w, &mut ser)
@@ -177,7 +180,8 @@ impl Watch {
         let start = self.last_report.duration_since(self.start);
         let length = now.duration_since(self.last_report);
         if let Some(w) = self.hlog.as_mut() {
-            let mut log = IntervalLogWriterBuilder::new().begin_log_with(w, &mut self.serializer).map_err(|e| format!("latency.hlog: {e}"))?;
+            let mut log =
+                IntervalLogWriterBuilder::new().begin_log_with(w, &mut self.serializer).map_err(|e| format!("latency.hlog: {e}"))?;
             for (tag, h) in TAGS.iter().zip(histograms(&self.interval)) {
                 log.write_histogram(h, start, length, Tag::new(tag)).map_err(|e| format!("latency.hlog: {e}"))?;
             }
@@ -203,7 +207,9 @@ impl Watch {
         });
         let tmp = self.dir.join("latency.json.tmp");
         let text = serde_json::to_string_pretty(&snap).map_err(|e| e.to_string())? + "\n";
-        std::fs::write(&tmp, text).and_then(|_| std::fs::rename(&tmp, self.dir.join("latency.json"))).map_err(|e| format!("latency.json: {e}"))?;
+        std::fs::write(&tmp, text)
+            .and_then(|_| std::fs::rename(&tmp, self.dir.join("latency.json")))
+            .map_err(|e| format!("latency.json: {e}"))?;
         reset(&mut self.interval);
         self.last_report = now;
         self.snapshots += 1;
