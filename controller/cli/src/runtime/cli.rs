@@ -32,6 +32,9 @@ pub fn exit_code(e: &RunError) -> u8 {
 /// Run, print the reports, and return the exit code of the outcome.
 pub fn run(opts: RunOptions) -> Result<u8, RunError> {
     let s = run_loop(&opts)?;
+    // An open-ended run has no completion: the plant's end of run (a stopped plant's interrupted
+    // end) is its normal end (docs/protocol.md §6a).
+    let ended_by_plant = opts.unbounded && s.end == "plant_interrupted";
     for e in &s.events {
         eprintln!("event: {e}");
     }
@@ -40,6 +43,7 @@ pub fn run(opts: RunOptions) -> Result<u8, RunError> {
     println!("sessions: {} · end: {} · wrote {}", s.sessions, s.end, s.out.display());
     Ok(match s.end {
         "completed" | "signal" => exit::OK,
+        _ if ended_by_plant => exit::OK,
         _ => {
             eprintln!("error: the run did not complete (end: {}); the report holds what ran", s.end);
             exit::PLANT_LOST

@@ -217,9 +217,9 @@ impl Watch {
     }
 
     /// The last (partial) interval into the interval log.
-    pub(super) fn finish(&mut self, _dropped: u64, _written: u64) -> std::io::Result<()> {
+    pub(super) fn finish(&mut self) -> std::io::Result<()> {
         let now = Instant::now();
-        if self.interval.answer.len() > 0 || self.interval.compute.len() > 0 {
+        if !self.interval.answer.is_empty() || !self.interval.compute.is_empty() {
             let start = self.last_report.duration_since(self.start);
             let length = now.duration_since(self.last_report);
             if let Some(w) = self.hlog.as_mut() {

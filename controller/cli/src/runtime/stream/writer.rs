@@ -198,7 +198,7 @@ pub(super) fn run(dir: PathBuf, opts: StreamOptions, mut ring: RowConsumer) -> S
     if let Err(e) = files.close_part() {
         files.error.get_or_insert(format!("writing the trace: {e}"));
     }
-    if let Err(e) = watch.finish(ring.dropped(), files.rows_written) {
+    if let Err(e) = watch.finish() {
         files.error.get_or_insert(format!("writing the latency interval log: {e}"));
     }
     StreamOutcome {
