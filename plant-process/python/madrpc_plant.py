@@ -23,6 +23,7 @@ limits, sample time, duration, `u_ss` and events come from the scenario TOML fil
 from __future__ import annotations
 
 import argparse
+import collections
 import ctypes
 import dataclasses
 import json
@@ -50,6 +51,7 @@ CLAMP_TOLERANCE = 1e-9
 STOP_CHECK_NS = 100_000_000  # longest blocking wait between checks of the termination flag
 HANDSHAKE_POLL_S = 0.001
 UNBOUNDED_SAMPLES = (1 << 64) - 1  # PlantHello.n_samples of an open-ended run (docs/protocol.md §6a)
+RTT_WINDOW = 1_000_000  # round trips kept for the report of an open-ended run (the latest ones)
 ANSWERED_SPAN = 1024  # samples whose answered flag is remembered (duplicate vs stale)
 MAX_ORDER = 16
 
@@ -754,7 +756,8 @@ def serve(spec: RunSpec, args, iox2) -> dict:
     # answered flags of the last ANSWERED_SPAN samples only (an open-ended run keeps nothing per
     # sample; an answer to an older sample counts as stale), docs/protocol.md §6a
     answered = [False] * ANSWERED_SPAN
-    rtt = []
+    # an open-ended run keeps the round trips of its last RTT_WINDOW samples only (bounded memory)
+    rtt = collections.deque(maxlen=RTT_WINDOW if spec.n_samples == UNBOUNDED_SAMPLES else None)
     plant_late = 0
     accepted = 0
     next_event = 0

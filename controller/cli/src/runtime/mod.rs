@@ -300,6 +300,11 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         }
     }
 
+    // The trace streams to disk (never preallocated from the run's length); the writer thread
+    // and its ring are set up here, before the first sample.
+    let mut stream_opts = opts.stream.clone();
+    stream_opts.keep_rows |= opts.plot;
+    let (mut sink, writer) = stream::TraceWriter::start(&opts.out, stream_opts)?;
     let plant_report = opts.out.join("plant.json");
     let mut child = if opts.external_plant {
         None
@@ -339,11 +344,6 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         Some(PlantChild::spawn(supervisor::plant_executable(), args, opts.max_restarts)?)
     };
 
-    // The trace streams to disk (never preallocated from the run's length); the writer thread
-    // and its ring are set up here, before the first sample.
-    let mut stream_opts = opts.stream.clone();
-    stream_opts.keep_rows |= opts.plot;
-    let (mut sink, writer) = stream::TraceWriter::start(&opts.out, stream_opts)?;
     let mut metrics = OnlineMetrics::new(&scenario, opts.controller.as_str());
     let mut latency = LatencySet::default();
     let mut faults = FaultCounters::default();

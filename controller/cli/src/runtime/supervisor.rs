@@ -104,6 +104,17 @@ impl PlantChild {
     }
 }
 
+/// A run that ends early (an error after the child started) does not orphan its plant: the
+/// child still running is stopped (SIGTERM, then SIGKILL) and reaped.
+impl Drop for PlantChild {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            self.terminate();
+            let _ = self.finish(Duration::ZERO);
+        }
+    }
+}
+
 fn describe(status: ExitStatus) -> String {
     use std::os::unix::process::ExitStatusExt;
     match (status.code(), status.signal()) {

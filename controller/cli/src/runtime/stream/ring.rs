@@ -41,6 +41,12 @@ pub struct Consumer<T> {
 pub fn ring<T: Copy + Send>(capacity: usize) -> (Producer<T>, Consumer<T>) {
     let n = capacity.max(2).next_power_of_two();
     let slots: Box<[UnsafeCell<MaybeUninit<T>>]> = (0..n).map(|_| UnsafeCell::new(MaybeUninit::uninit())).collect();
+    // Touch every page now, so the loop's pushes take no page fault and the resident memory
+    // is flat from the start.
+    for slot in slots.iter().filter(|_| std::mem::size_of::<T>() > 0) {
+        // SAFETY: writing a byte into an uninitialised slot we own (no reads of it).
+        unsafe { std::ptr::write_volatile(slot.get().cast::<u8>(), 0) };
+    }
     let shared = Arc::new(Shared {
         slots,
         mask: n - 1,
