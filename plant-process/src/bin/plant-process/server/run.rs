@@ -617,3 +617,32 @@ fn empty_report(spec: &RunSpec, cfg: &ServerConfig, plant: &dyn Plant, ts_wall_n
         foreign_subscribers: Vec::new(),
     }
 }
+
+#[cfg(test)]
+mod answered_window_tests {
+    use super::AnsweredWindow;
+
+    /// Duplicate (answered) and stale (never answered) answers are told apart over the last
+    /// `SPAN` samples, whatever the run's length; older ones count as stale.
+    #[test]
+    fn the_window_remembers_the_last_span_samples_only() {
+        let mut w = AnsweredWindow::default();
+        let span = AnsweredWindow::SPAN;
+        for k in 0..3 * span + 7 {
+            w.begin(k);
+            if k % 3 != 0 {
+                w.insert(k);
+            }
+            if k >= 1 {
+                // the sample before: answered unless k - 1 is a multiple of 3
+                assert_eq!(w.contains(k, k - 1), (k - 1) % 3 != 0, "k = {k}");
+            }
+            assert!(!w.contains(k, k), "the current sample is not 'before'");
+        }
+        let k = 3 * span + 7;
+        w.begin(k);
+        assert!(w.contains(k, k - span + 1) == ((k - span + 1) % 3 != 0));
+        assert!(!w.contains(k, k - span), "older than the window: stale");
+        assert!(!w.contains(k, 1));
+    }
+}
