@@ -261,3 +261,25 @@ fn a_loop_file_of_1e8_samples_runs_with_flat_memory() {
     assert_eq!(lat["faults"]["plant_exit_status"], "exit status: 0", "the plant child must end with the run: {lat}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn an_open_ended_plant_is_refused_by_a_controller_not_told_so() {
+    let _s = serial();
+    let dir = common::tmpdir("stream", "refuse");
+    let l = common::loop_name("strm", "refuse");
+    let mut plant = Command::new(common::plant_exe())
+        .args(["--scenario", "dcmotor", "--loop", &l, "--duration", "unbounded", "--start-timeout", "20s"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut c = run(&["--external-plant", "--mode", "lockstep", "--loop", &l, "--quiet", "--connect-timeout", "20s"], &dir.join("run"));
+    let (code, o, e) = wait_exit(&mut c, Duration::from_secs(60));
+    assert_eq!(code, 3, "{o}\n{e}");
+    assert!(e.contains("n_samples = unbounded") && e.contains("--duration unbounded"), "{e}");
+    terminate(&plant);
+    let (pc, _, pe) = wait_exit(&mut plant, Duration::from_secs(60));
+    assert_eq!(pc, 0, "{pe}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

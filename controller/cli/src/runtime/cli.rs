@@ -40,6 +40,13 @@ pub fn run(opts: RunOptions) -> Result<u8, RunError> {
     }
     print!("{}", crate::report::metrics_table(&s.metrics, &s.time_unit));
     print!("{}", s.latency.table());
+    let files: Vec<String> = s.stream.files.iter().filter_map(|f| f.file_name().map(|n| n.to_string_lossy().into_owned())).collect();
+    println!(
+        "trace: {} rows written to {} ({} dropped: the writer could not keep up)",
+        s.stream.rows_written,
+        files.join(", "),
+        s.stream.rows_dropped
+    );
     println!("sessions: {} · end: {} · wrote {}", s.sessions, s.end, s.out.display());
     Ok(match s.end {
         "completed" | "signal" => exit::OK,
