@@ -630,18 +630,18 @@ mod answered_window_tests {
         let span = AnsweredWindow::SPAN;
         for k in 0..3 * span + 7 {
             w.begin(k);
-            if k % 3 != 0 {
+            if !k.is_multiple_of(3) {
                 w.insert(k);
             }
             if k >= 1 {
                 // the sample before: answered unless k - 1 is a multiple of 3
-                assert_eq!(w.contains(k, k - 1), (k - 1) % 3 != 0, "k = {k}");
+                assert_eq!(w.contains(k, k - 1), !(k - 1).is_multiple_of(3), "k = {k}");
             }
             assert!(!w.contains(k, k), "the current sample is not 'before'");
         }
         let k = 3 * span + 7;
         w.begin(k);
-        assert!(w.contains(k, k - span + 1) == ((k - span + 1) % 3 != 0));
+        assert_eq!(w.contains(k, k - span + 1), !(k - span + 1).is_multiple_of(3));
         assert!(!w.contains(k, k - span), "older than the window: stale");
         assert!(!w.contains(k, 1));
     }
