@@ -2,8 +2,9 @@
 //! watches the controller thread while it runs a real session against a plant thread over real
 //! iceoryx2 services.
 //!
-//! What it pins down: the control step, the latency histograms, the trace buffer and the fault
-//! bookkeeping allocate nothing; in the steady state the only allocations are iceoryx2 0.10's own, one small block
+//! What it pins down: the control step, the latency histograms, the push into the streamed
+//! trace's ring (a writer thread turns the rows into trace.csv meanwhile), the online metrics
+//! and the fault bookkeeping allocate nothing; in the steady state the only allocations are iceoryx2 0.10's own, one small block
 //! per sample sent (its sample's shared state, freed at send; the public API offers no way
 //! around it), so the count must equal the number of actuations sent and every block must be
 //! freed.
@@ -84,11 +85,12 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static A: Counting = Counting;
 
-use madrpc::trace::Trace;
+use madrpc::metrics::OnlineMetrics;
 use madrpc::{Controller, ControllerKind, StepInput};
 use madrpc_cli::loops::build_controller;
 use madrpc_cli::runtime::latency::LatencySet;
 use madrpc_cli::runtime::session::{EventLog, FaultCounters, LoopSettings, Session, SessionEnd};
+use madrpc_cli::runtime::stream::{StreamOptions, TraceWriter};
 use shared_types::clock::mono_ns;
 use shared_types::transport::{ControllerPorts, PlantPorts};
 use shared_types::{
@@ -239,7 +241,10 @@ fn session_allocations(with_commands: bool) {
         .unwrap();
     let (mut controller, _) = build_controller(ControllerKind::Madrpc, &s, hello.y0).unwrap();
     // Everything the loop needs is allocated here, before it starts.
-    let mut trace = Trace { rows: Vec::with_capacity(s.n_samples() + 16) };
+    let dir = std::env::temp_dir().join(format!("madrpc-alloc-{}-{}", std::process::id(), mono_ns()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (mut trace, writer) = TraceWriter::start(&dir, StreamOptions { keep_rows: true, ..Default::default() }).unwrap();
+    let mut metrics = OnlineMetrics::new(&s, "madrpc");
     let mut latency = LatencySet::default();
     let mut faults = FaultCounters::default();
     let mut events = EventLog::with_capacity(16);
@@ -277,6 +282,7 @@ fn session_allocations(with_commands: bool) {
         settings: LoopSettings::default(),
         controller: &mut controller,
         trace: &mut trace,
+        metrics: &mut metrics,
         latency: &mut latency,
         faults: &mut faults,
         events: &mut events,
@@ -296,7 +302,14 @@ fn session_allocations(with_commands: bool) {
         assert_eq!(live.as_ref().unwrap().counters.accepted, commands, "every status accepted");
     }
     assert_eq!(end, SessionEnd::Completed);
-    assert_eq!(trace.rows.len() as u64, n);
+    assert_eq!(faults.trace_dropped, 0);
+    let outcome = writer.finish(trace);
+    assert_eq!(outcome.rows_written, n);
+    assert_eq!(metrics.rows() as u64, n);
+    let csv = std::fs::read_to_string(dir.join("trace.csv")).unwrap();
+    assert_eq!(csv, madrpc::trace::Trace { rows: outcome.kept }.to_csv(), "the streamed trace.csv is the in-memory trace's CSV");
+    assert_eq!(csv.lines().count() as u64, n + 1);
+    std::fs::remove_dir_all(&dir).unwrap();
     eprintln!(
         "session loop (commands: {with_commands}), steady state: {allocs} allocations, {frees} frees, largest {max_size} bytes, over {sends} samples and {commands} commands"
     );
