@@ -54,6 +54,8 @@ impl MinimalController {
             pid: std::process::id(),
             wait: self.ports.measurement.strategy().code(),
             controller: encode_name("test"),
+            flags: 0,
+            _reserved0: 0,
         };
         tamper(&mut ch);
         self.ports.controller_hello.send(&ch).expect("send the controller hello");

@@ -98,6 +98,15 @@ pub const DATA_QOS: PubSubQos = PubSubQos {
     safe_overflow: true,
 };
 
+/// The actuation service: as [`DATA_QOS`] but two publishers, so a controller can take over a
+/// loop whose controller still runs (`madrpc run --take-over`); the plant applies only the
+/// actuations of the node whose hello it accepted (docs/protocol.md §5, §10).
+pub const ACTUATION_QOS: PubSubQos = PubSubQos { max_publishers: 2, ..DATA_QOS };
+
+/// The controller-hello service: as [`HELLO_QOS`] but two publishers (the controller in charge
+/// and one taking over).
+pub const CONTROLLER_HELLO_QOS: PubSubQos = PubSubQos { max_publishers: 2, ..HELLO_QOS };
+
 /// Hello services: history 1, so a subscriber that connects late still receives the hello.
 pub const HELLO_QOS: PubSubQos = PubSubQos {
     max_publishers: 1,
@@ -709,8 +718,8 @@ impl PlantPorts {
         let names = loop_name.services();
         let node = open_node(&plant_node_name(loop_name))?;
         let n = &node.node;
-        let actuation = Receiver::open(n, &names.actuation, &DATA_QOS, &names.actuation_event, wait)?;
-        let controller_hello = Receiver::open(n, &names.controller_hello, &HELLO_QOS, &names.actuation_event, WaitStrategy::Spin)?;
+        let actuation = Receiver::open(n, &names.actuation, &ACTUATION_QOS, &names.actuation_event, wait)?;
+        let controller_hello = Receiver::open(n, &names.controller_hello, &CONTROLLER_HELLO_QOS, &names.actuation_event, WaitStrategy::Spin)?;
         let measurement = Sender::open(n, &names.measurement, &DATA_QOS, &names.measurement_event)?;
         let hello = Sender::open(n, &names.plant_hello, &HELLO_QOS, &names.measurement_event)?;
         Ok(PlantPorts { hello, measurement, actuation, controller_hello, names, node })
@@ -745,8 +754,8 @@ impl ControllerPorts {
         let n = &node.node;
         let measurement = Receiver::open(n, &names.measurement, &DATA_QOS, &names.measurement_event, wait)?;
         let plant_hello = Receiver::open(n, &names.plant_hello, &HELLO_QOS, &names.measurement_event, WaitStrategy::Spin)?;
-        let actuation = Sender::open(n, &names.actuation, &DATA_QOS, &names.actuation_event)?;
-        let controller_hello = Sender::open(n, &names.controller_hello, &HELLO_QOS, &names.actuation_event)?;
+        let actuation = Sender::open(n, &names.actuation, &ACTUATION_QOS, &names.actuation_event)?;
+        let controller_hello = Sender::open(n, &names.controller_hello, &CONTROLLER_HELLO_QOS, &names.actuation_event)?;
         Ok(ControllerPorts { plant_hello, measurement, actuation, controller_hello, names, node })
     }
 }

@@ -312,6 +312,44 @@ pub struct PlantHello {
     pub model: [u8; NAME_LEN],
     /// Scenario name, UTF-8, NUL-padded (truncated at a char boundary if longer).
     pub scenario: [u8; SCENARIO_NAME_LEN],
+    /// The plant's state when this hello was sent: the sample `k` last published (0 before the
+    /// run), its output `y_k` and the input applied over `[k-1, k)` (`y0`, `u_ss` at the start).
+    /// A controller taking over a running loop starts from it (docs/protocol.md §5).
+    pub k: u64,
+    pub y: f64,
+    pub u_applied: f64,
+    /// Process id of the controller in charge (0 = none yet).
+    pub controller_pid: u32,
+    /// [`Announce`]: why this hello was sent.
+    pub announce: u32,
+}
+
+/// Why a [`PlantHello`] was sent (its `announce` field, docs/protocol.md §5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum Announce {
+    /// Start of the run: the plant waits for its first controller.
+    Start = 0,
+    /// Answer to a state request (a ControllerHello with session 0): the run is under way, `k`,
+    /// `y`, `u_applied` are the current state.
+    State = 1,
+    /// A controller hand-shake was accepted: `controller_pid` controls the loop from now on.
+    Accepted = 2,
+    /// A controller hand-shake was refused (the controller in charge, `controller_pid`, is
+    /// alive and the newcomer did not ask to take over).
+    Refused = 3,
+}
+
+impl Announce {
+    pub const fn from_u32(v: u32) -> Option<Announce> {
+        match v {
+            0 => Some(Announce::Start),
+            1 => Some(Announce::State),
+            2 => Some(Announce::Accepted),
+            3 => Some(Announce::Refused),
+            _ => None,
+        }
+    }
 }
 
 /// Controller → plant, once per run on the controller-hello service (history 1): "I am
@@ -328,6 +366,20 @@ pub struct ControllerHello {
     pub wait: u32,
     /// Controller name (`madrpc`, `ladrc`, …), UTF-8, NUL-padded.
     pub controller: [u8; NAME_LEN],
+    /// [`controller_hello_flags`].
+    pub flags: u32,
+    /// Must be 0.
+    pub _reserved0: u32,
+}
+
+/// Bits of [`ControllerHello::flags`].
+pub mod controller_hello_flags {
+    /// Take the loop over even though the controller in charge is alive (`madrpc run
+    /// --take-over`); without it the plant accepts a new controller only when the old one is
+    /// gone (docs/protocol.md §5).
+    pub const TAKE_OVER: u32 = 1 << 0;
+    /// Every defined bit; the others are reserved and must be 0.
+    pub const ALL: u32 = (1 << 1) - 1;
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -390,11 +442,12 @@ pub const ACTUATION_LAYOUT: StructLayout = layout!(Actuation, "madrpc::Actuation
 pub const PLANT_HELLO_LAYOUT: StructLayout = layout!(PlantHello, "madrpc::PlantHello::v1", {
     header: Header, ts: f64, ts_wall_ns: u64, n_samples: u64, u_min: f64, u_max: f64,
     du_min: f64, du_max: f64, u_ss: f64, y0: f64, safe_input: f64, mode: u32,
-    watchdog_misses: u32, model: [u8; 32], scenario: [u8; 64],
+    watchdog_misses: u32, model: [u8; 32], scenario: [u8; 64], k: u64, y: f64, u_applied: f64,
+    controller_pid: u32, announce: u32,
 });
 
 pub const CONTROLLER_HELLO_LAYOUT: StructLayout = layout!(ControllerHello, "madrpc::ControllerHello::v1", {
-    header: Header, pid: u32, wait: u32, controller: [u8; 32],
+    header: Header, pid: u32, wait: u32, controller: [u8; 32], flags: u32, _reserved0: u32,
 });
 
 /// Every wire struct, in the order they enter the fingerprint.
@@ -540,7 +593,7 @@ const _: () = {
     assert!(offset_of!(Actuation, _reserved0) == 73);
     assert!(offset_of!(Actuation, flags) == 76);
 
-    assert!(size_of::<PlantHello>() == 224 && align_of::<PlantHello>() == 8);
+    assert!(size_of::<PlantHello>() == 256 && align_of::<PlantHello>() == 8);
     assert!(offset_of!(PlantHello, header) == 0);
     assert!(offset_of!(PlantHello, ts) == 40);
     assert!(offset_of!(PlantHello, ts_wall_ns) == 48);
@@ -556,12 +609,19 @@ const _: () = {
     assert!(offset_of!(PlantHello, watchdog_misses) == 124);
     assert!(offset_of!(PlantHello, model) == 128);
     assert!(offset_of!(PlantHello, scenario) == 160);
+    assert!(offset_of!(PlantHello, k) == 224);
+    assert!(offset_of!(PlantHello, y) == 232);
+    assert!(offset_of!(PlantHello, u_applied) == 240);
+    assert!(offset_of!(PlantHello, controller_pid) == 248);
+    assert!(offset_of!(PlantHello, announce) == 252);
 
-    assert!(size_of::<ControllerHello>() == 80 && align_of::<ControllerHello>() == 8);
+    assert!(size_of::<ControllerHello>() == 88 && align_of::<ControllerHello>() == 8);
     assert!(offset_of!(ControllerHello, header) == 0);
     assert!(offset_of!(ControllerHello, pid) == 40);
     assert!(offset_of!(ControllerHello, wait) == 44);
     assert!(offset_of!(ControllerHello, controller) == 48);
+    assert!(offset_of!(ControllerHello, flags) == 80);
+    assert!(offset_of!(ControllerHello, _reserved0) == 84);
 };
 
 // ---------------------------------------------------------------------------------------------
@@ -676,7 +736,17 @@ impl PlantHello {
         if decode_name(&self.scenario).is_none() {
             return Err(invalid(w, "scenario", 0, "not UTF-8"));
         }
+        finite(w, "y", self.y)?;
+        finite(w, "u_applied", self.u_applied)?;
+        if Announce::from_u32(self.announce).is_none() {
+            return Err(invalid(w, "announce", self.announce as u64, "must be 0..=3"));
+        }
         Ok(())
+    }
+
+    /// Why the hello was sent (valid after [`PlantHello::check`]).
+    pub fn announce(&self) -> Option<Announce> {
+        Announce::from_u32(self.announce)
     }
 
     /// The mode (valid after [`PlantHello::check`]).
@@ -694,13 +764,30 @@ impl PlantHello {
 }
 
 impl ControllerHello {
-    /// Check the header and the name.
+    /// Check the header, the name, and no reserved bits or bytes.
     pub fn check(&self) -> Result<(), ProtocolError> {
+        let w = WireStruct::ControllerHello;
         self.header.check(MessageKind::ControllerHello)?;
         if decode_name(&self.controller).is_none() {
-            return Err(invalid(WireStruct::ControllerHello, "controller", 0, "not UTF-8"));
+            return Err(invalid(w, "controller", 0, "not UTF-8"));
+        }
+        if self.flags & !controller_hello_flags::ALL != 0 {
+            return Err(invalid(w, "flags", self.flags as u64, "reserved bits set"));
+        }
+        if self._reserved0 != 0 {
+            return Err(invalid(w, "_reserved0", self._reserved0 as u64, "reserved bytes must be 0"));
         }
         Ok(())
+    }
+
+    /// A state request (docs/protocol.md §5): session 0, "announce yourself with your state".
+    pub const fn is_state_request(&self) -> bool {
+        self.header.session == 0
+    }
+
+    /// Whether the controller asks to take the loop over from a live controller.
+    pub const fn takes_over(&self) -> bool {
+        self.flags & controller_hello_flags::TAKE_OVER != 0
     }
 
     pub fn controller_name(&self) -> &str {
@@ -869,6 +956,11 @@ mod tests {
             watchdog_misses: 5,
             model: encode_name("gf"),
             scenario: encode_name("gf_nominal"),
+            k: 0,
+            y: 0.0,
+            u_applied: 0.0,
+            controller_pid: 0,
+            announce: Announce::Start as u32,
         };
         assert_eq!(h.check(), Ok(()));
         assert_eq!(h.model_name(), "gf");
@@ -877,6 +969,22 @@ mod tests {
         assert!(PlantHello { du_min: 0.1, ..h }.check().is_err());
         assert!(PlantHello { mode: Mode::Realtime as u32, ..h }.check().is_err());
         assert!(PlantHello { mode: 2, ..h }.check().is_err());
+        assert!(PlantHello { y: f64::NAN, ..h }.check().is_err());
+        assert!(PlantHello { announce: 4, ..h }.check().is_err());
+        assert_eq!(PlantHello { announce: 1, ..h }.announce(), Some(Announce::State));
+
+        let ch = ControllerHello {
+            header: Header::new(MessageKind::ControllerHello, 0, 0, 1),
+            pid: 1,
+            wait: 0,
+            controller: encode_name("madrpc"),
+            flags: controller_hello_flags::TAKE_OVER,
+            _reserved0: 0,
+        };
+        assert_eq!(ch.check(), Ok(()));
+        assert!(ch.is_state_request() && ch.takes_over());
+        assert!(ControllerHello { flags: 2, ..ch }.check().is_err());
+        assert!(ControllerHello { _reserved0: 1, ..ch }.check().is_err());
     }
 
     #[test]

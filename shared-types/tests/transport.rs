@@ -186,6 +186,11 @@ fn hello_history_reaches_a_late_subscriber() {
         watchdog_misses: 5,
         model: encode_name("lag"),
         scenario: encode_name("test"),
+        k: 0,
+        y: 0.0,
+        u_applied: 0.0,
+        controller_pid: 0,
+        announce: 0,
     };
     plant.hello.send(&hello).unwrap();
     // the controller starts after the hello was published

@@ -73,6 +73,11 @@ impl HostilePlant {
             watchdog_misses: 0,
             model: encode_name("gf"),
             scenario: encode_name("gf"),
+            k: 0,
+            y: 0.0,
+            u_applied: s.u_ss,
+            controller_pid: 0,
+            announce: 0,
         };
         ports.hello.send(&hello).unwrap();
         HostilePlant { ports, session, n: s.n_samples() as u64 }
@@ -478,6 +483,8 @@ fn an_intruder_after_the_controller_died_is_refused_until_it_hand_shakes() {
                     pid: std::process::id(),
                     wait: 0,
                     controller: encode_name("intruder"),
+                    flags: 0,
+                    _reserved0: 0,
                 })
                 .unwrap();
             hello_at = m.header.seq;

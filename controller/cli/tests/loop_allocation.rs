@@ -171,6 +171,11 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
             watchdog_misses: 0,
             model: encode_name("gf"),
             scenario: encode_name("gf"),
+            k: 0,
+            y: plant.output(),
+            u_applied: scen.u_ss,
+            controller_pid: 0,
+            announce: 0,
         };
         ports.hello.send(&hello).unwrap();
         loop {
@@ -218,6 +223,8 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
             pid: std::process::id(),
             wait: 0,
             controller: encode_name("madrpc"),
+            flags: 0,
+            _reserved0: 0,
         })
         .unwrap();
     let (mut controller, _) = build_controller(ControllerKind::Madrpc, &s, hello.y0).unwrap();

@@ -262,6 +262,11 @@ fn bad_samples_are_rejected_counted_and_answered_with_the_input_held() {
         watchdog_misses: 0,
         model: encode_name("gf"),
         scenario: encode_name("gf"),
+        k: 0,
+        y: 0.0,
+        u_applied: scenario.u_ss,
+        controller_pid: 0,
+        announce: 0,
     };
     ports.hello.send(&hello).unwrap();
     let mut run = madrpc(&["--scenario", "gf", "--mode", "lockstep", "--external-plant", "--loop", &l], &dir).spawn().unwrap();

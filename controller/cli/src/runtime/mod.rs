@@ -177,6 +177,8 @@ fn handshake(
         pid: std::process::id(),
         wait: wait.code(),
         controller: encode_name(controller_name),
+        flags: 0,
+        _reserved0: 0,
     };
     ports.controller_hello.send(&ch)?;
     Ok(Some((hello, origin)))

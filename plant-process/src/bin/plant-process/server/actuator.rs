@@ -76,6 +76,11 @@ impl Actuator {
         self.u_prev
     }
 
+    /// Consecutive samples without a valid actuation.
+    pub fn consecutive_misses(&self) -> u32 {
+        self.consecutive_misses
+    }
+
     /// The safe input actually targeted (after the magnitude clamp).
     pub fn safe_input(&self) -> f64 {
         self.safe_input

@@ -4,9 +4,11 @@
 //! - [`run::serve`] — the loop: hello, hand-shake, per sample: events, measurement, wait for the
 //!   actuation, clamp / hold / watchdog, advance; end-of-run measurement.
 //! - [`actuator`] — hard-limit clamp, hold, watchdog ramp.
+//! - [`handover`] — who controls the plant: state requests, hand-shakes, take-overs.
 //! - [`report`] — counters, round-trip histogram, `.hgrm` + JSON report.
 
 pub mod actuator;
+pub mod handover;
 pub mod report;
 pub mod run;
 

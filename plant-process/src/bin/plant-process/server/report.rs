@@ -126,6 +126,13 @@ pub struct RunReport {
     pub notifications: u64,
     /// Controller hand-shakes (1 + later hellos of new controllers for this session).
     pub controller_handshakes: u64,
+    /// Hand-shakes refused: the controller in charge was alive and the newcomer did not ask to
+    /// take over (docs/protocol.md §5).
+    pub refused_handshakes: u64,
+    /// Hand-shakes accepted with the take-over flag while the previous controller was alive.
+    pub take_overs: u64,
+    /// State requests answered with a re-sent hello.
+    pub state_requests: u64,
     /// Process ids of nodes other than the controller's that subscribed to the measurements.
     pub foreign_subscribers: Vec<i32>,
 }
@@ -133,7 +140,7 @@ pub struct RunReport {
 impl RunReport {
     /// More notifications than a controller legitimately gives (one per actuation and hello).
     pub fn notification_flood(&self) -> bool {
-        self.notifications > 4 * (self.actuations_received + self.controller_handshakes) + 1024
+        self.notifications > 4 * (self.actuations_received + self.controller_handshakes + self.refused_handshakes + self.state_requests) + 1024
     }
 }
 
@@ -217,6 +224,9 @@ impl RunReport {
             "notifications": self.notifications,
             "notification_flood": self.notification_flood(),
             "controller_handshakes": self.controller_handshakes,
+            "refused_handshakes": self.refused_handshakes,
+            "take_overs": self.take_overs,
+            "state_requests": self.state_requests,
             "foreign_subscribers": self.foreign_subscribers,
         })
     }

@@ -1,5 +1,6 @@
 //! The plant server loop.
 
+use core::cell::Cell;
 use core::time::Duration;
 use std::fmt;
 
@@ -7,11 +8,12 @@ use shared_types::clock::{mono_ns, spin_until_ns, wait_until_ns};
 use shared_types::signal::termination_requested;
 use shared_types::transport::{Origin, PlantPorts, Received, TransportError, WaitStrategy};
 use shared_types::{
-    encode_name, measurement_flags, Actuation, ControllerHello, Header, InputSource, LoopName, Measurement, MessageKind, Mode, PlantHello,
-    ProtocolError,
+    encode_name, measurement_flags, Actuation, Announce, ControllerHello, Header, InputSource, LoopName, Measurement, MessageKind, Mode,
+    PlantHello, ProtocolError,
 };
 
 use super::actuator::Actuator;
+use super::handover::{announce, PlantState, Seat};
 use super::report::{latency_histogram, Rejections, RunReport, StopReason};
 use shared_types::{Limits, Scenario};
 use shared_types::{Plant, PlantError, PlantEvent};
@@ -180,6 +182,11 @@ impl RunOutcome {
 
 /// Longest blocking wait between checks of the termination flag.
 const STOP_CHECK: u64 = 100_000_000;
+/// Lockstep: how often a plant waiting for an actuation looks for a new controller's hello.
+const LOCKSTEP_HELLO_CHECK: u64 = 10_000_000;
+/// Consecutive misses after which a silent controller may be replaced, when the watchdog is
+/// disabled (otherwise the watchdog's `watchdog_misses`).
+const DEFAULT_SILENCE: u32 = 5;
 
 /// Serve `plant` for the run `spec` (see `docs/protocol.md` for the protocol):
 ///
@@ -213,7 +220,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
 
     // 1. hello
     let y0 = plant.output();
-    let hello = PlantHello {
+    let mut hello = PlantHello {
         header: Header::new(MessageKind::PlantHello, session, 0, mono_ns()),
         ts: spec.ts,
         ts_wall_ns,
@@ -229,6 +236,11 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
         watchdog_misses: cfg.watchdog_misses,
         model: encode_name(plant.model()),
         scenario: encode_name(&spec.scenario),
+        k: 0,
+        y: y0,
+        u_applied: spec.u_ss,
+        controller_pid: 0,
+        announce: Announce::Start as u32,
     };
     hello.check().map_err(|e| ServerError::Config(format!("own hello invalid: {e}")))?;
     ports.hello.send(&hello)?;
@@ -245,6 +257,8 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
                 incompatible = Some(e);
                 true
             }
+            // a state request: the hello (history) already answers it
+            Ok(()) if h.is_state_request() => false,
             Ok(()) if h.header.session != session => {
                 ignored += 1;
                 false
@@ -263,7 +277,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
     if let Some(e) = incompatible {
         return Err(ServerError::IncompatibleController(e));
     }
-    let mut controller_hello = match got {
+    let controller_hello = match got {
         Received::Sample { value, .. } => value,
         Received::TimedOut => {
             if let Some(sig) = termination_requested() {
@@ -298,9 +312,14 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
     let mut y_last = y0;
     // The controller's identity: iceoryx2 stamps every sample with its publisher's node id, so
     // only the node whose hello opened the session can actuate; another process (say one that
-    // took the actuation publisher after the controller died) must hand-shake first.
-    let mut controller_node = controller_origin.node;
-    let mut handshakes = 1u64;
+    // took the actuation publisher after the controller died) must hand-shake first, and is
+    // accepted only when the controller in charge is gone or it asks to take over (§5).
+    let mut seat = Seat::new(controller_hello, controller_origin);
+    let silence = if cfg.watchdog_misses > 0 { cfg.watchdog_misses } else { DEFAULT_SILENCE };
+    let loop_name = cfg.loop_name.to_string();
+    // The run is under way: the hello's history now names the controller in charge, so a
+    // controller that subscribes later never mistakes it for a plant waiting for its first one.
+    announce(&ports, &mut hello, Announce::Accepted, PlantState { k: 0, y: y0, u_applied: spec.u_ss, consecutive_misses: 0 }, seat.pid)?;
     let mut actuations_received = 0u64;
     let mut foreign_subscribers = foreign(ports.measurement.subscriber_pids(), controller_origin.pid);
     for p in &foreign_subscribers {
@@ -349,25 +368,15 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
         ports.measurement.send(&m)?;
         published = k + 1;
 
-        // A new controller (the previous one died) opens its own part of the session with a
-        // fresh hello: from then on only its actuations count. Bounded: a few hellos per sample.
-        for _ in 0..4 {
-            let Some((h, origin)) = ports.controller_hello.try_receive_from()? else { break };
-            if h.check().is_ok() && h.header.session == session && origin.node != controller_node {
-                controller_node = origin.node;
-                controller_hello = h;
-                handshakes += 1;
-                eprintln!(
-                    "plant-process: controller `{}` ({origin}) said hello at sample {k}: it controls the plant from now on",
-                    h.controller_name()
-                );
-            }
-        }
+        // State requests and new controllers (§5): a few hellos per sample (bounded work).
+        let state = PlantState { k, y, u_applied: actuator.u_prev(), consecutive_misses: actuator.consecutive_misses() };
+        seat.look(&ports, &mut hello, state, silence, &loop_name)?;
+        let controller_node = Cell::new(seat.node);
 
         // wait for the actuation answering k
         let mut accept = |a: &Actuation, _recv: u64, origin: Origin| -> bool {
             actuations_received += 1;
-            if origin.node != controller_node {
+            if origin.node != controller_node.get() {
                 rej.foreign += 1;
                 rej.first_foreign_pid.get_or_insert(origin.pid);
                 return false;
@@ -399,10 +408,16 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
             Mode::Lockstep => {
                 let give_up_at = t_pub + cfg.give_up.as_nanos() as u64;
                 loop {
-                    let chunk = give_up_at.min(mono_ns() + STOP_CHECK);
+                    let chunk = give_up_at.min(mono_ns() + LOCKSTEP_HELLO_CHECK);
                     match ports.actuation.receive_until_from(chunk, false, &mut accept)? {
                         Received::Sample { value, recv_ns } => break Some((value, recv_ns)),
                         Received::TimedOut => {
+                            // The controller is silent: a successor may be knocking (§5); its
+                            // actuations count from the next turn of this wait. In lockstep only
+                            // a dead controller or a take-over request hands the seat on.
+                            let state = PlantState { k, y, u_applied: actuator.u_prev(), consecutive_misses: 0 };
+                            seat.look(&ports, &mut hello, state, 0, &loop_name)?;
+                            controller_node.set(seat.node);
                             if let Some(sig) = termination_requested() {
                                 stop = StopReason::Signal(sig);
                                 break 'samples;
@@ -472,7 +487,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
             eprintln!("plant-process: watchdog released at sample {k}: the controller's actuations are applied again");
         }
     }
-    for p in foreign(ports.measurement.subscriber_pids(), controller_origin.pid) {
+    for p in foreign(foreign(ports.measurement.subscriber_pids(), controller_origin.pid), seat.pid) {
         if !foreign_subscribers.contains(&p) {
             foreign_subscribers.push(p);
         }
@@ -511,10 +526,13 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
         round_trip: rtt,
         publish_lateness: lateness,
         dead_nodes_cleaned: ports.node.cleanup.cleanups,
-        controller: controller_hello.controller_name().to_owned(),
+        controller: seat.hello.controller_name().to_owned(),
         actuations_received,
         notifications: ports.actuation.notifications(),
-        controller_handshakes: handshakes,
+        controller_handshakes: seat.handshakes,
+        refused_handshakes: seat.refused,
+        take_overs: seat.take_overs,
+        state_requests: seat.state_requests,
         foreign_subscribers,
     };
     Ok(RunOutcome { report })
@@ -572,6 +590,9 @@ fn empty_report(spec: &RunSpec, cfg: &ServerConfig, plant: &dyn Plant, ts_wall_n
         actuations_received: 0,
         notifications: ports.actuation.notifications(),
         controller_handshakes: 0,
+        refused_handshakes: 0,
+        take_overs: 0,
+        state_requests: 0,
         foreign_subscribers: Vec::new(),
     }
 }

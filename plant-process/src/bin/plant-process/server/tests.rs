@@ -95,6 +95,8 @@ fn controller(
             pid: std::process::id(),
             wait: WaitStrategy::Event.code(),
             controller: encode_name("test"),
+            flags: 0,
+            _reserved0: 0,
         };
         ports.controller_hello.send(&ch).unwrap();
         let mut got = Vec::new();
@@ -256,6 +258,8 @@ fn incompatible_controller_is_refused() {
             pid: 1,
             wait: 1,
             controller: encode_name("bad"),
+            flags: 0,
+            _reserved0: 0,
         };
         ch.header.fingerprint ^= 0xff;
         ports.controller_hello.send(&ch).unwrap();
