@@ -152,6 +152,14 @@ pub trait Controller: Send {
     fn finished(&self) -> bool {
         false
     }
+    /// Take over a running plant (docs/method.md §4, "Taking over a running plant"): restart
+    /// the controller's state as if the plant were at rest under the applied input `u_applied`
+    /// with output `y`, so that its first input continues from `u_applied`. `Err` names why a
+    /// controller cannot (the loop then refuses the take-over).
+    fn initialise_at(&mut self, y: f64, u_applied: f64) -> Result<(), &'static str> {
+        let _ = (y, u_applied);
+        Err("this controller cannot be initialised from a running plant's state")
+    }
     /// Solver outcomes the paths do not show, counted over the run (zero for the laws).
     fn solver_counts(&self) -> crate::predictive::mpc_core::SolverCounts {
         Default::default()

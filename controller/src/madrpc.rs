@@ -113,6 +113,18 @@ impl Controller for Madrpc {
         self.core.counts
     }
 
+    /// The observer at the hold point `xh = [y, 0, -b0 u_applied]` (the fixed point of its
+    /// prediction under the held input, docs/method.md §4), `u0_{-1} = 0`, `u_{-1} = u_applied`,
+    /// no previous plan.
+    fn initialise_at(&mut self, y: f64, u_applied: f64) -> Result<(), &'static str> {
+        if !(y.is_finite() && u_applied.is_finite()) {
+            return Err("the plant's state is not finite");
+        }
+        self.rejector.reset(y, u_applied);
+        self.core.restart_at(u_applied);
+        Ok(())
+    }
+
     fn step(&mut self, input: &StepInput) -> StepOutput {
         let t_start = std::time::Instant::now();
         // The applied input echo must be usable; otherwise trust our own last output.
@@ -348,6 +360,60 @@ mod tests {
             paths.push(out.path);
         }
         assert!(paths.contains(&StepPath::SlackFallback), "{paths:?}");
+    }
+
+    /// A take-over (docs/method.md §4): after `initialise_at(y, u)` the first input continues
+    /// from the applied one. Checked against independent computations: the hold point is the
+    /// fixed point of the ESO's prediction (computed here from `a`, `g1`, `g2`), at the
+    /// reference the first input is the applied one, and away from it the first step equals that
+    /// of a controller built at rest at that operating point (the §4 initial state) and lies
+    /// within the rate limit of the applied input.
+    #[test]
+    fn initialise_at_continues_from_the_applied_input() {
+        let (cfg, setup) = dc_motor_config();
+        let (du_min, du_max) = (setup.limits.du_min.unwrap(), setup.limits.du_max.unwrap());
+        let (y, u) = (12.0, 3.5);
+        // the hold point, by hand: xh1' = y + g1 xh3 + b0 g1 u = y, xh2' = g2 xh3 + b0 g2 u = 0
+        let m = ModifiedPlant::new(setup.ts, cfg.tau, cfg.b0);
+        let xh3 = -cfg.b0 * u;
+        assert!((y + m.g2 * 0.0 + m.g1 * xh3 + m.b0 * m.g1 * u - y).abs() < 1e-12);
+        assert!((m.a * 0.0 + m.g2 * xh3 + m.b0 * m.g2 * u).abs() < 1e-12);
+
+        // a controller that ran elsewhere first (its state says nothing about this plant)
+        let mut c = Madrpc::new(cfg.clone(), setup).unwrap();
+        let mut u_prev = 0.0;
+        for _ in 0..30 {
+            u_prev = c.step(&StepInput { y: Some(0.3), r: 15.0, u_applied_prev: u_prev, budget: FREE }).u;
+        }
+        c.initialise_at(y, u).unwrap();
+        let x = c.rejector().eso().state();
+        assert_eq!([x[0], x[1], x[2]], [y, 0.0, xh3]);
+
+        // at the reference, at rest: nothing to do, the first input is the applied one
+        let mut at_ref = Madrpc::new(cfg.clone(), setup).unwrap();
+        at_ref.initialise_at(y, u).unwrap();
+        let out = at_ref.step(&StepInput { y: Some(y), r: y, u_applied_prev: u, budget: FREE });
+        assert_eq!(out.path, StepPath::Optimal);
+        assert!((out.u - u).abs() < 1e-9, "first input {} vs the applied {u}", out.u);
+
+        // away from the reference: the same first step as a controller started at rest there
+        let r = 30.0;
+        let out = c.step(&StepInput { y: Some(y), r, u_applied_prev: u, budget: FREE });
+        let mut fresh = Madrpc::new(cfg.clone(), LoopSetup { y0: y, u_ss: u, ..setup }).unwrap();
+        let want = fresh.step(&StepInput { y: Some(y), r, u_applied_prev: u, budget: FREE });
+        assert!((out.u - want.u).abs() < 1e-9, "{} vs {}", out.u, want.u);
+        assert!(out.u - u <= du_max + 1e-9 && out.u - u >= du_min - 1e-9, "first input {} leaves the rate limit of {u}", out.u);
+        assert!((out.u - u).abs() > 1e-3, "the step must move towards r (the test distinguishes hold from control)");
+
+        // without the initialisation the stale state would answer differently
+        let mut stale = Madrpc::new(cfg, setup).unwrap();
+        for _ in 0..30 {
+            let _ = stale.step(&StepInput { y: Some(0.3), r: 15.0, u_applied_prev: 0.0, budget: FREE });
+        }
+        let s = stale.step(&StepInput { y: Some(y), r, u_applied_prev: u, budget: FREE });
+        assert!((s.u - want.u).abs() > 1e-3, "the test must be able to fail: {} vs {}", s.u, want.u);
+        // and a non-finite state is refused
+        assert!(fresh.initialise_at(f64::NAN, 0.0).is_err());
     }
 
     #[test]

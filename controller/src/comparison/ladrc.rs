@@ -110,6 +110,16 @@ impl Controller for Ladrc {
         "ladrc"
     }
 
+    /// The ESO at the hold point `[y, 0, -b0 u_applied]` (as the initial state, docs/method.md §4).
+    fn initialise_at(&mut self, y: f64, u_applied: f64) -> Result<(), &'static str> {
+        if !(y.is_finite() && u_applied.is_finite()) {
+            return Err("the plant's state is not finite");
+        }
+        self.xh = Vector3::new(y, 0.0, -self.cfg.b0 * u_applied);
+        self.u_prev = u_applied;
+        Ok(())
+    }
+
     fn step(&mut self, input: &StepInput) -> StepOutput {
         let u_prev = if input.u_applied_prev.is_finite() { input.u_applied_prev } else { self.u_prev };
         let xp = self.a * self.xh + self.b * u_prev;

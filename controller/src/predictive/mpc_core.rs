@@ -150,6 +150,17 @@ impl MpcCore {
         })
     }
 
+    /// Restart at rest under the applied input `u_applied` with `u0 = 0` (the initial-state
+    /// convention of docs/method.md §4 at another operating point): no plan, the warm point and
+    /// the hold plan continue from `u_applied`.
+    pub fn restart_at(&mut self, u_applied: f64) {
+        self.du0.fill(0.0);
+        self.plan_applied.fill(u_applied);
+        self.has_plan = false;
+        self.u0_prev = 0.0;
+        self.u_prev = u_applied;
+    }
+
     /// The echo of the applied input if usable, otherwise our own last output.
     pub fn applied_prev(&self, echo: f64) -> f64 {
         if echo.is_finite() {
