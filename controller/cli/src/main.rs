@@ -162,6 +162,11 @@ struct RunArgs {
     /// docs/protocol.md on the same loop.
     #[arg(long)]
     external_plant: bool,
+    /// Take the loop over from a controller that still runs (it then exits with code 6);
+    /// without it a running plant is taken over only when its controller is gone
+    /// (docs/protocol.md §5).
+    #[arg(long, requires = "external_plant")]
+    take_over: bool,
     /// Loop name: namespaces the iceoryx2 services so several loops can coexist.
     #[arg(long = "loop", default_value = shared_types::DEFAULT_LOOP_NAME)]
     loop_name: String,
@@ -335,6 +340,7 @@ impl RunArgs {
             wait: self.wait,
             out,
             external_plant: self.external_plant,
+            take_over: self.take_over,
             loop_name,
             settings,
             connect_timeout: self.connect_timeout,

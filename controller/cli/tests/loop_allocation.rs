@@ -239,6 +239,8 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
         ports: &ports,
         hello,
         plant_origin: None,
+        resume: None,
+        hello_sent_ns: 0,
         scenario: &s,
         settings: LoopSettings::default(),
         controller: controller.as_mut(),

@@ -117,6 +117,7 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
                 wait,
                 out: out.join(&label),
                 external_plant: false,
+                take_over: false,
                 loop_name: LoopName::new(&format!("bench-{}-{}", std::process::id(), label.replace('.', "_")))?,
                 settings: LoopSettings { qp_budget_share: args.qp_budget, ..Default::default() },
                 connect_timeout: Duration::from_secs(30),

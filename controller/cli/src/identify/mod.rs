@@ -350,6 +350,7 @@ fn run_options(opts: &IdentifyOptions, loop_file: &std::path::Path, sub: &str) -
         wait: opts.wait,
         out: opts.out.join(sub),
         external_plant: opts.external_plant,
+        take_over: false,
         loop_name: opts.loop_name.clone(),
         settings: Default::default(),
         connect_timeout: opts.connect_timeout,

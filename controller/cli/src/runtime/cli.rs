@@ -18,6 +18,10 @@ pub mod exit {
     /// The plant went away (or ended its run early) and did not come back: the run did not
     /// complete (the report of what ran is written).
     pub const PLANT_LOST: u8 = 5;
+    /// Another controller controls the loop: this one was replaced by a take-over (`madrpc run
+    /// --take-over` of another process), or the plant refused its hand-shake because the
+    /// controller in charge is alive (docs/protocol.md §5).
+    pub const NOT_IN_CONTROL: u8 = 6;
 }
 
 /// The exit code of an error that ended `madrpc run`.
@@ -40,6 +44,7 @@ pub fn run(opts: RunOptions) -> Result<u8, RunError> {
     println!("sessions: {} · end: {} · wrote {}", s.sessions, s.end, s.out.display());
     Ok(match s.end {
         "completed" | "signal" => exit::OK,
+        "taken_over" | "refused" => exit::NOT_IN_CONTROL,
         _ => {
             eprintln!("error: the run did not complete (end: {}); the report holds what ran", s.end);
             exit::PLANT_LOST

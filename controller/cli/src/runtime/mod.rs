@@ -18,7 +18,9 @@ use session::{EventLog, FaultCounters, LoopEvent, LoopSettings, Session, Session
 use shared_types::clock::mono_ns;
 use shared_types::transport::{ControllerPorts, Origin};
 use shared_types::Scenario;
-use shared_types::{encode_name, ControllerHello, Header, LoopName, MessageKind, Mode, PlantHello, WaitStrategy};
+use shared_types::{
+    controller_hello_flags, encode_name, Announce, ControllerHello, Header, LoopName, MessageKind, Mode, PlantHello, WaitStrategy,
+};
 use std::ffi::OsString;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -36,6 +38,8 @@ pub struct RunOptions {
     pub wait: WaitStrategy,
     pub out: PathBuf,
     pub external_plant: bool,
+    /// Take the loop over even from a controller that still runs (docs/protocol.md §5).
+    pub take_over: bool,
     pub loop_name: LoopName,
     pub settings: LoopSettings,
     /// How long to wait for a plant to announce itself.
@@ -80,6 +84,8 @@ pub enum RunError {
         "scenario `{scenario}` has `model = \"external\"`: there is no plant to start; start your plant process and pass --external-plant"
     )]
     ExternalModel { scenario: String },
+    #[error("cannot take over loop `{loop_name}` at sample {k}: controller `{controller}`: {reason}")]
+    CannotTakeOver { loop_name: String, k: u64, controller: String, reason: &'static str },
     #[error("{0}")]
     Io(#[from] std::io::Error),
 }
@@ -123,16 +129,18 @@ fn check_hello_matches(h: &PlantHello, s: &Scenario) -> Result<(), RunError> {
     Ok(())
 }
 
-/// Wait for a PlantHello of a session other than `previous`, check it and answer with our
-/// ControllerHello. `Ok(None)`: time-out, signal, or the plant child died.
+/// Wait for a PlantHello of a session other than `previous` that opens a hand-shake: a plant
+/// waiting for its first controller (`Start`), or a running plant's answer to our state request
+/// (`State`, stamped after `requested_ns`; docs/protocol.md §5), and check it. The caller
+/// answers with [`say_hello`] once its controller is ready. `Ok(None)`: time-out, signal, or
+/// the plant child died.
 #[allow(clippy::too_many_arguments)]
 fn handshake(
     ports: &ControllerPorts,
     scenario: &Scenario,
-    controller_name: &str,
     any_length: bool,
-    wait: WaitStrategy,
     previous: Option<u64>,
+    requested_ns: u64,
     pending: Option<(PlantHello, Origin)>,
     timeout: Duration,
     alive: &mut dyn FnMut() -> bool,
@@ -148,7 +156,13 @@ fn handshake(
                 deadline,
                 |h, o| {
                     origin = o;
-                    Some(h.header.session) != previous
+                    let opens = match h.announce() {
+                        Some(Announce::Start) => true,
+                        Some(Announce::State) => h.header.stamp_ns >= requested_ns,
+                        // the history of a running plant: not an invitation
+                        _ => false,
+                    };
+                    opens && Some(h.header.session) != previous
                 },
                 || shared_types::signal::termination_requested().is_some() || !alive(),
             )?;
@@ -172,16 +186,22 @@ fn handshake(
     } else {
         check_hello_matches(&hello, scenario)?;
     }
+    Ok(Some((hello, origin)))
+}
+
+/// Our ControllerHello for the session of `hello` (`session = 0`: a state request, §5).
+/// Returns when it was sent.
+fn say_hello(ports: &ControllerPorts, session: u64, controller_name: &str, wait: WaitStrategy, take_over: bool) -> Result<u64, RunError> {
     let ch = ControllerHello {
-        header: Header::new(MessageKind::ControllerHello, hello.header.session, 0, mono_ns()),
+        header: Header::new(MessageKind::ControllerHello, session, 0, mono_ns()),
         pid: std::process::id(),
         wait: wait.code(),
         controller: encode_name(controller_name),
-        flags: 0,
+        flags: if take_over { controller_hello_flags::TAKE_OVER } else { 0 },
         _reserved0: 0,
     };
     ports.controller_hello.send(&ch)?;
-    Ok(Some((hello, origin)))
+    Ok(ch.header.stamp_ns)
 }
 
 /// `pid N (command line)` when /proc tells, else `pid N`.
@@ -200,6 +220,26 @@ pub fn describe_pid(pid: i32) -> String {
 fn foreign_pids(pids: Vec<i32>, known: &[i32]) -> Vec<i32> {
     let me = std::process::id() as i32;
     pids.into_iter().filter(|p| *p != me && !known.contains(p)).collect()
+}
+
+/// The metrics index rows by sample: a session that took over at sample `k0 > 0` is preceded by
+/// rows of NaN for the samples another controller answered.
+fn from_sample_zero(t: &Trace, scenario: &Scenario, y0: f64) -> Trace {
+    let k0 = t.rows.first().map_or(0, |r| r.k);
+    if k0 == 0 {
+        return t.clone();
+    }
+    let mut rows: Vec<madrpc::trace::TraceRow> = (0..k0)
+        .map(|k| madrpc::trace::TraceRow {
+            k,
+            t: k as f64 * scenario.ts,
+            r: scenario.reference_at(k, y0),
+            y: f64::NAN,
+            step: madrpc::control::StepOutput::law(f64::NAN, StepPath::Hold, [f64::NAN; 3]),
+        })
+        .collect();
+    rows.extend_from_slice(&t.rows);
+    Trace { rows }
 }
 
 fn fmt_duration_arg(d: Duration) -> String {
@@ -310,6 +350,10 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
     let mut pending: Option<(PlantHello, Origin)> = None;
     let mut foreign_subscribers: Vec<i32> = Vec::new();
     let mut first_hello: Option<PlantHello> = None;
+    let mut lost_to: Option<(u32, bool)> = None;
+    // A plant already running answers a state request with its state (docs/protocol.md §5); a
+    // plant still waiting for its first controller ignores it.
+    let requested_ns = if opts.external_plant { say_hello(&ports, 0, controller_name, opts.wait, false)? } else { mono_ns() };
     let end: &'static str;
     loop {
         let own_plant = child.as_ref().map(|c| c.pid());
@@ -318,10 +362,9 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         let hello = handshake(
             &ports,
             &scenario,
-            controller_name,
             any_length,
-            opts.wait,
             previous,
+            requested_ns,
             pending.take(),
             timeout,
             &mut alive,
@@ -371,11 +414,30 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         previous = Some(hello.header.session);
         first_hello.get_or_insert(hello);
         session_starts.push(trace.rows.len());
-        // A fresh controller per plant run: the new plant starts from its initial state.
+        // A fresh controller per plant run: the new plant starts from its initial state, a
+        // running one (a take-over) from the state its hello announces (docs/method.md §4).
         let mut controller = match custom.as_mut() {
             Some(c) => (c.build)(&hello),
             None => build_controller(opts.controller, &scenario, hello.y0)?.0,
         };
+        let resume = (hello.announce() == Some(Announce::State)).then_some(session::Resume { k: hello.k, y: hello.y, u_applied: hello.u_applied });
+        if let Some(r) = resume {
+            controller.initialise_at(r.y, r.u_applied).map_err(|reason| RunError::CannotTakeOver {
+                loop_name: opts.loop_name.to_string(),
+                k: r.k,
+                controller: controller_name.to_owned(),
+                reason,
+            })?;
+            eprintln!(
+                "madrpc: taking over loop `{}` at sample {} (y = {}, applied u = {}){}",
+                opts.loop_name,
+                r.k,
+                shared_types::number::readable(r.y),
+                shared_types::number::readable(r.u_applied),
+                if opts.take_over { " from a controller that still runs" } else { "" }
+            );
+        }
+        let hello_sent_ns = say_hello(&ports, hello.header.session, controller_name, opts.wait, opts.take_over)?;
         let mut alive = || child.as_mut().is_none_or(|c| c.alive());
         for p in foreign_pids(ports.actuation.subscriber_pids(), &[plant_origin.pid]) {
             if !foreign_subscribers.contains(&p) {
@@ -391,6 +453,8 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             ports: &ports,
             hello,
             plant_origin: Some(plant_origin),
+            resume,
+            hello_sent_ns,
             scenario: &scenario,
             settings: opts.settings,
             controller: controller.as_mut(),
@@ -419,6 +483,11 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
                 break;
             }
             SessionEnd::NewSession(h, o) => pending = Some((h, o)),
+            SessionEnd::LostLoop { controller_pid, refused } => {
+                lost_to = Some((controller_pid, refused));
+                end = if refused { "refused" } else { "taken_over" };
+                break;
+            }
             SessionEnd::PlantGone => {
                 if let Some(c) = child.as_mut() {
                     if !c.alive() && !c.restart()? {
@@ -430,6 +499,17 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         }
     }
 
+    if let Some((pid, refused)) = lost_to {
+        if refused {
+            eprintln!(
+                "madrpc: the plant of loop `{}` refused this controller: controller {} is alive and in control (pass --take-over to replace it)",
+                opts.loop_name,
+                describe_pid(pid as i32)
+            );
+        } else {
+            eprintln!("madrpc: loop `{}` was taken over by controller {}: this controller stops", opts.loop_name, describe_pid(pid as i32));
+        }
+    }
     if faults.notification_flood() {
         eprintln!(
             "madrpc: warning: {} notifications for {} measurements on loop `{}`: another process floods the event service",
@@ -455,7 +535,7 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         std::fs::write(opts.out.join(format!("trace-session{}.csv", i + 1)), part.to_csv())?;
     }
     let last = Trace { rows: trace.rows[last_start..].to_vec() };
-    let metrics = madrpc::metrics::compute(&scenario, opts.controller.as_str(), &last);
+    let metrics = madrpc::metrics::compute(&scenario, opts.controller.as_str(), &from_sample_zero(&last, &scenario, first_hello.map_or(0.0, |h| h.y0)));
     crate::report::write_run(&opts.out, &last, &metrics)?;
     if opts.plot {
         crate::reproduce::figures::closed_loop_figure(&opts.out.join("fig"), &scenario, &[(opts.controller.as_str(), &last)])

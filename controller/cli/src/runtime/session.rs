@@ -9,7 +9,9 @@ use madrpc::trace::{Trace, TraceRow};
 use shared_types::clock::mono_ns;
 use shared_types::transport::{ControllerPorts, Origin, Received, TransportError};
 use shared_types::Scenario;
-use shared_types::{actuation_flags, measurement_flags, Actuation, Header, Measurement, MessageKind, Mode, PlantHello, ProtocolError};
+use shared_types::{
+    actuation_flags, measurement_flags, Actuation, Announce, Header, Measurement, MessageKind, Mode, PlantHello, ProtocolError,
+};
 use std::time::{Duration, Instant};
 
 /// Knobs of the loop (the command line of `madrpc run`).
@@ -172,11 +174,24 @@ pub enum SessionEnd {
     Signal(i32),
     /// A new plant announced itself (another session) while this one was silent.
     NewSession(PlantHello, Origin),
+    /// The plant announced that another controller (`controller_pid`) controls the loop: this
+    /// one was taken over, or (`refused`) its own hand-shake was refused (docs/protocol.md §5).
+    LostLoop { controller_pid: u32, refused: bool },
     /// The plant went silent (or its process died) and did not come back in time.
     PlantGone,
     /// The controller has nothing more to do ([`Controller::finished`], the identification
     /// experiment): the loop stops answering.
     ControllerDone,
+}
+
+/// Where a take-over starts: the running plant's state from its hello (docs/protocol.md §5).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Resume {
+    /// The sample the state belongs to (the plant's current sample).
+    pub k: u64,
+    pub y: f64,
+    /// The input applied over `[k-1, k)`.
+    pub u_applied: f64,
 }
 
 /// What a session works with.
@@ -186,6 +201,12 @@ pub struct Session<'a> {
     /// The node that published `hello`: measurements of any other node are counted `foreign`
     /// and ignored. `None`: not checked (in-process tests).
     pub plant_origin: Option<Origin>,
+    /// A take-over: the controller was initialised at this state
+    /// ([`Controller::initialise_at`]); the session starts at its sample.
+    pub resume: Option<Resume>,
+    /// When our ControllerHello was sent: later hellos of the plant that name another
+    /// controller end the session ([`SessionEnd::LostLoop`]).
+    pub hello_sent_ns: u64,
     pub scenario: &'a Scenario,
     pub settings: LoopSettings,
     pub controller: &'a mut dyn Controller,
@@ -223,8 +244,22 @@ impl Session<'_> {
         let y0 = self.hello.y0;
         let s = self.settings;
         let wait_ns = if realtime { ts_wall + ts_wall / 2 } else { s.sample_timeout_ns };
-        let mut expected: u64 = 0;
-        let mut u_last = self.hello.u_ss;
+        let mut expected: u64 = self.resume.map_or(0, |r| r.k);
+        let mut u_last = self.resume.map_or(self.hello.u_ss, |r| r.u_applied);
+        // Take-over (docs/protocol.md §5): until the first sample is stepped, a gap is the time
+        // the hand-shake took, not lost samples: the controller restarts at the sample's state.
+        let mut resuming = self.resume.is_some();
+        // Lockstep: the plant waits for the answer to the hello's sample `k`, which this
+        // controller may never have received (it subscribed after it was published); the hello
+        // carries that sample's `y` and applied input, so it is stepped from there.
+        let mut from_hello: Option<Measurement> = self.resume.filter(|_| !realtime).map(|r| Measurement {
+            header: Header::new(MessageKind::Measurement, session, r.k, self.hello.header.stamp_ns),
+            y: r.y,
+            u_applied: r.u_applied,
+            deadline_ns: 0,
+            u_applied_source: shared_types::InputSource::Held as u32,
+            flags: 0,
+        });
         let mut consecutive_bad: u32 = 0;
         let mut lost = false;
         let mut actuation_seq: u64 = 0;
@@ -241,7 +276,11 @@ impl Session<'_> {
             // one that is to be stepped (the expected sample or a later one of this run, or the
             // end of the run) is returned, the rest stay buffered for the next turn.
             let faults = &mut *self.faults;
-            let got = self.ports.measurement.receive_until_from(mono_ns() + wait_ns, false, |m: &Measurement, _, origin| {
+            let got = if let Some(m) = from_hello.take() {
+                faults.received += 1;
+                Ok(Received::Sample { value: m, recv_ns: mono_ns() })
+            } else {
+                self.ports.measurement.receive_until_from(mono_ns() + wait_ns, false, |m: &Measurement, _, origin| {
                 faults.received += 1;
                 if plant_node.is_some_and(|n| n != origin.node) {
                     faults.foreign += 1;
@@ -273,7 +312,8 @@ impl Session<'_> {
                 } else {
                     true
                 }
-            })?;
+            })
+            }?;
             self.faults.notifications = self.ports.measurement.notifications();
             let m: Measurement;
             let recv_ns;
@@ -289,10 +329,8 @@ impl Session<'_> {
                         self.faults.plant_lost_events += 1;
                         self.events.push(LoopEvent::PlantLost { session, k: expected, at_ns: mono_ns() });
                     }
-                    if let Some((h, origin)) = self.newest_hello()? {
-                        if h.header.session != session {
-                            return Ok(SessionEnd::NewSession(h, origin));
-                        }
+                    if let Some(end) = self.look_at_hellos(session, true)? {
+                        return Ok(end);
                     }
                     if !(self.plant_alive)() || (lost && mono_ns() - last_progress > s.give_up_ns) {
                         return Ok(SessionEnd::PlantGone);
@@ -315,6 +353,13 @@ impl Session<'_> {
                 return Ok(if m.flags & measurement_flags::INTERRUPTED != 0 { SessionEnd::Interrupted } else { SessionEnd::Completed });
             }
             let k = m.header.seq;
+            // The samples since the hello were another controller's or the watchdog's: restart
+            // at this one's state (a non-finite one keeps the hello's and predicts through).
+            if resuming && header_ok && k > expected && self.controller.initialise_at(m.y, m.u_applied).is_ok() {
+                u_last = m.u_applied;
+                expected = k;
+            }
+            resuming = false;
             let gap = k - expected;
             let mut steps = 1u64;
             if gap > s.max_gap {
@@ -426,19 +471,41 @@ impl Session<'_> {
             if self.controller.finished() {
                 return Ok(SessionEnd::ControllerDone);
             }
+            // After the answer, outside its latency: did the plant hand the loop to another
+            // controller? (One hello at most per sample: bounded work, no allocation.)
+            if let Some(end) = self.look_at_hellos(session, false)? {
+                return Ok(end);
+            }
         }
     }
 
-    /// The newest PlantHello buffered, with its publisher (older ones are superseded).
-    fn newest_hello(&self) -> Result<Option<(PlantHello, Origin)>, TransportError> {
-        let mut newest = None;
-        for _ in 0..shared_types::transport::MAX_SAMPLES_PER_WAKEUP {
-            match self.ports.plant_hello.try_receive_from()? {
-                Some(h) => newest = Some(h),
-                None => break,
+    /// Read the plant's hellos (all buffered ones when `drain`, else at most one): one that
+    /// names another controller in charge after our hand-shake ends the session
+    /// ([`SessionEnd::LostLoop`]); one of another session is a new plant run
+    /// ([`SessionEnd::NewSession`]).
+    fn look_at_hellos(&self, session: u64, drain: bool) -> Result<Option<SessionEnd>, TransportError> {
+        let me = std::process::id();
+        let plant_node = self.plant_origin.map(|o| o.node);
+        let mut newest_other: Option<(PlantHello, Origin)> = None;
+        let n = if drain { shared_types::transport::MAX_SAMPLES_PER_WAKEUP } else { 1 };
+        for _ in 0..n {
+            let Some((h, origin)) = self.ports.plant_hello.try_receive_from()? else { break };
+            if h.header.session != session {
+                newest_other = Some((h, origin));
+                continue;
+            }
+            if plant_node.is_some_and(|n| n != origin.node) || h.check().is_err() {
+                continue;
+            }
+            let decision = matches!(h.announce(), Some(Announce::Accepted | Announce::Refused));
+            if decision && h.header.stamp_ns > self.hello_sent_ns && h.controller_pid != me {
+                return Ok(Some(SessionEnd::LostLoop {
+                    controller_pid: h.controller_pid,
+                    refused: h.announce() == Some(Announce::Refused),
+                }));
             }
         }
-        Ok(newest)
+        Ok(newest_other.filter(|_| drain).map(|(h, o)| SessionEnd::NewSession(h, o)))
     }
 
     fn record(&mut self, row: TraceRow) {
