@@ -17,6 +17,8 @@ pub struct Seat {
     pub node: u128,
     pub pid: i32,
     pub hello: ControllerHello,
+    /// The plant's own hello, re-sent with the state and the reason of each announcement.
+    pub plant_hello: PlantHello,
     /// Accepted hand-shakes (the first one included).
     pub handshakes: u64,
     /// Refused hand-shakes (the controller in charge was alive and no take-over was asked).
@@ -38,21 +40,28 @@ pub struct PlantState {
 }
 
 impl Seat {
-    pub fn new(hello: ControllerHello, origin: Origin) -> Seat {
-        Seat { node: origin.node, pid: origin.pid, hello, handshakes: 1, refused: 0, take_overs: 0, state_requests: 0 }
+    pub fn new(hello: ControllerHello, origin: Origin, plant_hello: PlantHello) -> Seat {
+        Seat { node: origin.node, pid: origin.pid, hello, plant_hello, handshakes: 1, refused: 0, take_overs: 0, state_requests: 0 }
     }
 
-    /// Read up to [`HELLOS_PER_LOOK`] ControllerHellos and act on each; `hello` is the plant's
-    /// hello (its state fields are overwritten) and `silence` the consecutive misses after which
-    /// the controller in charge counts as gone.
-    pub fn look(
-        &mut self,
-        ports: &PlantPorts,
-        hello: &mut PlantHello,
-        state: PlantState,
-        silence: u32,
-        loop_name: &str,
-    ) -> Result<(), TransportError> {
+    /// Re-send the plant's hello with `state` and the reason.
+    pub fn announce(&mut self, ports: &PlantPorts, why: Announce, state: PlantState) -> Result<(), TransportError> {
+        let h = &mut self.plant_hello;
+        h.header.seq += 1;
+        h.header.stamp_ns = shared_types::clock::mono_ns();
+        h.k = state.k;
+        h.y = state.y;
+        h.u_applied = state.u_applied;
+        h.controller_pid = self.pid.max(0) as u32;
+        h.announce = why as u32;
+        ports.hello.send(h)?;
+        Ok(())
+    }
+
+    /// Read up to [`HELLOS_PER_LOOK`] ControllerHellos and act on each; `silence` is the
+    /// number of consecutive misses after which the controller in charge counts as gone (0 =
+    /// never).
+    pub fn look(&mut self, ports: &PlantPorts, state: PlantState, silence: u32, loop_name: &str) -> Result<(), TransportError> {
         let mut answered_request = false;
         for _ in 0..HELLOS_PER_LOOK {
             let Some((h, origin)) = ports.controller_hello.try_receive_from()? else { break };
@@ -63,11 +72,11 @@ impl Seat {
                 if !answered_request {
                     answered_request = true;
                     self.state_requests += 1;
-                    announce(ports, hello, Announce::State, state, self.pid)?;
+                    self.announce(ports, Announce::State, state)?;
                 }
                 continue;
             }
-            if h.header.session != hello.header.session || origin.node == self.node {
+            if h.header.session != self.plant_hello.header.session || origin.node == self.node {
                 continue;
             }
             let old_alive = pid_alive(self.pid);
@@ -92,7 +101,7 @@ impl Seat {
                 self.pid = origin.pid;
                 self.hello = h;
                 self.handshakes += 1;
-                announce(ports, hello, Announce::Accepted, state, self.pid)?;
+                self.announce(ports, Announce::Accepted, state)?;
             } else {
                 self.refused += 1;
                 eprintln!(
@@ -101,24 +110,11 @@ impl Seat {
                     state.k,
                     self.pid
                 );
-                announce(ports, hello, Announce::Refused, state, self.pid)?;
+                self.announce(ports, Announce::Refused, state)?;
             }
         }
         Ok(())
     }
-}
-
-/// Re-send the plant's hello with `state` and the reason.
-pub fn announce(ports: &PlantPorts, hello: &mut PlantHello, why: Announce, state: PlantState, controller_pid: i32) -> Result<(), TransportError> {
-    hello.header.seq += 1;
-    hello.header.stamp_ns = shared_types::clock::mono_ns();
-    hello.k = state.k;
-    hello.y = state.y;
-    hello.u_applied = state.u_applied;
-    hello.controller_pid = controller_pid.max(0) as u32;
-    hello.announce = why as u32;
-    ports.hello.send(hello)?;
-    Ok(())
 }
 
 /// Whether process `pid` runs (exists and is not a zombie).

@@ -1,6 +1,6 @@
 //! The plant server loop.
 
-use core::cell::Cell;
+use core::cell::RefCell;
 use core::time::Duration;
 use std::fmt;
 
@@ -13,7 +13,7 @@ use shared_types::{
 };
 
 use super::actuator::Actuator;
-use super::handover::{announce, PlantState, Seat};
+use super::handover::{PlantState, Seat};
 use super::report::{latency_histogram, Rejections, RunReport, StopReason};
 use shared_types::{Limits, Scenario};
 use shared_types::{Plant, PlantError, PlantEvent};
@@ -220,7 +220,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
 
     // 1. hello
     let y0 = plant.output();
-    let mut hello = PlantHello {
+    let hello = PlantHello {
         header: Header::new(MessageKind::PlantHello, session, 0, mono_ns()),
         ts: spec.ts,
         ts_wall_ns,
@@ -314,12 +314,12 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
     // only the node whose hello opened the session can actuate; another process (say one that
     // took the actuation publisher after the controller died) must hand-shake first, and is
     // accepted only when the controller in charge is gone or it asks to take over (§5).
-    let mut seat = Seat::new(controller_hello, controller_origin);
+    let seat = RefCell::new(Seat::new(controller_hello, controller_origin, hello));
     let silence = if cfg.watchdog_misses > 0 { cfg.watchdog_misses } else { DEFAULT_SILENCE };
     let loop_name = cfg.loop_name.to_string();
     // The run is under way: the hello's history now names the controller in charge, so a
     // controller that subscribes later never mistakes it for a plant waiting for its first one.
-    announce(&ports, &mut hello, Announce::Accepted, PlantState { k: 0, y: y0, u_applied: spec.u_ss, consecutive_misses: 0 }, seat.pid)?;
+    seat.borrow_mut().announce(&ports, Announce::Accepted, PlantState { k: 0, y: y0, u_applied: spec.u_ss, consecutive_misses: 0 })?;
     let mut actuations_received = 0u64;
     let mut foreign_subscribers = foreign(ports.measurement.subscriber_pids(), controller_origin.pid);
     for p in &foreign_subscribers {
@@ -370,13 +370,20 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
 
         // State requests and new controllers (§5): a few hellos per sample (bounded work).
         let state = PlantState { k, y, u_applied: actuator.u_prev(), consecutive_misses: actuator.consecutive_misses() };
-        seat.look(&ports, &mut hello, state, silence, &loop_name)?;
-        let controller_node = Cell::new(seat.node);
+        seat.borrow_mut().look(&ports, state, silence, &loop_name)?;
+        let mut look_error: Option<TransportError> = None;
 
         // wait for the actuation answering k
         let mut accept = |a: &Actuation, _recv: u64, origin: Origin| -> bool {
             actuations_received += 1;
-            if origin.node != controller_node.get() {
+            // A successor's hello may have arrived since the last look (§5): look again before
+            // refusing (bounded: a few hellos per foreign actuation).
+            if origin.node != seat.borrow().node {
+                if let Err(e) = seat.borrow_mut().look(&ports, state, silence, &loop_name) {
+                    look_error.get_or_insert(e);
+                }
+            }
+            if origin.node != seat.borrow().node {
                 rej.foreign += 1;
                 rej.first_foreign_pid.get_or_insert(origin.pid);
                 return false;
@@ -415,9 +422,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
                             // The controller is silent: a successor may be knocking (§5); its
                             // actuations count from the next turn of this wait. In lockstep only
                             // a dead controller or a take-over request hands the seat on.
-                            let state = PlantState { k, y, u_applied: actuator.u_prev(), consecutive_misses: 0 };
-                            seat.look(&ports, &mut hello, state, 0, &loop_name)?;
-                            controller_node.set(seat.node);
+                            seat.borrow_mut().look(&ports, PlantState { consecutive_misses: 0, ..state }, 0, &loop_name)?;
                             if let Some(sig) = termination_requested() {
                                 stop = StopReason::Signal(sig);
                                 break 'samples;
@@ -460,6 +465,9 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
             }
         };
 
+        if let Some(e) = look_error {
+            return Err(e.into());
+        }
         let engaged_before = actuator.stats.watchdog_activations;
         let recovered_before = actuator.stats.watchdog_recoveries;
         let applied = match answer {
@@ -487,6 +495,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
             eprintln!("plant-process: watchdog released at sample {k}: the controller's actuations are applied again");
         }
     }
+    let seat = seat.into_inner();
     for p in foreign(foreign(ports.measurement.subscriber_pids(), controller_origin.pid), seat.pid) {
         if !foreign_subscribers.contains(&p) {
             foreign_subscribers.push(p);
