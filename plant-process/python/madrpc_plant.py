@@ -469,8 +469,82 @@ def minimise_timer_slack() -> None:
 
 # --- transport ----------------------------------------------------------------------------------
 
-DATA_QOS = dict(history=0, buffer=8)
-HELLO_QOS = dict(history=1, buffer=2)
+DATA_QOS = dict(history=0, buffer=8, publishers=1)
+HELLO_QOS = dict(history=1, buffer=2, publishers=1)
+# the controller's services take two publishers: the controller in charge and one taking over
+ACTUATION_QOS = dict(DATA_QOS, publishers=2)
+CONTROLLER_HELLO_QOS = dict(HELLO_QOS, publishers=2)
+LOCKSTEP_HELLO_CHECK_NS = 10_000_000  # lockstep: how often a waiting plant looks for a new controller
+DEFAULT_SILENCE = 5  # consecutive misses after which a silent controller may be replaced (watchdog off)
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process `pid` runs (exists and is not a zombie)."""
+    if pid <= 0:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            state = f.read().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state not in ("Z", "X")
+
+
+class Seat:
+    """Who controls the plant (docs/protocol.md section 5): state requests are answered with a
+    re-sent PlantHello carrying the current state; a ControllerHello of the session from a new
+    node is accepted when the controller in charge is gone (dead, or silent for `silence`
+    samples) or the newcomer asks to take over (TAKE_OVER); every decision is announced."""
+
+    def __init__(self, ports, hello, node, pid, name):
+        self.ports, self.hello, self.node, self.pid, self.name = ports, hello, node, pid, name
+        self.handshakes, self.refused, self.take_overs, self.state_requests = 1, 0, 0, 0
+
+    def announce(self, why, k, y, u_applied):
+        h = self.hello
+        h.header.seq += 1
+        h.header.stamp_ns = mono_ns()
+        h.k, h.y, h.u_applied = k, y, u_applied
+        h.controller_pid = max(self.pid, 0)
+        h.announce = why
+        self.ports.send_hello(h)
+
+    def look(self, k, y, u_applied, misses, silence):
+        answered_request = False
+        for _ in range(4):  # bounded work per look
+            got = self.ports.try_controller_hello()
+            if got is None:
+                break
+            h, origin = got
+            try:
+                w.check_controller_hello(h)
+            except w.ProtocolError:
+                continue
+            if h.header.session == 0:  # a state request
+                if not answered_request:
+                    answered_request = True
+                    self.state_requests += 1
+                    self.announce(w.ANNOUNCE_STATE, k, y, u_applied)
+                continue
+            if h.header.session != self.hello.header.session or origin[0] == self.node:
+                continue
+            name = w.decode_name(h.controller) or "<invalid utf-8>"
+            alive = pid_alive(self.pid)
+            silent = silence > 0 and misses >= silence
+            if h.flags & w.TAKE_OVER or not alive or silent:
+                if alive and not silent:
+                    self.take_overs += 1
+                self.node, self.pid, self.name = origin[0], origin[1], name
+                self.handshakes += 1
+                eprint(f"controller `{name}` (pid {origin[1]}) said hello at sample {k}: it controls the plant from now on")
+                self.announce(w.ANNOUNCE_ACCEPTED, k, y, u_applied)
+            else:
+                self.refused += 1
+                eprint(
+                    f"REFUSED the hand-shake of controller `{name}` (pid {origin[1]}) at sample {k}: "
+                    f"controller pid {self.pid} is alive and in control (a new controller must pass --take-over)"
+                )
+                self.announce(w.ANNOUNCE_REFUSED, k, y, u_applied)
 
 
 class Ports:
@@ -489,10 +563,10 @@ class Ports:
         self.node.blocking_cleanup_dead_nodes(iox2.Duration.from_secs(2))
         # subscribers before publishers (a controller that has seen the hello can rely on its
         # actuations being received)
-        act_svc = self._pubsub(f"{prefix}/actuation", w.Actuation, DATA_QOS)
-        self.actuation = act_svc.subscriber_builder().buffer_size(DATA_QOS["buffer"]).create()
-        ch_svc = self._pubsub(f"{prefix}/controller_hello", w.ControllerHello, HELLO_QOS)
-        self.controller_hello = ch_svc.subscriber_builder().buffer_size(HELLO_QOS["buffer"]).create()
+        act_svc = self._pubsub(f"{prefix}/actuation", w.Actuation, ACTUATION_QOS)
+        self.actuation = act_svc.subscriber_builder().buffer_size(ACTUATION_QOS["buffer"]).create()
+        ch_svc = self._pubsub(f"{prefix}/controller_hello", w.ControllerHello, CONTROLLER_HELLO_QOS)
+        self.controller_hello = ch_svc.subscriber_builder().buffer_size(CONTROLLER_HELLO_QOS["buffer"]).create()
         m_svc = self._pubsub(f"{prefix}/measurement", w.Measurement, DATA_QOS)
         self.measurement = self._publisher(m_svc, f"{prefix}/measurement")
         h_svc = self._pubsub(f"{prefix}/hello", w.PlantHello, HELLO_QOS)
@@ -520,7 +594,7 @@ class Ports:
                 return (
                     self.node.service_builder(iox2.ServiceName.new(name))
                     .publish_subscribe(t)
-                    .max_publishers(1)
+                    .max_publishers(qos["publishers"])
                     .max_subscribers(4)
                     .max_nodes(8)
                     .history_size(qos["history"])
@@ -709,6 +783,8 @@ def serve(spec: RunSpec, args, iox2) -> dict:
     hello.watchdog_misses = args.watchdog_misses
     w.set_name(hello.model, spec.model)
     w.set_name(hello.scenario, spec.name)
+    hello.k, hello.y, hello.u_applied = 0, y0, spec.u_ss
+    hello.controller_pid, hello.announce = 0, w.ANNOUNCE_START
     try:
         w.check_plant_hello(hello)
     except w.ProtocolError as e:
@@ -727,11 +803,13 @@ def serve(spec: RunSpec, args, iox2) -> dict:
                 w.check_controller_hello(h)
             except w.ProtocolError as e:
                 raise ControllerRefused(str(e)) from None
+            if h.header.session == 0:
+                continue  # a state request: the hello (history) answers it
             if h.header.session != session:
                 ignored += 1
                 continue
             controller = h
-            controller_node = origin[0]
+            controller_node = origin
             break
         if controller is not None:
             break
@@ -745,6 +823,11 @@ def serve(spec: RunSpec, args, iox2) -> dict:
         time.sleep(HANDSHAKE_POLL_S)
     controller_name = w.decode_name(controller.controller) or "<invalid utf-8>"
     eprint(f"controller `{controller_name}` (pid {controller.pid}) connected")
+    seat = Seat(ports, hello, controller_node[0], controller_node[1], controller_name)
+    silence = args.watchdog_misses if args.watchdog_misses > 0 else DEFAULT_SILENCE
+    # the run is under way: the hello's history names the controller in charge from now on
+    seat.announce(w.ANNOUNCE_ACCEPTED, 0, y0, spec.u_ss)
+    state = (0, y0, spec.u_ss, 0)
 
     # 3. the loop
     rej = Rejections()
@@ -764,8 +847,11 @@ def serve(spec: RunSpec, args, iox2) -> dict:
     events = spec.events
 
     def accept(a, k, origin):
-        # only the node whose hello opened the session may actuate (docs/protocol.md §10)
-        if origin[0] != controller_node:
+        # only the node whose hello opened the session may actuate (docs/protocol.md §10); a
+        # successor's hello may have arrived since the last look (section 5)
+        if origin[0] != seat.node:
+            seat.look(*state, silence)
+        if origin[0] != seat.node:
             rej.foreign += 1
             if rej.first_foreign_pid is None:
                 rej.first_foreign_pid = origin[1]
@@ -848,28 +934,20 @@ def serve(spec: RunSpec, args, iox2) -> dict:
         ports.send_measurement(m)
         published = k + 1
 
-        # a new controller (the previous one died) hand-shakes again: from then on only it
-        for _ in range(4):
-            got = ports.try_controller_hello()
-            if got is None:
-                break
-            h, origin = got
-            try:
-                w.check_controller_hello(h)
-            except w.ProtocolError:
-                continue
-            if h.header.session == session and origin[0] != controller_node:
-                controller_node = origin[0]
-                controller_name = w.decode_name(h.controller) or "<invalid utf-8>"
-                eprint(f"controller `{controller_name}` (pid {origin[1]}) said hello at sample {k}: it controls the plant from now on")
+        # state requests and new controllers (docs/protocol.md section 5)
+        state = (k, y, act.u_prev, act.consecutive_misses)
+        seat.look(*state, silence)
 
         answer = None
         if not realtime:
             give_up_at = t_pub + args.give_up
             while answer is None:
-                chunk = min(give_up_at, mono_ns() + STOP_CHECK_NS)
+                chunk = min(give_up_at, mono_ns() + LOCKSTEP_HELLO_CHECK_NS)
                 answer = receive_until(k, chunk, spin)
                 if answer is None:
+                    # a successor may be knocking: in lockstep only a dead controller or a
+                    # take-over request hands the seat on
+                    seat.look(k, y, act.u_prev, 0, 0)
                     if _stop_signal is not None:
                         stop = f"signal {_stop_signal}"
                         break
@@ -928,7 +1006,11 @@ def serve(spec: RunSpec, args, iox2) -> dict:
         "samples_published": published,
         "completed": completed,
         "stop": stop,
-        "controller": controller_name,
+        "controller": seat.name,
+        "controller_handshakes": seat.handshakes,
+        "refused_handshakes": seat.refused,
+        "take_overs": seat.take_overs,
+        "state_requests": seat.state_requests,
         "actuations": {"accepted": accepted},
         "rejected": {k: v for k, v in vars(rej).items()},
         "actuator": act.stats,

@@ -22,7 +22,7 @@ import sys
 
 PROTOCOL_MAGIC = 0x5052444D  # b"MDRP" in memory order, as a native little-endian u32
 PROTOCOL_VERSION = 1
-LAYOUT_FINGERPRINT = 0x1B7437B94AACA55E
+LAYOUT_FINGERPRINT = 0xF1F2C5468A2F7427
 
 NAME_LEN = 32
 SCENARIO_NAME_LEN = 64
@@ -61,6 +61,16 @@ ACTUATION_FLAGS_ALL = (1 << 2) - 1
 # ControllerHello.wait
 WAIT_SPIN = 0
 WAIT_EVENT = 1
+
+# ControllerHello.flags
+TAKE_OVER = 1 << 0
+CONTROLLER_HELLO_FLAGS_ALL = (1 << 1) - 1
+
+# PlantHello.announce: why the hello was sent (docs/protocol.md section 5)
+ANNOUNCE_START = 0
+ANNOUNCE_STATE = 1
+ANNOUNCE_ACCEPTED = 2
+ANNOUNCE_REFUSED = 3
 
 STEP_PATH_NAMES = (
     "optimal",
@@ -135,7 +145,8 @@ class Actuation(ctypes.Structure):
 
 
 class PlantHello(ctypes.Structure):
-    """`madrpc::PlantHello::v1`, 224 bytes: plant -> controller, once per run (history 1)."""
+    """`madrpc::PlantHello::v1`, 256 bytes: plant -> controller, at the start of the run and
+    re-sent with the plant's state on every announcement (history 1)."""
 
     _fields_ = [
         ("header", Header),
@@ -153,6 +164,11 @@ class PlantHello(ctypes.Structure):
         ("watchdog_misses", ctypes.c_uint32),
         ("model", ctypes.c_uint8 * NAME_LEN),
         ("scenario", ctypes.c_uint8 * SCENARIO_NAME_LEN),
+        ("k", ctypes.c_uint64),
+        ("y", ctypes.c_double),
+        ("u_applied", ctypes.c_double),
+        ("controller_pid", ctypes.c_uint32),
+        ("announce", ctypes.c_uint32),
     ]
 
     @staticmethod
@@ -161,13 +177,16 @@ class PlantHello(ctypes.Structure):
 
 
 class ControllerHello(ctypes.Structure):
-    """`madrpc::ControllerHello::v1`, 80 bytes: controller -> plant, once per run (history 1)."""
+    """`madrpc::ControllerHello::v1`, 88 bytes: controller -> plant, a hand-shake (or, with
+    session 0, a state request) (history 1)."""
 
     _fields_ = [
         ("header", Header),
         ("pid", ctypes.c_uint32),
         ("wait", ctypes.c_uint32),
         ("controller", ctypes.c_uint8 * NAME_LEN),
+        ("flags", ctypes.c_uint32),
+        ("_reserved0", ctypes.c_uint32),
     ]
 
     @staticmethod
@@ -212,7 +231,7 @@ struct madrpc::Actuation::v1 size=80 align=8
   path: u8 @72 +1
   _reserved0: [u8; 3] @73 +3
   flags: u32 @76 +4
-struct madrpc::PlantHello::v1 size=224 align=8
+struct madrpc::PlantHello::v1 size=256 align=8
   header: Header @0 +40
   ts: f64 @40 +8
   ts_wall_ns: u64 @48 +8
@@ -228,11 +247,18 @@ struct madrpc::PlantHello::v1 size=224 align=8
   watchdog_misses: u32 @124 +4
   model: [u8; 32] @128 +32
   scenario: [u8; 64] @160 +64
-struct madrpc::ControllerHello::v1 size=80 align=8
+  k: u64 @224 +8
+  y: f64 @232 +8
+  u_applied: f64 @240 +8
+  controller_pid: u32 @248 +4
+  announce: u32 @252 +4
+struct madrpc::ControllerHello::v1 size=88 align=8
   header: Header @0 +40
   pid: u32 @40 +4
   wait: u32 @44 +4
   controller: [u8; 32] @48 +32
+  flags: u32 @80 +4
+  _reserved0: u32 @84 +4
 """
 
 FNV_OFFSET_BASIS = 0xCBF29CE484222325
@@ -280,7 +306,7 @@ def layout_text_of_ctypes() -> str:
 
 def _self_check() -> None:
     # Sizes and alignments (protocol.md section 3).
-    want = {Header: 40, Measurement: 72, Actuation: 80, PlantHello: 224, ControllerHello: 80}
+    want = {Header: 40, Measurement: 72, Actuation: 80, PlantHello: 256, ControllerHello: 88}
     for s, size in want.items():
         assert ctypes.sizeof(s) == size, f"{s.type_name()}: size {ctypes.sizeof(s)} != {size}"
         assert ctypes.alignment(s) == 8, f"{s.type_name()}: alignment {ctypes.alignment(s)} != 8"
@@ -314,8 +340,13 @@ def _self_check() -> None:
             ("watchdog_misses", 124),
             ("model", 128),
             ("scenario", 160),
+            ("k", 224),
+            ("y", 232),
+            ("u_applied", 240),
+            ("controller_pid", 248),
+            ("announce", 252),
         ],
-        ControllerHello: [("header", 0), ("pid", 40), ("wait", 44), ("controller", 48)],
+        ControllerHello: [("header", 0), ("pid", 40), ("wait", 44), ("controller", 48), ("flags", 80), ("_reserved0", 84)],
     }
     for s, fields in offsets.items():
         assert [n for n, _ in s._fields_] == [n for n, _ in fields], f"{s.type_name()}: field order"
@@ -459,10 +490,15 @@ def check_actuation(a: Actuation) -> None:
 
 
 def check_controller_hello(h: ControllerHello) -> None:
-    """Header and UTF-8 name (`ControllerHello::check`)."""
+    """Header, UTF-8 name, no reserved bits or bytes (`ControllerHello::check`)."""
     check_header(h.header, KIND_CONTROLLER_HELLO)
+    w = ControllerHello.type_name()
     if decode_name(h.controller) is None:
-        raise ProtocolError("invalid_field", f"{ControllerHello.type_name()}: field `controller` = 0: not UTF-8")
+        raise ProtocolError("invalid_field", f"{w}: field `controller` = 0: not UTF-8")
+    if h.flags & ~CONTROLLER_HELLO_FLAGS_ALL:
+        raise ProtocolError("invalid_field", f"{w}: field `flags` = {h.flags}: reserved bits set")
+    if h._reserved0 != 0:
+        raise ProtocolError("invalid_field", f"{w}: field `_reserved0` = {h._reserved0}: reserved bytes must be 0")
 
 
 def check_measurement(m: Measurement) -> None:
@@ -506,6 +542,12 @@ def check_plant_hello(h: PlantHello) -> None:
         raise ProtocolError("invalid_field", f"{w}: field `model` = 0: not UTF-8")
     if decode_name(h.scenario) is None:
         raise ProtocolError("invalid_field", f"{w}: field `scenario` = 0: not UTF-8")
+    for field in ("y", "u_applied"):
+        v = getattr(h, field)
+        if not math.isfinite(v):
+            raise ProtocolError("non_finite", f"{w}: field `{field}` must be finite, got {_fmt_f64(v)}")
+    if h.announce not in (ANNOUNCE_START, ANNOUNCE_STATE, ANNOUNCE_ACCEPTED, ANNOUNCE_REFUSED):
+        raise ProtocolError("invalid_field", f"{w}: field `announce` = {h.announce}: must be 0..=3")
 
 
 if __name__ == "__main__":
