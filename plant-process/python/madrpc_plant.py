@@ -478,6 +478,14 @@ LOCKSTEP_HELLO_CHECK_NS = 10_000_000  # lockstep: how often a waiting plant look
 DEFAULT_SILENCE = 5  # consecutive misses after which a silent controller may be replaced (watchdog off)
 
 
+def _pid_of(p) -> int:
+    """iceoryx2's `UniqueNodeId.pid(service_type)` as an int (a plain int or an object with `value`)."""
+    if isinstance(p, int):
+        return p
+    v = getattr(p, "value", p)
+    return int(v() if callable(v) else v)
+
+
 def pid_alive(pid: int) -> bool:
     """Whether process `pid` runs (exists and is not a zombie)."""
     if pid <= 0:
@@ -656,7 +664,7 @@ class Ports:
         a = w.Actuation()
         ctypes.memmove(ctypes.addressof(a), s.payload_ptr, ctypes.sizeof(w.Actuation))
         node = s.header.node_id
-        origin = (node.value, node.pid)
+        origin = (node.value, _pid_of(node.pid(self.iox2.ServiceType.Ipc)))
         s.delete()
         return a, origin
 
@@ -668,7 +676,7 @@ class Ports:
         h = w.ControllerHello()
         ctypes.memmove(ctypes.addressof(h), s.payload_ptr, ctypes.sizeof(w.ControllerHello))
         node = s.header.node_id
-        origin = (node.value, node.pid)
+        origin = (node.value, _pid_of(node.pid(self.iox2.ServiceType.Ipc)))
         s.delete()
         return h, origin
 

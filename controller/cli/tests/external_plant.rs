@@ -96,3 +96,59 @@ fn madrpc_drives_the_python_plant_in_real_time() {
     let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap();
     assert!(m["audit"]["u_violation_max"].as_f64().unwrap() <= 1e-9);
 }
+
+/// A controller SIGKILLed in the middle of a real-time run of the Python plant: a new
+/// `madrpc run --external-plant` takes the loop over from the plant's state hello and completes
+/// the run; the Python plant counts both hand-shakes and never had to clamp an input.
+#[test]
+fn a_new_controller_takes_over_the_python_plant_after_a_sigkill() {
+    let _s = serial();
+    let Some(py) = venv_python() else { return };
+    let dir = std::env::temp_dir().join(format!("madrpc-ext-take-{}-{}", std::process::id(), mono_ns()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let lp = format!("ext-take-{}-{}", std::process::id(), mono_ns() % 1_000_000_000);
+    // the dcmotor loop run to 40 s: 801 samples, 8 s at 10 ms per sample
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../plant-process/scenarios/dcmotor.toml")).unwrap();
+    let file = dir.join("dcmotor-40s.toml");
+    std::fs::write(&file, text.replace("duration = 15.0", "duration = 40.0")).unwrap();
+    let args = ["--scenario", file.to_str().unwrap(), "--loop", &lp, "--mode", "realtime", "--ts-wall", "10ms"];
+    let mut plant = Command::new(&py)
+        .arg(python_dir().join("madrpc_plant.py"))
+        .args(args)
+        .arg("--report")
+        .arg(dir.join("plant.json"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let run = |out: &Path| {
+        Command::new(env!("CARGO_BIN_EXE_madrpc"))
+            .arg("run")
+            .args(args)
+            .arg("--external-plant")
+            .arg("--out")
+            .arg(out)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let mut a = run(&dir.join("a"));
+    // let it start and control for a while of the 8 s run, then kill it without warning
+    std::thread::sleep(Duration::from_millis(2500));
+    assert!(a.try_wait().unwrap().is_none(), "the first controller is still running");
+    // SAFETY: kill(2) of a process this test started.
+    assert_eq!(unsafe { libc::kill(a.id() as libc::pid_t, libc::SIGKILL) }, 0);
+    let _ = wait_exit(&mut a, Duration::from_secs(10));
+    let mut b = run(&dir.join("b"));
+    let (code, out, err) = wait_exit(&mut b, Duration::from_secs(120));
+    assert_eq!(code, 0, "the successor completes the run:\n{out}\n{err}");
+    assert!(err.contains("taking over loop") && out.contains("end: completed"), "{out}\n{err}");
+    let (pcode, _, perr) = wait_exit(&mut plant, Duration::from_secs(30));
+    assert_eq!(pcode, 0, "python plant: {perr}");
+    let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("plant.json")).unwrap()).unwrap();
+    assert_eq!(j["controller_handshakes"], 2, "{j}");
+    assert!(j["state_requests"].as_u64().unwrap() >= 1, "{j}");
+    assert_eq!(j["actuator"]["clamps"], 0, "{j}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

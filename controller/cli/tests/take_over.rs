@@ -248,3 +248,54 @@ fn take_over_replaces_a_running_controller_and_a_newcomer_without_it_is_refused(
     assert_eq!(j["every_actuation_counted"], true, "{j}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Lockstep: the plant waits for the answer to its current sample when the controller is
+/// SIGKILLed; a new controller steps that sample from the plant's state hello and runs the loop
+/// to its end (no give-up), from the state it found.
+#[test]
+fn a_lockstep_plant_is_taken_over_at_the_sample_it_waits_for() {
+    let _s = serial();
+    let dir = common::tmpdir("takeover", "lock");
+    let l = common::loop_name("ttake", "lock");
+    let file = long_loop_file(&dir);
+    let mut p = Command::new(plant_exe())
+        .args(["--scenario", file.to_str().unwrap(), "--loop", &l, "--mode", "lockstep", "--report"])
+        .arg(dir.join("plant.json"))
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(dir.join("plant.stderr")).unwrap())
+        .spawn()
+        .unwrap();
+    let mut spy = Spy::open(&l);
+    let lockstep = |out: &Path| {
+        Command::new(madrpc_exe())
+            .args(["run", "--scenario", file.to_str().unwrap(), "--mode", "lockstep", "--external-plant", "--loop", &l, "--out"])
+            .arg(out)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let mut a = lockstep(&dir.join("a"));
+    spy.until("sample 200", |s| s.last_k() >= 200);
+    signal(&a, libc::SIGKILL);
+    let _ = wait_exit(&mut a, Duration::from_secs(10));
+    let mut b = lockstep(&dir.join("b"));
+    let (code, out, err) = wait_exit(&mut b, Duration::from_secs(300));
+    assert_eq!(code, 0, "the successor completes the run:\n{out}\n{err}");
+    assert!(out.contains("end: completed"), "{out}");
+    let state = spy.announced.iter().find(|h| h.announce() == Some(Announce::State)).copied().expect("a state hello");
+    assert!(state.k >= 200, "{state:?}");
+    let trace = std::fs::read_to_string(dir.join("b").join("trace.csv")).unwrap();
+    let first: u64 = trace.lines().nth(1).unwrap().split(',').next().unwrap().parse().unwrap();
+    assert_eq!(first, state.k, "the successor answers the sample the plant waits for");
+    let (code, _, _) = wait_exit(&mut p, Duration::from_secs(60));
+    assert_eq!(code, 0, "{}", std::fs::read_to_string(dir.join("plant.stderr")).unwrap_or_default());
+    let j = json(&dir.join("plant.json"));
+    assert_eq!(j["stop"], "completed", "{j}");
+    assert_eq!(j["controller_handshakes"], 2, "{j}");
+    assert_eq!(j["clamps"]["count"], 0, "no input of either controller needed the plant's clamp: {j}");
+    assert_eq!(j["every_actuation_counted"], true, "{j}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
