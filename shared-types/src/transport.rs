@@ -719,7 +719,8 @@ impl PlantPorts {
         let node = open_node(&plant_node_name(loop_name))?;
         let n = &node.node;
         let actuation = Receiver::open(n, &names.actuation, &ACTUATION_QOS, &names.actuation_event, wait)?;
-        let controller_hello = Receiver::open(n, &names.controller_hello, &CONTROLLER_HELLO_QOS, &names.actuation_event, WaitStrategy::Spin)?;
+        let controller_hello =
+            Receiver::open(n, &names.controller_hello, &CONTROLLER_HELLO_QOS, &names.actuation_event, WaitStrategy::Spin)?;
         let measurement = Sender::open(n, &names.measurement, &DATA_QOS, &names.measurement_event)?;
         let hello = Sender::open(n, &names.plant_hello, &HELLO_QOS, &names.measurement_event)?;
         Ok(PlantPorts { hello, measurement, actuation, controller_hello, names, node })

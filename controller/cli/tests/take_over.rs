@@ -28,7 +28,8 @@ fn long_loop_file(dir: &Path) -> PathBuf {
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../plant-process/scenarios/dcmotor.toml")).unwrap();
     assert!(text.contains("duration = 15.0"));
     let p = dir.join("dcmotor-long.toml");
-    std::fs::write(&p, text.replace("duration = 15.0", "duration = 900.0").replace("name = \"dcmotor\"", "name = \"dcmotor-long\"")).unwrap();
+    std::fs::write(&p, text.replace("duration = 15.0", "duration = 900.0").replace("name = \"dcmotor\"", "name = \"dcmotor-long\""))
+        .unwrap();
     p
 }
 
@@ -178,6 +179,7 @@ fn ten_controllers_in_a_row_take_over_after_a_sigkill() {
         signal(&c, libc::SIGKILL);
         let _ = wait_exit(&mut c, Duration::from_secs(10));
         since = spy.last_k();
+        eprintln!("round {round}: controller SIGKILLed at about sample {since}");
     }
     let mut c = last.unwrap();
     signal(&c, libc::SIGTERM);

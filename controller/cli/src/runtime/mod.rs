@@ -420,7 +420,8 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             Some(c) => (c.build)(&hello),
             None => build_controller(opts.controller, &scenario, hello.y0)?.0,
         };
-        let resume = (hello.announce() == Some(Announce::State)).then_some(session::Resume { k: hello.k, y: hello.y, u_applied: hello.u_applied });
+        let resume =
+            (hello.announce() == Some(Announce::State)).then_some(session::Resume { k: hello.k, y: hello.y, u_applied: hello.u_applied });
         if let Some(r) = resume {
             controller.initialise_at(r.y, r.u_applied).map_err(|reason| RunError::CannotTakeOver {
                 loop_name: opts.loop_name.to_string(),
@@ -535,7 +536,11 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         std::fs::write(opts.out.join(format!("trace-session{}.csv", i + 1)), part.to_csv())?;
     }
     let last = Trace { rows: trace.rows[last_start..].to_vec() };
-    let metrics = madrpc::metrics::compute(&scenario, opts.controller.as_str(), &from_sample_zero(&last, &scenario, first_hello.map_or(0.0, |h| h.y0)));
+    let metrics = madrpc::metrics::compute(
+        &scenario,
+        opts.controller.as_str(),
+        &from_sample_zero(&last, &scenario, first_hello.map_or(0.0, |h| h.y0)),
+    );
     crate::report::write_run(&opts.out, &last, &metrics)?;
     if opts.plot {
         crate::reproduce::figures::closed_loop_figure(&opts.out.join("fig"), &scenario, &[(opts.controller.as_str(), &last)])

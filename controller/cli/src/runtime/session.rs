@@ -281,38 +281,38 @@ impl Session<'_> {
                 Ok(Received::Sample { value: m, recv_ns: mono_ns() })
             } else {
                 self.ports.measurement.receive_until_from(mono_ns() + wait_ns, false, |m: &Measurement, _, origin| {
-                faults.received += 1;
-                if plant_node.is_some_and(|n| n != origin.node) {
-                    faults.foreign += 1;
-                    return false;
-                }
-                if let Err(e) = m.header.check(MessageKind::Measurement) {
-                    faults.count_header(&e);
-                    // still names this session's next sample: stepped as rejected
-                    return m.header.session == session && m.header.seq == expected && expected < n_samples;
-                }
-                if m.header.session != session {
-                    faults.wrong_session += 1;
-                    return false;
-                }
-                if m.flags & measurement_flags::END_OF_RUN != 0 {
-                    faults.end_of_run += 1;
-                    return true;
-                }
-                let k = m.header.seq;
-                if k >= n_samples {
-                    faults.beyond_run += 1;
-                    false
-                } else if k + 1 == expected {
-                    faults.duplicate += 1;
-                    false
-                } else if k < expected {
-                    faults.stale += 1;
-                    false
-                } else {
-                    true
-                }
-            })
+                    faults.received += 1;
+                    if plant_node.is_some_and(|n| n != origin.node) {
+                        faults.foreign += 1;
+                        return false;
+                    }
+                    if let Err(e) = m.header.check(MessageKind::Measurement) {
+                        faults.count_header(&e);
+                        // still names this session's next sample: stepped as rejected
+                        return m.header.session == session && m.header.seq == expected && expected < n_samples;
+                    }
+                    if m.header.session != session {
+                        faults.wrong_session += 1;
+                        return false;
+                    }
+                    if m.flags & measurement_flags::END_OF_RUN != 0 {
+                        faults.end_of_run += 1;
+                        return true;
+                    }
+                    let k = m.header.seq;
+                    if k >= n_samples {
+                        faults.beyond_run += 1;
+                        false
+                    } else if k + 1 == expected {
+                        faults.duplicate += 1;
+                        false
+                    } else if k < expected {
+                        faults.stale += 1;
+                        false
+                    } else {
+                        true
+                    }
+                })
             }?;
             self.faults.notifications = self.ports.measurement.notifications();
             let m: Measurement;

@@ -140,7 +140,8 @@ pub struct RunReport {
 impl RunReport {
     /// More notifications than a controller legitimately gives (one per actuation and hello).
     pub fn notification_flood(&self) -> bool {
-        self.notifications > 4 * (self.actuations_received + self.controller_handshakes + self.refused_handshakes + self.state_requests) + 1024
+        self.notifications
+            > 4 * (self.actuations_received + self.controller_handshakes + self.refused_handshakes + self.state_requests) + 1024
     }
 }
 
