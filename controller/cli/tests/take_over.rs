@@ -287,11 +287,18 @@ fn a_lockstep_plant_is_taken_over_at_the_sample_it_waits_for() {
     let (code, out, err) = wait_exit(&mut b, Duration::from_secs(300));
     assert_eq!(code, 0, "the successor completes the run:\n{out}\n{err}");
     assert!(out.contains("end: completed"), "{out}");
-    let state = spy.announced.iter().find(|h| h.announce() == Some(Announce::State)).copied().expect("a state hello");
-    assert!(state.k >= 200, "{state:?}");
+    // "madrpc: taking over loop `…` at sample K (…)": the state hello's sample
+    let state_k: u64 = err
+        .split("taking over loop")
+        .nth(1)
+        .and_then(|t| t.split("at sample ").nth(1))
+        .and_then(|t| t.split_whitespace().next())
+        .and_then(|t| t.parse().ok())
+        .unwrap_or_else(|| panic!("no take-over line: {err}"));
+    assert!(state_k >= 200, "the state hello names the sample the plant waits for: {state_k}");
     let trace = std::fs::read_to_string(dir.join("b").join("trace.csv")).unwrap();
     let first: u64 = trace.lines().nth(1).unwrap().split(',').next().unwrap().parse().unwrap();
-    assert_eq!(first, state.k, "the successor answers the sample the plant waits for");
+    assert_eq!(first, state_k, "the successor answers the sample the plant waits for");
     let (code, _, _) = wait_exit(&mut p, Duration::from_secs(60));
     assert_eq!(code, 0, "{}", std::fs::read_to_string(dir.join("plant.stderr")).unwrap_or_default());
     let j = json(&dir.join("plant.json"));

@@ -505,7 +505,8 @@ impl Session<'_> {
                 }));
             }
         }
-        Ok(newest_other.filter(|_| drain).map(|(h, o)| SessionEnd::NewSession(h, o)))
+        // another session's hello: the plant of this one is gone (its publisher is released)
+        Ok(newest_other.map(|(h, o)| SessionEnd::NewSession(h, o)))
     }
 
     fn record(&mut self, row: TraceRow) {
