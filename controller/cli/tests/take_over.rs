@@ -297,8 +297,9 @@ fn a_lockstep_plant_is_taken_over_at_the_sample_it_waits_for() {
         .unwrap_or_else(|| panic!("no take-over line: {err}"));
     assert!(state_k >= 200, "the state hello names the sample the plant waits for: {state_k}");
     let trace = std::fs::read_to_string(dir.join("b").join("trace.csv")).unwrap();
-    let first: u64 = trace.lines().nth(1).unwrap().split(',').next().unwrap().parse().unwrap();
-    assert_eq!(first, state_k, "the successor answers the sample the plant waits for");
+    // the first column is t = k Ts (dcmotor: Ts = 0.05 s)
+    let t_first: f64 = trace.lines().nth(1).unwrap().split(',').next().unwrap().parse().unwrap();
+    assert_eq!((t_first / 0.05).round() as u64, state_k, "the successor answers the sample the plant waits for");
     let (code, _, _) = wait_exit(&mut p, Duration::from_secs(60));
     assert_eq!(code, 0, "{}", std::fs::read_to_string(dir.join("plant.stderr")).unwrap_or_default());
     let j = json(&dir.join("plant.json"));
