@@ -414,6 +414,38 @@ impl OnlineMetrics {
         }
     }
 
+    /// Start the accumulation at sample `k0` instead of 0 (a run that took over a running
+    /// plant, docs/protocol.md §5a): the same as pushing `k0` rows of unknown output and input
+    /// (NaN, the hold path) first, as [`compute`] sees a trace padded with such rows, in work
+    /// proportional to the number of segments, not to `k0`. `y0` is the output the schedule
+    /// starts from (the reference before the first setpoint). Only before the first row.
+    pub fn start_at(&mut self, k0: usize, y0: f64) {
+        if self.rows != 0 || k0 == 0 {
+            return;
+        }
+        self.open_segments(f64::NAN);
+        for s in &mut self.servo {
+            let end = s.next.min(k0);
+            if s.ks < end {
+                // os, us: max with NaN keeps the value; tv and the settling mark see the gap
+                s.tv = f64::NAN;
+                s.last_out = Some(end - 1);
+            }
+        }
+        let sched = &self.sched;
+        for w in &mut self.reg {
+            let end = w.next.min(k0);
+            if w.kd < end {
+                w.r_ref = sched.iter().take_while(|e| e.0 <= w.kd).last().map_or(y0, |e| e.1);
+                w.itae = f64::NAN;
+                w.tv = f64::NAN;
+            }
+        }
+        self.audit.hold_uses += k0;
+        self.prev_u = f64::NAN;
+        self.rows = k0;
+    }
+
     /// Account one row (the next one of the run, in order).
     pub fn push(&mut self, row: &TraceRow) {
         let i = self.rows;

@@ -59,3 +59,40 @@ fn online_metrics_equal_the_batch_metrics_on_every_builtin_scenario() {
     }
     assert!(checked >= 20, "{checked}");
 }
+
+/// A run that took over a running plant at sample `k0` (docs/protocol.md §5a): `start_at(k0)`
+/// then the rows from `k0` give the batch metrics of the trace padded with `k0` unknown rows
+/// (NaN output and input, the hold path) — before, at and after every boundary.
+#[test]
+fn online_metrics_started_at_a_take_over_sample_equal_the_padded_batch_metrics() {
+    let mut checked = 0;
+    for &name in plant_process::scenarios::builtin_names() {
+        let sc = madrpc_cli::loops::builtin(name).unwrap();
+        let (trace, _) = madrpc_cli::loops::simulate(&sc, ControllerKind::Madrpc).unwrap();
+        let n = trace.rows.len();
+        let y0 = trace.rows[0].y;
+        let mut starts: Vec<usize> = vec![1, n / 2, n - 1];
+        for s in sc.setpoints.iter().map(|s| sc.sample_of(s.t)).chain(sc.events.iter().map(|e| sc.sample_of(e.t))) {
+            starts.extend([s.saturating_sub(1).max(1), s, s + 1]);
+        }
+        for k0 in starts.into_iter().filter(|k| *k >= 1 && *k < n) {
+            let mut padded = trace.clone();
+            for row in &mut padded.rows[..k0] {
+                row.y = f64::NAN;
+                row.r = sc.reference_at(row.k, y0);
+                row.step = madrpc::control::StepOutput::law(f64::NAN, madrpc::control::StepPath::Hold, [f64::NAN; 3]);
+            }
+            let batch = compute(&sc, "x", &padded);
+            let mut m = OnlineMetrics::new(&sc, "x");
+            m.start_at(k0, y0);
+            for row in &trace.rows[k0..] {
+                m.push(row);
+            }
+            assert_eq!(m.rows(), n);
+            let on = m.finish();
+            assert!(same(&batch, &on), "{name} from {k0}:\nbatch  {batch:?}\nonline {on:?}");
+            checked += 1;
+        }
+    }
+    assert!(checked >= 30, "{checked}");
+}

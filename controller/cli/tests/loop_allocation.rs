@@ -186,6 +186,11 @@ fn session_allocations(with_commands: bool) {
             watchdog_misses: 0,
             model: encode_name("gf"),
             scenario: encode_name("gf"),
+            k: 0,
+            y: plant.output(),
+            u_applied: scen.u_ss,
+            controller_pid: 0,
+            announce: 0,
         };
         ports.hello.send(&hello).unwrap();
         loop {
@@ -237,6 +242,8 @@ fn session_allocations(with_commands: bool) {
             pid: std::process::id(),
             wait: 0,
             controller: encode_name("madrpc"),
+            flags: 0,
+            _reserved0: 0,
         })
         .unwrap();
     let (mut controller, _) = build_controller(ControllerKind::Madrpc, &s, hello.y0).unwrap();
@@ -278,6 +285,8 @@ fn session_allocations(with_commands: bool) {
         ports: &ports,
         hello,
         plant_origin: None,
+        resume: None,
+        hello_sent_ns: 0,
         scenario: &s,
         settings: LoopSettings::default(),
         controller: &mut controller,

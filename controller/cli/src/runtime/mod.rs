@@ -21,7 +21,9 @@ use session::{EventLog, FaultCounters, LoopEvent, LoopSettings, Session, Session
 use shared_types::clock::mono_ns;
 use shared_types::transport::{ControllerPorts, Origin};
 use shared_types::Scenario;
-use shared_types::{encode_name, ControllerHello, Header, LoopName, MessageKind, Mode, PlantHello, WaitStrategy};
+use shared_types::{
+    controller_hello_flags, encode_name, Announce, ControllerHello, Header, LoopName, MessageKind, Mode, PlantHello, WaitStrategy,
+};
 use std::ffi::OsString;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -39,6 +41,8 @@ pub struct RunOptions {
     pub wait: WaitStrategy,
     pub out: PathBuf,
     pub external_plant: bool,
+    /// Take the loop over even from a controller that still runs (docs/protocol.md §5).
+    pub take_over: bool,
     pub loop_name: LoopName,
     pub settings: LoopSettings,
     /// How long to wait for a plant to announce itself.
@@ -91,6 +95,8 @@ pub enum RunError {
     ExternalModel { scenario: String },
     #[error("{option} cannot be used with an open-ended run (--duration unbounded): {why}")]
     UnboundedOption { option: &'static str, why: &'static str },
+    #[error("cannot take over loop `{loop_name}` at sample {k}: controller `{controller}`: {reason}")]
+    CannotTakeOver { loop_name: String, k: u64, controller: String, reason: &'static str },
     #[error("{0}")]
     Io(#[from] std::io::Error),
 }
@@ -156,17 +162,19 @@ fn check_hello_matches(h: &PlantHello, s: &Scenario, unbounded: bool) -> Result<
     Ok(())
 }
 
-/// Wait for a PlantHello of a session other than `previous`, check it and answer with our
-/// ControllerHello. `Ok(None)`: time-out, signal, or the plant child died.
+/// Wait for a PlantHello of a session other than `previous` that opens a hand-shake: a plant
+/// waiting for its first controller (`Start`), or a running plant's answer to our state request
+/// (`State`, stamped after `requested_ns`; docs/protocol.md §5), and check it. The caller
+/// answers with [`say_hello`] once its controller is ready. `Ok(None)`: time-out, signal, or
+/// the plant child died.
 #[allow(clippy::too_many_arguments)]
 fn handshake(
     ports: &ControllerPorts,
     scenario: &Scenario,
-    controller_name: &str,
     any_length: bool,
     unbounded: bool,
-    wait: WaitStrategy,
     previous: Option<u64>,
+    requested_ns: u64,
     pending: Option<(PlantHello, Origin)>,
     timeout: Duration,
     alive: &mut dyn FnMut() -> bool,
@@ -182,7 +190,13 @@ fn handshake(
                 deadline,
                 |h, o| {
                     origin = o;
-                    Some(h.header.session) != previous
+                    let opens = match h.announce() {
+                        Some(Announce::Start) => true,
+                        Some(Announce::State) => h.header.stamp_ns >= requested_ns,
+                        // the history of a running plant: not an invitation
+                        _ => false,
+                    };
+                    opens && Some(h.header.session) != previous
                 },
                 || shared_types::signal::termination_requested().is_some() || !alive(),
             )?;
@@ -206,14 +220,22 @@ fn handshake(
     } else {
         check_hello_matches(&hello, scenario, unbounded || any_length)?;
     }
+    Ok(Some((hello, origin)))
+}
+
+/// Our ControllerHello for the session of `hello` (`session = 0`: a state request, §5).
+/// Returns when it was sent.
+fn say_hello(ports: &ControllerPorts, session: u64, controller_name: &str, wait: WaitStrategy, take_over: bool) -> Result<u64, RunError> {
     let ch = ControllerHello {
-        header: Header::new(MessageKind::ControllerHello, hello.header.session, 0, mono_ns()),
+        header: Header::new(MessageKind::ControllerHello, session, 0, mono_ns()),
         pid: std::process::id(),
         wait: wait.code(),
         controller: encode_name(controller_name),
+        flags: if take_over { controller_hello_flags::TAKE_OVER } else { 0 },
+        _reserved0: 0,
     };
     ports.controller_hello.send(&ch)?;
-    Ok(Some((hello, origin)))
+    Ok(ch.header.stamp_ns)
 }
 
 /// `pid N (command line)` when /proc tells, else `pid N`.
@@ -366,6 +388,10 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
     let mut pending: Option<(PlantHello, Origin)> = None;
     let mut foreign_subscribers: Vec<i32> = Vec::new();
     let mut first_hello: Option<PlantHello> = None;
+    let mut lost_to: Option<(u32, bool)> = None;
+    // A plant already running answers a state request with its state (docs/protocol.md §5); a
+    // plant still waiting for its first controller ignores it.
+    let requested_ns = if opts.external_plant { say_hello(&ports, 0, controller_name, opts.wait, false)? } else { mono_ns() };
     let end: &'static str;
     loop {
         let own_plant = child.as_ref().map(|c| c.pid());
@@ -374,11 +400,10 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         let hello = handshake(
             &ports,
             &scenario,
-            controller_name,
             any_length,
             opts.unbounded,
-            opts.wait,
             previous,
+            requested_ns,
             pending.take(),
             timeout,
             &mut alive,
@@ -430,11 +455,31 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         sink.session = sessions;
         // The metrics are the last session's (a new plant run starts from its initial state).
         metrics = OnlineMetrics::new(&scenario, opts.controller.as_str());
-        // A fresh controller per plant run: the new plant starts from its initial state.
+        // A fresh controller per plant run: the new plant starts from its initial state, a
+        // running one (a take-over) from the state its hello announces (docs/method.md §4).
         let mut controller = match custom.as_mut() {
             Some(c) => (c.build)(&hello),
             None => build_controller(opts.controller, &scenario, hello.y0)?.0,
         };
+        let resume =
+            (hello.announce() == Some(Announce::State)).then_some(session::Resume { k: hello.k, y: hello.y, u_applied: hello.u_applied });
+        if let Some(r) = resume {
+            controller.initialise_at(r.y, r.u_applied).map_err(|reason| RunError::CannotTakeOver {
+                loop_name: opts.loop_name.to_string(),
+                k: r.k,
+                controller: controller_name.to_owned(),
+                reason,
+            })?;
+            eprintln!(
+                "madrpc: taking over loop `{}` at sample {} (y = {}, applied u = {}){}",
+                opts.loop_name,
+                r.k,
+                shared_types::number::readable(r.y),
+                shared_types::number::readable(r.u_applied),
+                if opts.take_over { " from a controller that still runs" } else { "" }
+            );
+        }
+        let hello_sent_ns = say_hello(&ports, hello.header.session, controller_name, opts.wait, opts.take_over)?;
         let mut alive = || child.as_mut().is_none_or(|c| c.alive());
         for p in foreign_pids(ports.actuation.subscriber_pids(), &[plant_origin.pid]) {
             if !foreign_subscribers.contains(&p) {
@@ -450,6 +495,8 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             ports: &ports,
             hello,
             plant_origin: Some(plant_origin),
+            resume,
+            hello_sent_ns,
             scenario: &scenario,
             settings: opts.settings,
             controller: &mut controller,
@@ -484,6 +531,11 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
                 break;
             }
             SessionEnd::NewSession(h, o) => pending = Some((h, o)),
+            SessionEnd::LostLoop { controller_pid, refused } => {
+                lost_to = Some((controller_pid, refused));
+                end = if refused { "refused" } else { "taken_over" };
+                break;
+            }
             SessionEnd::PlantGone => {
                 if let Some(c) = child.as_mut() {
                     if !c.alive() && !c.restart()? {
@@ -495,6 +547,17 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         }
     }
 
+    if let Some((pid, refused)) = lost_to {
+        if refused {
+            eprintln!(
+                "madrpc: the plant of loop `{}` refused this controller: controller {} is alive and in control (pass --take-over to replace it)",
+                opts.loop_name,
+                describe_pid(pid as i32)
+            );
+        } else {
+            eprintln!("madrpc: loop `{}` was taken over by controller {}: this controller stops", opts.loop_name, describe_pid(pid as i32));
+        }
+    }
     if faults.notification_flood() {
         eprintln!(
             "madrpc: warning: {} notifications for {} measurements on loop `{}`: another process floods the event service",
