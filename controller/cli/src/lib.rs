@@ -6,6 +6,7 @@
 //!   controllers built for it (the OF-MPC's model from the plant side), the in-process
 //!   simulation of a simulatable plant;
 //! - [`runtime`]: `madrpc run`, controller and plant as two processes over iceoryx2;
+//! - [`serve`]: `madrpc serve`, several loops hosted by one process, one thread per loop;
 //! - [`reproduce`]: the paper's comparison, report and figures;
 //! - [`identify`]: `madrpc identify`, open-loop test, fit and tuning of a plant over the protocol;
 //! - [`bench`]: latency benchmarks;
@@ -19,3 +20,4 @@ pub mod loops;
 pub mod report;
 pub mod reproduce;
 pub mod runtime;
+pub mod serve;

@@ -49,6 +49,17 @@ enum Command {
     /// `plant-process` (or waits for an external plant), runs the deadline-aware loop, and writes
     /// trace.csv, metrics.json, latency.json and .hgrm histograms.
     Run(RunArgs),
+    /// Several named loops in one controller process, one thread per loop (each a loop file,
+    /// its plant spawned or external, its own output folder): per-loop reports and a service
+    /// summary (service.json and a table). SIGINT/SIGTERM stop every loop.
+    Serve {
+        /// The service file (TOML: `[service]` and one `[[loops]]` table per loop).
+        #[arg(long)]
+        config: PathBuf,
+        /// Output folder (default: the service file's `out`, else a fresh folder under ./runs/).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// The paper's comparison: every scenario with every controller the paper compares on it;
     /// writes metrics.json, report.md, per-run traces and PNG figures.
     Reproduce {
@@ -220,6 +231,9 @@ fn main() -> ExitCode {
         };
         return ExitCode::from(code);
     }
+    if let Command::Serve { config, out } = cli.command {
+        return ExitCode::from(madrpc_cli::serve::main(&config, out));
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -238,7 +252,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             }
             Ok(())
         }
-        Command::Run(_) => unreachable!("handled in main"),
+        Command::Run(_) | Command::Serve { .. } => unreachable!("handled in main"),
         Command::Identify(a) => {
             let loop_name = shared_types::LoopName::new(&a.loop_name).map_err(|e| format!("--loop: {e}"))?;
             if a.from_csv.is_some() && a.external_plant {

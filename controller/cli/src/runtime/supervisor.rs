@@ -104,6 +104,18 @@ impl PlantChild {
     }
 }
 
+/// A plant child is never left behind by its controller: dropped while still running (an error
+/// or a panic of the loop that owns it, e.g. a loop thread of `madrpc serve`), it is stopped as
+/// [`PlantChild::finish`] stops it.
+impl Drop for PlantChild {
+    fn drop(&mut self) {
+        if self.alive() {
+            self.terminate();
+            self.finish(Duration::from_millis(500));
+        }
+    }
+}
+
 fn describe(status: ExitStatus) -> String {
     use std::os::unix::process::ExitStatusExt;
     match (status.code(), status.signal()) {
