@@ -250,7 +250,7 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
     shared_types::signal::install_termination_handler()?;
     let rt = (opts.cpu.is_some() || opts.fifo.is_some() || opts.mlock).then(|| shared_types::rt::setup(opts.cpu, opts.fifo, opts.mlock));
     if let Some(rt) = &rt {
-        eprintln!("madrpc: real-time set-up: {rt}");
+        eprintln!("madrpc: loop `{}`: real-time set-up: {rt}", opts.loop_name);
     }
     let ports = ControllerPorts::open(&opts.loop_name, opts.wait)?;
     // A plant already serving this loop would refuse our child's publishers: say so instead of
