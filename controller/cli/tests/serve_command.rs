@@ -76,8 +76,7 @@ fn three_loops_in_one_service_each_trace_equals_the_loop_run_alone() {
     let dir = common::tmpdir("serve", "three");
     let names: Vec<String> = ["gf", "dc", "cstr"].iter().map(|t| common::loop_name("srv", t)).collect();
     let scenarios = ["gf", "dcmotor", "cstr"];
-    let loops: Vec<(&str, &str, &str)> =
-        names.iter().zip(scenarios).map(|(n, s)| (n.as_str(), s, "mode = \"lockstep\"")).collect();
+    let loops: Vec<(&str, &str, &str)> = names.iter().zip(scenarios).map(|(n, s)| (n.as_str(), s, "mode = \"lockstep\"")).collect();
     let config = service_file(&dir, &loops);
     let mut child = serve(&config, &dir.join("service")).spawn().unwrap();
     let (code, out, err) = wait_exit(&mut child, Duration::from_secs(600));

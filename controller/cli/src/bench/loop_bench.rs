@@ -48,7 +48,7 @@ pub struct LoopArgs {
 }
 
 /// The scenario stretched to `steps` samples, its setpoint pattern repeated, written to `dir`.
-fn bench_scenario(name: &str, steps: usize, dir: &std::path::Path) -> Result<PathBuf, Box<dyn Error>> {
+pub(crate) fn bench_scenario(name: &str, steps: usize, dir: &std::path::Path) -> Result<PathBuf, Box<dyn Error>> {
     let mut s = crate::loops::load(name)?;
     let period = s.duration;
     let pattern = s.setpoints.clone();

@@ -5,12 +5,15 @@
 //!
 //! * [`loop_bench`]: controller and plant as two processes over iceoryx2 in real time.
 //!
+//! * [`serve_bench`]: many loops in one `madrpc serve` process in real time.
+//!
 //! The plot ([`plot`]) and the summary helpers are shared; histograms are written by
 //! `shared_types::hgrm`.
 
 pub mod floor;
 pub mod loop_bench;
 pub mod plot;
+pub mod serve_bench;
 pub mod step;
 
 use std::error::Error;
@@ -26,6 +29,10 @@ pub enum BenchCommand {
     /// (SCHED_FIFO and locked memory when permitted), for each Ts_wall and wake-up strategy:
     /// round trip, compute and deadline misses against Ts_wall.
     Loop(loop_bench::LoopArgs),
+    /// Many loops in one `madrpc serve` process in real time (one thread per loop, placed
+    /// round-robin): per-loop deadline miss rate for each loop count, and the largest count
+    /// served with the single loop's miss rate.
+    Serve(serve_bench::ServeArgs),
 }
 
 /// Run a `bench` subcommand.
@@ -33,6 +40,7 @@ pub fn run(cmd: BenchCommand) -> Result<(), Box<dyn Error>> {
     match cmd {
         BenchCommand::Step(args) => step::run(&args),
         BenchCommand::Loop(args) => loop_bench::run(&args),
+        BenchCommand::Serve(args) => serve_bench::run(&args),
     }
 }
 

@@ -124,3 +124,18 @@ fn describe(status: ExitStatus) -> String {
         _ => "ended".to_owned(),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_plant_child_still_running_when_dropped_is_stopped_and_reaped() {
+        let child = PlantChild::spawn(PathBuf::from("sleep"), vec!["30".into()], 0).unwrap();
+        let pid = child.pid() as libc::pid_t;
+        drop(child);
+        // SAFETY: signal 0 only checks whether the (reaped) pid still exists.
+        let exists = unsafe { libc::kill(pid, 0) } == 0;
+        assert!(!exists, "the dropped child {pid} is still there");
+    }
+}

@@ -146,7 +146,8 @@ pub fn load(path: &Path) -> Result<ServiceSpec, ServiceError> {
 /// Check service-file text; relative paths in it are resolved against `base`.
 pub fn parse(text: &str, path: &str, base: &Path) -> Result<ServiceSpec, ServiceError> {
     let raw: RawFile = toml::from_str(text).map_err(|e| ServiceError::Parse { path: path.to_owned(), message: e.to_string() })?;
-    let invalid = |field: String, value: String, rule: &str| ServiceError::Invalid { path: path.to_owned(), field, value, rule: rule.to_owned() };
+    let invalid =
+        |field: String, value: String, rule: &str| ServiceError::Invalid { path: path.to_owned(), field, value, rule: rule.to_owned() };
 
     let s = &raw.service;
     let placement = match s.placement.as_deref() {
@@ -184,7 +185,10 @@ pub fn parse(text: &str, path: &str, base: &Path) -> Result<ServiceSpec, Service
         if let Some(j) = loops.iter().position(|o| o.name == name) {
             return Err(invalid(key("name"), format!("{name_text:?}"), &format!("loop names must be unique (also loops[{j}].name)")));
         }
-        let scenario = l.scenario.as_deref().ok_or_else(|| invalid(key("scenario"), "(missing)".into(), "a built-in scenario name or a loop file path"))?;
+        let scenario = l
+            .scenario
+            .as_deref()
+            .ok_or_else(|| invalid(key("scenario"), "(missing)".into(), "a built-in scenario name or a loop file path"))?;
         let scenario_arg = if plant_process::scenarios::builtin_names().contains(&scenario) {
             scenario.to_owned()
         } else {
@@ -220,7 +224,13 @@ pub fn parse(text: &str, path: &str, base: &Path) -> Result<ServiceSpec, Service
         let cpu = cpu_index(l.cpu, ncpu, &key("cpu"), &invalid)?;
         let plant_cpu = cpu_index(l.plant_cpu, ncpu, &key("plant_cpu"), &invalid)?;
         if external_plant && (plant_cpu.is_some() || l.restart_plant.is_some() || l.watchdog_misses.is_some()) {
-            let k = if plant_cpu.is_some() { "plant_cpu" } else if l.restart_plant.is_some() { "restart_plant" } else { "watchdog_misses" };
+            let k = if plant_cpu.is_some() {
+                "plant_cpu"
+            } else if l.restart_plant.is_some() {
+                "restart_plant"
+            } else {
+                "watchdog_misses"
+            };
             return Err(invalid(key(k), "(set)".into(), "applies to a spawned plant only, and this loop's plant is external"));
         }
         let out_text = l.out.clone().unwrap_or_else(|| name_text.to_owned());
@@ -301,11 +311,21 @@ fn parse_with<T: std::str::FromStr<Err = String>>(
     }
 }
 
-fn duration(v: &Option<String>, field: &str, invalid: &dyn Fn(String, String, &str) -> ServiceError) -> Result<Option<Duration>, ServiceError> {
+fn duration(
+    v: &Option<String>,
+    field: &str,
+    invalid: &dyn Fn(String, String, &str) -> ServiceError,
+) -> Result<Option<Duration>, ServiceError> {
     v.as_deref().map(|t| shared_types::duration::parse_duration(t).map_err(|e| invalid(field.to_owned(), format!("{t:?}"), &e))).transpose()
 }
 
-fn count(v: Option<i64>, default: u32, max: u32, field: &str, invalid: &dyn Fn(String, String, &str) -> ServiceError) -> Result<u32, ServiceError> {
+fn count(
+    v: Option<i64>,
+    default: u32,
+    max: u32,
+    field: &str,
+    invalid: &dyn Fn(String, String, &str) -> ServiceError,
+) -> Result<u32, ServiceError> {
     match v {
         None => Ok(default),
         Some(n) if (0..=max as i64).contains(&n) => Ok(n as u32),
@@ -313,11 +333,18 @@ fn count(v: Option<i64>, default: u32, max: u32, field: &str, invalid: &dyn Fn(S
     }
 }
 
-fn cpu_index(v: Option<i64>, ncpu: usize, field: &str, invalid: &dyn Fn(String, String, &str) -> ServiceError) -> Result<Option<usize>, ServiceError> {
+fn cpu_index(
+    v: Option<i64>,
+    ncpu: usize,
+    field: &str,
+    invalid: &dyn Fn(String, String, &str) -> ServiceError,
+) -> Result<Option<usize>, ServiceError> {
     match v {
         None => Ok(None),
         Some(c) if c >= 0 && (c as usize) < ncpu => Ok(Some(c as usize)),
-        Some(c) => Err(invalid(field.to_owned(), c.to_string(), &format!("must be a CPU index in 0..{ncpu} (the CPUs available to the service)"))),
+        Some(c) => {
+            Err(invalid(field.to_owned(), c.to_string(), &format!("must be a CPU index in 0..{ncpu} (the CPUs available to the service)")))
+        }
     }
 }
 
@@ -366,7 +393,10 @@ mod tests {
         assert_eq!((a.scenario_arg.as_str(), a.mode, a.wait, a.external_plant), ("gf", Mode::Lockstep, WaitStrategy::Event, false));
         assert_eq!((a.out.as_path(), a.restart_plant, a.connect_timeout), (Path::new("a"), 3, Duration::from_secs(60)));
         assert_eq!(b.scenario_arg, "/base/my/loop.toml");
-        assert_eq!((b.mode, b.wait, b.ts_wall, b.external_plant), (Mode::Realtime, WaitStrategy::Spin, Some(Duration::from_millis(1)), true));
+        assert_eq!(
+            (b.mode, b.wait, b.ts_wall, b.external_plant),
+            (Mode::Realtime, WaitStrategy::Spin, Some(Duration::from_millis(1)), true)
+        );
         assert_eq!(b.out, PathBuf::from("x/b"));
     }
 
@@ -444,7 +474,21 @@ mod tests {
             Err(ServiceError::LoopFile { field, .. }) => assert_eq!(field, "service.max_memory"),
             other => panic!("{other:?}"),
         }
-        let ok = parse("[[loops]]\nname = \"a\"\nscenario = \"gf\"\n[[loops]]\nname = \"b\"\nscenario = \"dcmotor\"\n", "t.toml", Path::new("/")).unwrap();
+        let ok = parse(
+            "[[loops]]\nname = \"a\"\nscenario = \"gf\"\n[[loops]]\nname = \"b\"\nscenario = \"dcmotor\"\n",
+            "t.toml",
+            Path::new("/"),
+        )
+        .unwrap();
         check_loop_files(&ok).unwrap();
+    }
+
+    #[test]
+    fn the_example_service_file_is_valid() {
+        let p = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../examples/three_loops.service.toml"));
+        let spec = load(p).unwrap();
+        assert_eq!(spec.loops.len(), 3);
+        assert!(Path::new(&spec.loops[2].scenario_arg).is_file(), "{}", spec.loops[2].scenario_arg);
+        check_loop_files(&spec).unwrap();
     }
 }

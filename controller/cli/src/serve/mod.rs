@@ -53,6 +53,9 @@ pub struct LoopFigures {
     pub deadline_misses: u64,
     pub round_trip_p999_ns: Option<u64>,
     pub compute_p999_ns: u64,
+    /// Answers later than `Ts_wall / 2` after the measurement, or missing (the deadline of
+    /// `madrpc bench loop`).
+    pub late_half: u64,
 }
 
 impl LoopFigures {
@@ -66,8 +69,21 @@ impl LoopFigures {
             deadline_misses: s.latency.deadline_misses(),
             round_trip_p999_ns: p("round_trip"),
             compute_p999_ns: p("compute").unwrap_or(0),
+            late_half: late_half(s),
         }
     }
+}
+
+/// Answers later than half of `Ts_wall` (controller's view) plus samples the plant held without
+/// any answer, as `madrpc bench loop` counts them.
+fn late_half(s: &RunSummary) -> u64 {
+    let ts = s.latency.ts_wall_ns;
+    if ts == 0 {
+        return 0;
+    }
+    let answers = &s.histograms.answer;
+    let over = |t: u64| answers.count_between(answers.highest_equivalent(t) + 1, u64::MAX);
+    over(ts / 2) + s.latency.plant_misses.unwrap_or(0).saturating_sub(over(ts))
 }
 
 impl LoopOutcome {
@@ -160,6 +176,14 @@ pub fn load(path: &Path) -> Result<ServiceSpec, ServiceError> {
 /// Run every loop of a checked service, each on its own thread, until all have ended; write
 /// `service.json` into `out`.
 pub fn run(spec: &ServiceSpec, out: &Path) -> std::io::Result<ServiceSummary> {
+    let opts = (0..spec.loops.len()).map(|i| run_options(spec, i, out)).collect();
+    run_loops(spec, out, opts)
+}
+
+/// [`run`] with each loop's [`RunOptions`] given (`opts[i]` for `spec.loops[i]`; benchmarks add
+/// plant arguments).
+pub fn run_loops(spec: &ServiceSpec, out: &Path, opts: Vec<RunOptions>) -> std::io::Result<ServiceSummary> {
+    assert_eq!(opts.len(), spec.loops.len(), "one RunOptions per loop");
     std::fs::create_dir_all(out)?;
     // Process-wide: SIGINT/SIGTERM stop every loop (each loop's own installation is a no-op).
     shared_types::signal::install_termination_handler()?;
@@ -171,8 +195,7 @@ pub fn run(spec: &ServiceSpec, out: &Path) -> std::io::Result<ServiceSummary> {
         );
     }
     let mut handles = Vec::with_capacity(spec.loops.len());
-    for i in 0..spec.loops.len() {
-        let opts = run_options(spec, i, out);
+    for (i, opts) in opts.iter().cloned().enumerate() {
         let name = spec.loops[i].name.to_string();
         let h = std::thread::Builder::new().name(format!("loop-{name}")).spawn(move || {
             let t0 = Instant::now();
@@ -183,8 +206,7 @@ pub fn run(spec: &ServiceSpec, out: &Path) -> std::io::Result<ServiceSummary> {
     }
     let mut loops = Vec::with_capacity(handles.len());
     for (i, h) in handles.into_iter().enumerate() {
-        let l = &spec.loops[i];
-        let opts = run_options(spec, i, out);
+        let (l, opts) = (&spec.loops[i], &opts[i]);
         let (wall_s, outcome) = match h.join() {
             Ok((t, Ok(f))) => (t, LoopOutcome::Ran(f)),
             Ok((t, Err((error, exit_code)))) => (t, LoopOutcome::Failed { error, exit_code }),
@@ -241,6 +263,7 @@ pub fn summary_json(spec: &ServiceSpec, s: &ServiceSummary) -> Value {
                     v["miss_rate"] = json!(f.deadline_misses as f64 / f.samples.max(1) as f64);
                     v["round_trip_p999_ns"] = json!(f.round_trip_p999_ns);
                     v["compute_p999_ns"] = json!(f.compute_p999_ns);
+                    v["answers_after_half_ts_wall"] = json!(f.late_half);
                 }
                 LoopOutcome::Failed { error, exit_code } => {
                     v["error"] = json!(error);
@@ -301,7 +324,8 @@ pub fn table(s: &ServiceSummary) -> String {
         }
     }
     let ok = s.loops.iter().filter(|l| l.outcome.ok()).count();
-    let _ = writeln!(t, "{ok} of {} loops completed or stopped by a signal · wrote {}", s.loops.len(), s.out.join("service.json").display());
+    let _ =
+        writeln!(t, "{ok} of {} loops completed or stopped by a signal · wrote {}", s.loops.len(), s.out.join("service.json").display());
     t
 }
 
