@@ -18,8 +18,11 @@ fn serve(config: &Path, out: &Path) -> Command {
     c
 }
 
+/// One `[[loops]]` table: name, scenario, extra keys.
+type LoopTable<'a> = (&'a str, &'a str, &'a str);
+
 /// `[[loops]]` tables, one per `(name, scenario, extra keys)`.
-fn service_file(dir: &Path, loops: &[(&str, &str, &str)]) -> std::path::PathBuf {
+fn service_file(dir: &Path, loops: &[LoopTable]) -> std::path::PathBuf {
     let mut text = String::from("[service]\nplacement = \"round_robin\"\n");
     for (name, scenario, extra) in loops {
         text.push_str(&format!("[[loops]]\nname = \"{name}\"\nscenario = \"{scenario}\"\n{extra}\n"));
@@ -76,7 +79,7 @@ fn three_loops_in_one_service_each_trace_equals_the_loop_run_alone() {
     let dir = common::tmpdir("serve", "three");
     let names: Vec<String> = ["gf", "dc", "cstr"].iter().map(|t| common::loop_name("srv", t)).collect();
     let scenarios = ["gf", "dcmotor", "cstr"];
-    let loops: Vec<(&str, &str, &str)> = names.iter().zip(scenarios).map(|(n, s)| (n.as_str(), s, "mode = \"lockstep\"")).collect();
+    let loops: Vec<LoopTable> = names.iter().zip(scenarios).map(|(n, s)| (n.as_str(), s, "mode = \"lockstep\"")).collect();
     let config = service_file(&dir, &loops);
     let mut child = serve(&config, &dir.join("service")).spawn().unwrap();
     let (code, out, err) = wait_exit(&mut child, Duration::from_secs(600));
@@ -114,7 +117,7 @@ fn three_loops_in_one_service_each_trace_equals_the_loop_run_alone() {
 #[test]
 fn an_invalid_service_file_is_refused_with_field_and_rule_and_nothing_runs() {
     let dir = common::tmpdir("serve", "invalid");
-    let cases: [(&[(&str, &str, &str)], &str, &str); 4] = [
+    let cases: [(&[LoopTable], &str, &str); 4] = [
         (&[("a", "gf", ""), ("a", "dcmotor", "")], "loops[1].name", "loop names must be unique"),
         (&[("a", "gf", "out = \"same\""), ("b", "dcmotor", "out = \"same\"")], "loops[1].out", "may not write the same folder"),
         (&[("a", "gf", "mode = \"sometimes\"")], "loops[0].mode", "lockstep"),

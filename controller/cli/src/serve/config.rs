@@ -28,7 +28,7 @@ pub enum ServiceError {
     #[error("service file {path}: `{field}` = {value}: {rule}")]
     Invalid { path: String, field: String, value: String, rule: String },
     #[error("service file {path}: loop `{loop_name}` ({field}): {source}")]
-    LoopFile { path: String, loop_name: String, field: String, source: shared_types::ScenarioError },
+    LoopFile { path: String, loop_name: String, field: String, source: Box<shared_types::ScenarioError> },
 }
 
 /// How loop threads and their plant children are placed on the CPUs (docs/method.md is silent;
@@ -272,7 +272,7 @@ pub fn check_loop_files(spec: &ServiceSpec) -> Result<(), ServiceError> {
             path: spec.path.clone(),
             loop_name: l.name.to_string(),
             field: format!("loops[{i}].scenario"),
-            source,
+            source: Box::new(source),
         };
         let s = crate::loops::load(&l.scenario_arg).map_err(lf)?;
         if s.is_external() && !l.external_plant {
@@ -290,7 +290,7 @@ pub fn check_loop_files(spec: &ServiceSpec) -> Result<(), ServiceError> {
         path: spec.path.clone(),
         loop_name: "(all)".into(),
         field: "service.max_memory".into(),
-        source: e,
+        source: Box::new(e),
     })
 }
 
