@@ -205,3 +205,37 @@ fn sigterm_stops_every_loop_and_leaves_no_plant_behind() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn bench_serve_measures_each_loop_count_and_reports_the_largest_served() {
+    let _s = serial();
+    plant_exe();
+    let dir = common::tmpdir("serve", "bench");
+    let o = Command::new(madrpc_exe())
+        .args(["bench", "serve", "--loops", "2", "--steps", "200", "--ts-wall", "2ms", "--fifo", "0", "--repeat", "2", "--out"])
+        .arg(dir.join("out"))
+        .arg("--json")
+        .arg(dir.join("serve.json"))
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j = json(&dir.join("serve.json"));
+    let counts = j["counts"].as_array().unwrap();
+    // The single loop is always measured first (the baseline), then the counts asked for.
+    assert_eq!(counts.iter().map(|c| c["loops"].as_u64().unwrap()).collect::<Vec<_>>(), [1, 2]);
+    for c in counts {
+        let n = c["loops"].as_u64().unwrap();
+        assert_eq!(c["rounds"], 2);
+        assert_eq!(c["per_loop"].as_array().unwrap().len() as u64, 2 * n, "{c}");
+        for l in c["per_loop"].as_array().unwrap() {
+            assert_eq!(l["samples"], 200, "{l}");
+        }
+        assert!(c["mean_miss_rate"].as_f64().unwrap() <= c["worst_miss_rate"].as_f64().unwrap());
+    }
+    let served = j["served"].as_u64().unwrap();
+    assert!(served == 1 || served == 2, "{j}");
+    assert!(std::fs::read_to_string(dir.join("out/summary.md")).unwrap().contains("Largest count served"));
+    assert!(dir.join("out/round1-loops2/service.json").is_file());
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -291,7 +291,7 @@ pub fn table(s: &ServiceSummary) -> String {
     let mut t = String::new();
     let _ = writeln!(
         t,
-        "{:<24} {:<10} {:<9} {:<18} {:>8} {:>8} {:>9} {:>14} {:>9}  out",
+        "{:<24} {:<10} {:<9} {:<18} {:>8} {:>8} {:>9} {:>16} {:>9}  out",
         "loop", "mode", "cpu/plant", "end", "sessions", "samples", "misses", "round trip p99.9", "wall s"
     );
     for l in &s.loops {
