@@ -197,12 +197,23 @@ pub fn run_loops(spec: &ServiceSpec, out: &Path, opts: Vec<RunOptions>) -> std::
     let mut handles = Vec::with_capacity(spec.loops.len());
     for (i, opts) in opts.iter().cloned().enumerate() {
         let name = spec.loops[i].name.to_string();
-        let h = std::thread::Builder::new().name(format!("loop-{name}")).spawn(move || {
+        let spawned = std::thread::Builder::new().name(format!("loop-{name}")).spawn(move || {
             let t0 = Instant::now();
             let r = runtime::run(&opts);
             (t0.elapsed().as_secs_f64(), r.map(|s| LoopFigures::of(&s)).map_err(|e| (e.to_string(), runtime::cli::exit_code(&e))))
-        })?;
-        handles.push(h);
+        });
+        match spawned {
+            Ok(h) => handles.push(h),
+            Err(e) => {
+                // The loops already started are stopped (their plants with them) before the
+                // error is returned: none outlives the service.
+                shared_types::signal::request_termination(libc::SIGTERM);
+                for h in handles {
+                    let _ = h.join();
+                }
+                return Err(std::io::Error::new(e.kind(), format!("cannot start the thread of loop `{name}`: {e}")));
+            }
+        }
     }
     let mut loops = Vec::with_capacity(handles.len());
     for (i, h) in handles.into_iter().enumerate() {
