@@ -15,6 +15,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod bench;
+pub mod ctl;
 pub mod identify;
 pub mod loops;
 pub mod report;

@@ -87,9 +87,10 @@ fn late_half(s: &RunSummary) -> u64 {
 }
 
 impl LoopOutcome {
-    /// The loop did its job: completed, or stopped by SIGINT/SIGTERM.
+    /// The loop did its job: completed, stopped by SIGINT/SIGTERM, or by `madrpc ctl --loop NAME
+    /// stop` (as `madrpc run`'s exit code 0).
     pub fn ok(&self) -> bool {
-        matches!(self, LoopOutcome::Ran(f) if f.end == "completed" || f.end == "signal")
+        matches!(self, LoopOutcome::Ran(f) if matches!(f.end, "completed" | "signal" | "stopped"))
     }
 
     fn end(&self) -> &str {
@@ -123,7 +124,7 @@ pub struct ServiceSummary {
 }
 
 impl ServiceSummary {
-    /// 0 when every loop completed or was stopped by a signal, else 5 (some loop did not).
+    /// 0 when every loop completed or was stopped (signal, `ctl stop`), else 5 (some loop did not).
     pub fn exit_code(&self) -> u8 {
         if self.loops.iter().all(|l| l.outcome.ok()) {
             exit::OK
@@ -335,8 +336,7 @@ pub fn table(s: &ServiceSummary) -> String {
         }
     }
     let ok = s.loops.iter().filter(|l| l.outcome.ok()).count();
-    let _ =
-        writeln!(t, "{ok} of {} loops completed or stopped by a signal · wrote {}", s.loops.len(), s.out.join("service.json").display());
+    let _ = writeln!(t, "{ok} of {} loops completed or were stopped · wrote {}", s.loops.len(), s.out.join("service.json").display());
     t
 }
 
