@@ -239,3 +239,44 @@ fn bench_serve_measures_each_loop_count_and_reports_the_largest_served() {
     assert!(dir.join("out/round1-loops2/service.json").is_file());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `madrpc ctl --loop NAME ARGS`: exit code and the JSON reply.
+fn ctl(loop_name: &str, args: &[&str]) -> (i32, serde_json::Value) {
+    let out = Command::new(madrpc_exe()).args(["ctl", "--loop", loop_name, "--timeout", "1s"]).args(args).output().unwrap();
+    (out.status.code().unwrap_or(-1), serde_json::from_slice(&out.stdout).unwrap_or(serde_json::Value::Null))
+}
+
+#[test]
+fn ctl_addresses_one_loop_of_a_service_and_stop_ends_that_loop_alone() {
+    let _s = serial();
+    plant_exe();
+    let dir = common::tmpdir("serve", "ctl");
+    let (a, b) = (common::loop_name("srv", "ctla"), common::loop_name("srv", "ctlb"));
+    // Real time at the scenario's Ts (15 s): both still run when the commands arrive.
+    let config = service_file(&dir, &[(&a, "dcmotor", "restart_plant = 0"), (&b, "gf", "restart_plant = 0")]);
+    let mut child = serve(&config, &dir.join("service")).spawn().unwrap();
+    let t0 = Instant::now();
+    for l in [&a, &b] {
+        loop {
+            let (code, j) = ctl(l, &["status"]);
+            if code == 0 && j["k"].as_u64().is_some_and(|k| k > 2) {
+                break;
+            }
+            assert!(t0.elapsed() < Duration::from_secs(60), "loop {l} never answered status (last: exit {code}, {j})");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+    let (code, j) = ctl(&a, &["stop"]);
+    assert_eq!(code, 0, "stop of {a}: {j}");
+    // The other loop still runs and answers after the first one stopped.
+    let (code, j) = ctl(&b, &["status"]);
+    assert_eq!(code, 0, "{b} after stopping {a}: {j}");
+    // SAFETY: SIGTERM to our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let (code, out, err) = wait_exit(&mut child, Duration::from_secs(120));
+    assert_eq!(code, 0, "a stopped loop and a signalled one are both done:\n{out}\n{err}");
+    let service = json(&dir.join("service/service.json"));
+    assert_eq!(loop_record(&service, &a)["end"], "stopped", "{service}");
+    assert_eq!(loop_record(&service, &b)["end"], "signal", "{service}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
