@@ -104,13 +104,14 @@ impl PlantChild {
     }
 }
 
-/// A run that ends early (an error after the child started) does not orphan its plant: the
-/// child still running is stopped (SIGTERM, then SIGKILL) and reaped.
+/// A plant child is never left behind by its controller: dropped while still running (an error
+/// or a panic of the loop that owns it, e.g. a loop thread of `madrpc serve`), it is stopped as
+/// [`PlantChild::finish`] stops it.
 impl Drop for PlantChild {
     fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
+        if self.alive() {
             self.terminate();
-            let _ = self.finish(Duration::ZERO);
+            self.finish(Duration::from_millis(500));
         }
     }
 }
@@ -121,5 +122,20 @@ fn describe(status: ExitStatus) -> String {
         (Some(c), _) => format!("exited with code {c}"),
         (None, Some(s)) => format!("killed by signal {s}"),
         _ => "ended".to_owned(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_plant_child_still_running_when_dropped_is_stopped_and_reaped() {
+        let child = PlantChild::spawn(PathBuf::from("sleep"), vec!["30".into()], 0).unwrap();
+        let pid = child.pid() as libc::pid_t;
+        drop(child);
+        // SAFETY: signal 0 only checks whether the (reaped) pid still exists.
+        let exists = unsafe { libc::kill(pid, 0) } == 0;
+        assert!(!exists, "the dropped child {pid} is still there");
     }
 }
