@@ -41,6 +41,8 @@ pub mod testing;
 #[cfg(feature = "ipc")]
 pub mod transport;
 #[cfg(feature = "ipc")]
+pub mod wake;
+#[cfg(feature = "ipc")]
 pub mod wire;
 
 #[cfg(feature = "ipc")]

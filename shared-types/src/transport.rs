@@ -1,5 +1,5 @@
 //! The iceoryx2 transport of a MADRPC loop: node set-up with stale-resource cleanup, the services
-//! with their QoS, typed senders and receivers, and the two wake-up strategies.
+//! with their QoS, typed senders and receivers, and the three wake-up strategies.
 //!
 //! Everything that allocates happens in the `open` functions. The per-sample calls
 //! ([`Sender::send`], [`Receiver::try_receive`], [`Receiver::receive_until`],
@@ -38,6 +38,11 @@ pub enum WaitStrategy {
     /// until the sender's notification: no spinning, a few µs more latency.
     #[default]
     Event,
+    /// Sleep on an absolute `clock_nanosleep` until an adaptive margin before the sample's
+    /// expected arrival, poll for a short window, then fall back to the event wait
+    /// ([`Receiver::receive_hybrid_from`], rules in [`crate::wake`]): spin latency, with the CPU
+    /// spent only around the sample.
+    Hybrid,
 }
 
 impl WaitStrategy {
@@ -45,6 +50,7 @@ impl WaitStrategy {
         match self {
             WaitStrategy::Spin => "spin",
             WaitStrategy::Event => "event",
+            WaitStrategy::Hybrid => "hybrid",
         }
     }
     /// Wire code (`ControllerHello::wait`).
@@ -52,6 +58,7 @@ impl WaitStrategy {
         match self {
             WaitStrategy::Spin => 0,
             WaitStrategy::Event => 1,
+            WaitStrategy::Hybrid => 2,
         }
     }
 }
@@ -68,7 +75,8 @@ impl core::str::FromStr for WaitStrategy {
         match s {
             "spin" => Ok(WaitStrategy::Spin),
             "event" => Ok(WaitStrategy::Event),
-            _ => Err(format!("unknown wait strategy {s:?} (expected `spin` or `event`)")),
+            "hybrid" => Ok(WaitStrategy::Hybrid),
+            _ => Err(format!("unknown wait strategy {s:?} (expected `spin`, `event` or `hybrid`)")),
         }
     }
 }
@@ -417,7 +425,7 @@ impl<T: Wire> Sender<T> {
 }
 
 /// Subscriber of `T`, with a listener on the direction's event service when the strategy is
-/// [`WaitStrategy::Event`].
+/// [`WaitStrategy::Event`] or [`WaitStrategy::Hybrid`] (its fallback).
 pub struct Receiver<T: Wire> {
     subscriber: Subscriber<Ipc, T, ()>,
     listener: Option<Listener<Ipc>>,
@@ -427,6 +435,8 @@ pub struct Receiver<T: Wire> {
     strategy: WaitStrategy,
     /// Notifications consumed so far (a flood is reported by the caller).
     notifications: core::cell::Cell<u64>,
+    /// The hybrid wait's adaptive margin and counters.
+    hybrid: core::cell::Cell<HybridStats>,
     _service: ps_factory::PortFactory<Ipc, T, ()>,
     _event: Option<event_factory::PortFactory<Ipc>>,
     name: String,
@@ -450,8 +460,22 @@ impl<T> Received<T> {
     }
 }
 
+/// What the hybrid waits of one receiver did: the adaptive margin, and how the waits ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct HybridStats {
+    pub margin: crate::wake::AdaptiveMargin,
+    /// The margin of the last wait (ns).
+    pub margin_ns: u64,
+    /// Waits that slept before polling.
+    pub sleeps: u64,
+    /// Waits whose sample was taken by the polling.
+    pub polled: u64,
+    /// Waits whose poll window found nothing: they fell back to the event wait.
+    pub fallbacks: u64,
+}
+
 impl<T: Wire> Receiver<T> {
-    /// Create the subscriber on service `name`; with [`WaitStrategy::Event`] also a listener on
+    /// Create the subscriber on service `name`; with [`WaitStrategy::Event`] or [`WaitStrategy::Hybrid`] also a listener on
     /// `event_name`.
     pub fn open(node: &Node<Ipc>, name: &str, qos: &PubSubQos, event_name: &str, strategy: WaitStrategy) -> Result<Self, TransportError> {
         let service = open_pubsub::<T>(node, name, qos)?;
@@ -462,7 +486,7 @@ impl<T: Wire> Receiver<T> {
             .map_err(|e| terr("create subscriber on", name, e, ""))?;
         let (listener, event, listener_fd) = match strategy {
             WaitStrategy::Spin => (None, None, -1),
-            WaitStrategy::Event => {
+            WaitStrategy::Event | WaitStrategy::Hybrid => {
                 let event = open_event(node, event_name, &EVENT_QOS)?;
                 let listener = event.listener_builder().create().map_err(|e| terr("create listener on", event_name, e, ""))?;
                 // SAFETY: only polled for readiness, never closed or read by us; it lives as long
@@ -477,6 +501,7 @@ impl<T: Wire> Receiver<T> {
             listener_fd,
             strategy,
             notifications: core::cell::Cell::new(0),
+            hybrid: core::cell::Cell::new(HybridStats::default()),
             _service: service,
             _event: event,
             name: name.to_owned(),
@@ -494,6 +519,11 @@ impl<T: Wire> Receiver<T> {
     /// Notifications consumed by the waits so far (event strategy; 0 with spin).
     pub fn notifications(&self) -> u64 {
         self.notifications.get()
+    }
+
+    /// The hybrid wait's margin and counters so far (all zero until the first hybrid wait).
+    pub fn hybrid_stats(&self) -> HybridStats {
+        self.hybrid.get()
     }
 
     /// The process ids of the nodes that have a publisher on this service (at most one: the
@@ -638,6 +668,65 @@ impl<T: Wire> Receiver<T> {
         self.receive_until_from(deadline_ns, true, |v, t, _| accept(v, t))
     }
 
+    /// The hybrid wait (docs/protocol.md §4, "Wake-up"): sleep on an absolute
+    /// `clock_nanosleep` until the adaptive margin before `expected_ns` (the sample's expected
+    /// arrival on the sender's schedule of period `period_ns`; `None`: no schedule, poll at
+    /// once), feeding the wake-up's lateness to the margin; then poll until the sample is
+    /// accepted or the poll window ends ([`crate::wake::poll_window`]); then fall back to the
+    /// event wait until `deadline_ns` ([`Receiver::receive_until_from`]). `accept` as there; the
+    /// same bounds (at most [`MAX_SAMPLES_PER_WAKEUP`] samples between checks of the deadline and
+    /// SIGINT/SIGTERM). In the steady state (the sample arrives in the window) the only syscall
+    /// is the sleep: the notifications are drained only by the fallback (iceoryx2's notifier
+    /// does not write to the socket again while a notification is pending), and nothing
+    /// allocates.
+    #[inline]
+    pub fn receive_hybrid_from<F: FnMut(&T, u64, Origin) -> bool>(
+        &self,
+        expected_ns: Option<u64>,
+        period_ns: u64,
+        deadline_ns: u64,
+        mut accept: F,
+    ) -> Result<Received<T>, TransportError> {
+        let mut stats = self.hybrid.get();
+        let window = crate::wake::poll_window(mono_ns(), deadline_ns, expected_ns, period_ns, &stats.margin);
+        let slept = window.wake_ns > mono_ns();
+        let woke = crate::wake::sleep_observed(window.wake_ns, &mut stats.margin);
+        stats.sleeps += u64::from(slept);
+        stats.margin_ns = stats.margin.margin_ns(period_ns);
+        if !woke && crate::signal::termination_requested().is_some() {
+            self.hybrid.set(stats);
+            return Ok(Received::TimedOut);
+        }
+        // Poll (after an interrupted sleep too: the window is bounded).
+        loop {
+            let mut taken = 0;
+            while taken < MAX_SAMPLES_PER_WAKEUP {
+                let Some((value, origin)) = self.try_receive_from()? else { break };
+                taken += 1;
+                let recv_ns = mono_ns();
+                if accept(&value, recv_ns, origin) {
+                    stats.polled += 1;
+                    self.hybrid.set(stats);
+                    return Ok(Received::Sample { value, recv_ns });
+                }
+            }
+            let now = mono_ns();
+            if now >= deadline_ns || crate::signal::termination_requested().is_some() {
+                self.hybrid.set(stats);
+                return Ok(Received::TimedOut);
+            }
+            if now >= window.poll_end_ns {
+                break;
+            }
+            if taken < MAX_SAMPLES_PER_WAKEUP {
+                core::hint::spin_loop();
+            }
+        }
+        stats.fallbacks += 1;
+        self.hybrid.set(stats);
+        self.receive_until_from(deadline_ns, false, accept)
+    }
+
     /// Poll every [`HANDSHAKE_POLL`] (sleeping in between, whatever the strategy) until
     /// `accept` takes a sample or `deadline_ns` passes; also stops when `stop()` returns true
     /// or SIGINT/SIGTERM was requested. For hand-shakes, not for the per-sample path.
@@ -693,7 +782,7 @@ pub struct PlantPorts {
     pub hello: Sender<PlantHello>,
     /// `madrpc/<loop>/measurement`.
     pub measurement: Sender<Measurement>,
-    /// `madrpc/<loop>/actuation` (listener on `actuation_event` with `WaitStrategy::Event`).
+    /// `madrpc/<loop>/actuation` (listener on `actuation_event` with `WaitStrategy::Event` or `Hybrid`).
     pub actuation: Receiver<Actuation>,
     /// `madrpc/<loop>/controller_hello` (polled; no listener).
     pub controller_hello: Receiver<ControllerHello>,
@@ -721,7 +810,7 @@ impl PlantPorts {
 pub struct ControllerPorts {
     /// `madrpc/<loop>/hello`, history 1 (polled; no listener).
     pub plant_hello: Receiver<PlantHello>,
-    /// `madrpc/<loop>/measurement` (listener on `measurement_event` with `WaitStrategy::Event`).
+    /// `madrpc/<loop>/measurement` (listener on `measurement_event` with `WaitStrategy::Event` or `Hybrid`).
     pub measurement: Receiver<Measurement>,
     /// `madrpc/<loop>/actuation`.
     pub actuation: Sender<Actuation>,

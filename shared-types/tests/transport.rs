@@ -1,4 +1,4 @@
-//! Real iceoryx2 transport in one process (two nodes), both wake-up strategies, and the
+//! Real iceoryx2 transport in one process (two nodes), the three wake-up strategies, and the
 //! allocation check of the per-sample path with a counting global allocator.
 
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -93,7 +93,13 @@ fn ping_pong(strategy: WaitStrategy, n: u64) -> Allocs {
         });
         let mut got_m = None;
         count(&mut a.receive, &mut || {
-            got_m = ctrl.measurement.receive_until(mono_ns() + 1_000_000_000).unwrap().sample();
+            got_m = if strategy == WaitStrategy::Hybrid {
+                // On a schedule: the sleep, its lateness fed to the margin, the poll.
+                let expected = mono_ns() + 300_000;
+                ctrl.measurement.receive_hybrid_from(Some(expected), 1_000_000, mono_ns() + 1_000_000_000, |_, _, _| true).unwrap().sample()
+            } else {
+                ctrl.measurement.receive_until(mono_ns() + 1_000_000_000).unwrap().sample()
+            };
         });
         let m = got_m.unwrap_or_else(|| panic!("measurement {k} not received"));
         assert_eq!(m.header.seq, k);
@@ -104,7 +110,12 @@ fn ping_pong(strategy: WaitStrategy, n: u64) -> Allocs {
         });
         let mut got = None;
         count(&mut a.receive, &mut || {
-            got = plant.actuation.receive_until_with(mono_ns() + 1_000_000_000, |a, _| a.answers_seq == k).unwrap().sample();
+            got = if strategy == WaitStrategy::Hybrid {
+                // Without a schedule: the poll at once.
+                plant.actuation.receive_hybrid_from(None, 0, mono_ns() + 1_000_000_000, |a, _, _| a.answers_seq == k).unwrap().sample()
+            } else {
+                plant.actuation.receive_until_with(mono_ns() + 1_000_000_000, |a, _| a.answers_seq == k).unwrap().sample()
+            };
         });
         assert_eq!(got.map(|a| a.u), Some(-(k as f64)));
         a.sends += 2;
@@ -137,9 +148,79 @@ fn event_ping_pong_allocates_only_in_iceoryx2_loan() {
 }
 
 #[test]
+fn hybrid_ping_pong_allocates_only_in_iceoryx2_loan() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let _p = shared_types::testing::process_test_lock();
+    check_allocs(WaitStrategy::Hybrid);
+}
+
+#[test]
+fn hybrid_wait_polls_on_schedule_and_falls_back_to_the_event_wait() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let _p = shared_types::testing::process_test_lock();
+    let name = unique_loop("hybrid");
+    // The plant's ports live in their own thread (iceoryx2 ports are not `Send`): it sends
+    // measurement `seq` after `delay` when told to.
+    let (order, orders) = std::sync::mpsc::channel::<(u64, std::time::Duration)>();
+    let (ready, is_ready) = std::sync::mpsc::channel::<()>();
+    let plant_name = name.clone();
+    let plant = std::thread::spawn(move || {
+        let plant = PlantPorts::open(&plant_name, WaitStrategy::Hybrid).unwrap();
+        ready.send(()).unwrap();
+        for (seq, delay) in orders {
+            std::thread::sleep(delay);
+            plant.measurement.send(&measurement(7, seq)).unwrap();
+            ready.send(()).unwrap();
+        }
+    });
+    is_ready.recv().unwrap();
+    let ctrl = ControllerPorts::open(&name, WaitStrategy::Hybrid).unwrap();
+    let rx = &ctrl.measurement;
+    // Nothing arrives: sleep, poll, fall back, time out at the deadline.
+    let t0 = mono_ns();
+    let r = rx.receive_hybrid_from(Some(t0 + 1_000_000), 1_000_000, t0 + 5_000_000, |_, _, _| true).unwrap();
+    assert_eq!(r, Received::TimedOut);
+    assert!(mono_ns() >= t0 + 5_000_000, "returned before its deadline");
+    let s = rx.hybrid_stats();
+    assert_eq!((s.sleeps, s.polled, s.fallbacks, s.margin.observations), (1, 0, 1, 1));
+    // Sent well after the poll window: the event fallback delivers it.
+    order.send((3, std::time::Duration::from_millis(20))).unwrap();
+    let t0 = mono_ns();
+    let r = rx.receive_hybrid_from(Some(t0 + 1_000_000), 1_000_000, t0 + 10_000_000_000, |_, _, _| true).unwrap();
+    assert_eq!(r.sample().map(|m| m.header.seq), Some(3));
+    is_ready.recv().unwrap();
+    let s = rx.hybrid_stats();
+    assert_eq!((s.polled, s.fallbacks), (0, 2));
+    // Sent before the expected arrival: taken by the poll; every sample is shown once, in order.
+    for k in 10..13 {
+        order.send((k, std::time::Duration::ZERO)).unwrap();
+        is_ready.recv().unwrap();
+    }
+    let mut shown = Vec::new();
+    let t0 = mono_ns();
+    let r = rx
+        .receive_hybrid_from(Some(t0 + 500_000), 1_000_000, t0 + 1_000_000_000, |m, _, _| {
+            shown.push(m.header.seq);
+            m.header.seq == 12
+        })
+        .unwrap();
+    assert_eq!(r.sample().map(|m| m.header.seq), Some(12));
+    assert_eq!(shown, vec![10, 11, 12]);
+    let s = rx.hybrid_stats();
+    assert_eq!((s.polled, s.fallbacks), (1, 2));
+    assert!(s.margin_ns >= shared_types::wake::HYBRID_MARGIN_MIN_NS && s.margin_ns <= shared_types::wake::HYBRID_MARGIN_MAX_NS);
+    // No schedule: polls at once, then the event wait until the deadline.
+    let t0 = mono_ns();
+    assert_eq!(rx.receive_hybrid_from(None, 0, t0 + 2_000_000, |_, _, _| true).unwrap(), Received::TimedOut);
+    assert_eq!(rx.hybrid_stats().fallbacks, 3);
+    drop(order);
+    plant.join().unwrap();
+}
+
+#[test]
 fn receive_until_times_out_and_wakes_on_event() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    for strategy in [WaitStrategy::Event, WaitStrategy::Spin] {
+    for strategy in [WaitStrategy::Event, WaitStrategy::Spin, WaitStrategy::Hybrid] {
         let name = unique_loop("timeout");
         let plant = PlantPorts::open(&name, strategy).unwrap();
         let ctrl = ControllerPorts::open(&name, strategy).unwrap();
