@@ -76,6 +76,17 @@ pub fn lock_memory() -> Result<(), String> {
     Ok(())
 }
 
+/// The SCHED_FIFO priority a `hybrid` real-time loop asks for when none is given: it spins only
+/// around its samples and sleeps the rest of the period, so a FIFO policy is not throttled by the
+/// kernel (`sched_rt_runtime_us`), unlike a busy-polling one (docs/protocol.md §4).
+pub const HYBRID_FIFO_PRIORITY: i32 = 50;
+
+/// The SCHED_FIFO priority to ask for: `requested`, else [`HYBRID_FIFO_PRIORITY`] for a hybrid
+/// wait in real time, else none. Refusal is reported by [`setup`], never fatal.
+pub fn fifo_for(wait: crate::transport::WaitStrategy, realtime: bool, requested: Option<i32>) -> Option<i32> {
+    requested.or((realtime && wait == crate::transport::WaitStrategy::Hybrid).then_some(HYBRID_FIFO_PRIORITY))
+}
+
 /// Apply what is asked; report what was achieved.
 pub fn setup(cpu: Option<usize>, fifo: Option<i32>, mlock: bool) -> RtStatus {
     RtStatus { cpu: cpu.map(pin_to_cpu), fifo: fifo.map(set_fifo), mlock: mlock.then(lock_memory) }
@@ -94,5 +105,15 @@ mod tests {
         assert!(s.fifo.is_some());
         assert!(!s.to_string().is_empty());
         assert!(pin_to_cpu(100_000).is_err());
+    }
+
+    #[test]
+    fn a_hybrid_real_time_loop_asks_for_fifo_unless_told_otherwise() {
+        use crate::transport::WaitStrategy::*;
+        assert_eq!(fifo_for(Hybrid, true, None), Some(HYBRID_FIFO_PRIORITY));
+        assert_eq!(fifo_for(Hybrid, true, Some(7)), Some(7));
+        assert_eq!(fifo_for(Hybrid, false, None), None);
+        assert_eq!(fifo_for(Spin, true, None), None);
+        assert_eq!(fifo_for(Event, true, Some(3)), Some(3));
     }
 }

@@ -87,7 +87,7 @@ struct IdentifyArgs {
     /// Real-time sample period (default: the loop's Ts).
     #[arg(long, value_parser = shared_types::duration::parse_duration)]
     ts_wall: Option<std::time::Duration>,
-    /// Wake-up strategy: `spin` or `event`.
+    /// Wake-up strategy: `spin`, `event` or `hybrid`.
     #[arg(long, default_value = "event")]
     wait: shared_types::WaitStrategy,
     /// Test signal: `step`, `doublet` or `prbs`.
@@ -152,7 +152,9 @@ struct RunArgs {
     /// Real-time sample period, e.g. `1ms`, `100us`, `0.05s` (default: the scenario's Ts).
     #[arg(long, value_parser = shared_types::duration::parse_duration)]
     ts_wall: Option<std::time::Duration>,
-    /// Wake-up strategy: `spin` (busy-poll, lowest latency, burns a core) or `event`.
+    /// Wake-up strategy: `spin` (busy-poll, lowest latency, burns a core), `event`, or `hybrid`
+    /// (sleep until shortly before each sample's instant, poll, then the event wait; asks for
+    /// SCHED_FIFO 50 in real time unless --fifo is given).
     #[arg(long, default_value = "event")]
     wait: shared_types::WaitStrategy,
     /// Output folder (default: a fresh folder under ./runs/).
@@ -342,7 +344,7 @@ impl RunArgs {
             plant_args,
             cpu: self.cpu,
             plant_cpu: self.plant_cpu,
-            fifo: self.fifo,
+            fifo: shared_types::rt::fifo_for(self.wait, self.mode == shared_types::Mode::Realtime, self.fifo),
             mlock: self.mlock,
             plot: self.plot,
         })

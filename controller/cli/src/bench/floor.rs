@@ -1,8 +1,10 @@
 //! The machine's own wake-up floor, measured the way `cyclictest` does: a thread on the
 //! controller's core, under the same scheduling policy as the loop, sleeps on an absolute
-//! `clock_nanosleep` deadline every `Ts_wall` and records how late it woke. No software loop
-//! can answer earlier than the machine wakes it, so the loop's misses are read against the
-//! floor's late wake-ups of the same window.
+//! `clock_nanosleep` deadline every `Ts_wall` and records how late it woke; a companion thread
+//! does the same, in phase, on the plant's core (so with both processes on one core the floor
+//! includes their contention, as the loop does). No software loop can answer earlier than the
+//! machine wakes it, so the loop's misses are read against the floor's late wake-ups of the
+//! same window.
 
 use hdrhistogram::Histogram;
 use shared_types::clock::{mono_ns, sleep_until_ns};
@@ -17,6 +19,10 @@ pub struct Floor {
     pub late_wakeups: u64,
     /// The real-time set-up the measuring thread got (as the loop reports its own).
     pub rt: String,
+    /// The cores of the measuring thread (the controller's) and of its companion (the plant's).
+    pub cpus: (usize, usize),
+    /// Late wake-ups of the companion thread.
+    pub companion_late_wakeups: u64,
 }
 
 impl Floor {
@@ -31,34 +37,48 @@ impl Floor {
             "late_wakeups": self.late_wakeups,
             "cycles": h.len(),
             "rt": self.rt,
+            "cpus": [self.cpus.0, self.cpus.1],
+            "companion_late_wakeups": self.companion_late_wakeups,
         })
     }
 }
 
-/// `cycles` timed sleeps of `ts_wall` on `cpu` under SCHED_FIFO `fifo` (when given and
-/// permitted), counting wake-ups later than `deadline`. Stops early on SIGINT/SIGTERM.
-pub fn measure(ts_wall: Duration, cycles: usize, deadline: Duration, cpu: usize, fifo: Option<i32>) -> Floor {
+/// `cycles` timed sleeps of `ts_wall` on `cpus.0` (reported) and, in phase, on `cpus.1` (its
+/// late wake-ups counted), under SCHED_FIFO `fifo` (when given and permitted), counting
+/// wake-ups later than `deadline`. Stops early on SIGINT/SIGTERM.
+pub fn measure(ts_wall: Duration, cycles: usize, deadline: Duration, cpus: (usize, usize), fifo: Option<i32>) -> Floor {
     let period = ts_wall.as_nanos() as u64;
     let deadline = deadline.as_nanos() as u64;
-    std::thread::spawn(move || {
-        let rt = shared_types::rt::setup(Some(cpu), fifo, false).to_string();
-        let mut lateness = shared_types::hgrm::latency_histogram();
-        let mut late = 0;
-        let t0 = mono_ns() + period;
-        for k in 0..cycles as u64 {
-            if shared_types::signal::termination_requested().is_some() {
-                break;
-            }
-            let target = t0 + k * period;
-            while !sleep_until_ns(target) && shared_types::signal::termination_requested().is_none() {}
-            let woke = mono_ns().saturating_sub(target);
-            lateness.saturating_record(woke.max(1));
-            late += u64::from(woke > deadline);
+    let t0 = mono_ns() + period.max(1_000_000);
+    let sleeper = move |cpu: usize| {
+        std::thread::spawn(move || {
+            let rt = shared_types::rt::setup(Some(cpu), fifo, false).to_string();
+            let (lateness, late) = timed_sleeps(t0, period, cycles, deadline);
+            (lateness, late, rt)
+        })
+    };
+    let main = sleeper(cpus.0);
+    let companion = sleeper(cpus.1);
+    let (lateness, late_wakeups, rt) = main.join().expect("the floor thread does not panic");
+    let (_, companion_late_wakeups, _) = companion.join().expect("the floor thread does not panic");
+    Floor { lateness, late_wakeups, rt, cpus, companion_late_wakeups }
+}
+
+/// The timed-sleep loop of one floor thread: its lateness histogram and late wake-ups.
+fn timed_sleeps(t0: u64, period: u64, cycles: usize, deadline: u64) -> (Histogram<u64>, u64) {
+    let mut lateness = shared_types::hgrm::latency_histogram();
+    let mut late = 0;
+    for k in 0..cycles as u64 {
+        if shared_types::signal::termination_requested().is_some() {
+            break;
         }
-        Floor { lateness, late_wakeups: late, rt }
-    })
-    .join()
-    .expect("the floor thread does not panic")
+        let target = t0 + k * period;
+        while !sleep_until_ns(target) && shared_types::signal::termination_requested().is_none() {}
+        let woke = mono_ns().saturating_sub(target);
+        lateness.saturating_record(woke.max(1));
+        late += u64::from(woke > deadline);
+    }
+    (lateness, late)
 }
 
 /// CPU time (user + system) of this process and of its reaped children, in ns.
@@ -79,8 +99,10 @@ mod tests {
 
     #[test]
     fn the_floor_counts_every_cycle_and_no_wake_up_is_early() {
-        let f = measure(Duration::from_millis(1), 50, Duration::from_millis(10), 0, None);
+        let f = measure(Duration::from_millis(1), 50, Duration::from_millis(10), (0, 0), None);
         assert_eq!(f.lateness.len(), 50);
+        assert!(f.companion_late_wakeups <= 50);
+        assert_eq!(f.to_json()["cpus"], serde_json::json!([0, 0]));
         assert!(f.lateness.min() >= 1, "lateness is recorded as >= 1 ns");
         assert!(f.late_wakeups <= 50);
         let (me, _) = cpu_times();

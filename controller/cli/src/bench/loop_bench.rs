@@ -1,8 +1,9 @@
-//! `madrpc bench loop`: controller and plant as two processes over iceoryx2 in real time, each
-//! pinned to its own core, with SCHED_FIFO and locked memory when permitted, for every
-//! combination of `Ts_wall` and wake-up strategy. Reports the round trip, the compute time and
-//! the deadline misses against `Ts_wall`; busy-polling is the baseline the event-driven wake-up
-//! is compared with (a ratio, same run).
+//! `madrpc bench loop`: controller and plant as two processes over iceoryx2 in real time, pinned
+//! to separate cores or both to one core, with SCHED_FIFO (not for busy-polling) and locked
+//! memory when permitted, for every combination of `Ts_wall`, placement and wake-up strategy.
+//! Reports the round trip, the compute time and the deadline misses against `Ts_wall`;
+//! busy-polling is the baseline the event-driven and hybrid wake-ups are compared with (a ratio,
+//! same run, same placement).
 
 use crate::runtime::latency::Percentiles;
 use crate::runtime::session::LoopSettings;
@@ -23,9 +24,13 @@ pub struct LoopArgs {
     /// Sample periods, comma-separated (`1ms,100us`).
     #[arg(long, value_delimiter = ',', default_value = "1ms,100us", value_parser = shared_types::duration::parse_duration)]
     pub ts_wall: Vec<Duration>,
-    /// Wake-up strategies, comma-separated (`spin,event`).
-    #[arg(long, value_delimiter = ',', default_value = "spin,event")]
+    /// Wake-up strategies, comma-separated (`spin,event,hybrid`).
+    #[arg(long, value_delimiter = ',', default_value = "spin,event,hybrid")]
     pub wait: Vec<WaitStrategy>,
+    /// Core placements, comma-separated: `separate` (controller on CPU 1, plant on CPU 0) and
+    /// `same` (both on CPU 1: what a user with one spare core gets).
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "separate,same")]
+    pub placement: Vec<Placement>,
     /// Control steps per configuration.
     #[arg(long, default_value_t = 20_000)]
     pub steps: usize,
@@ -45,6 +50,39 @@ pub struct LoopArgs {
     /// (1 = as many timed sleeps as control steps; 0 = skip the floor).
     #[arg(long, default_value_t = 1.0)]
     pub floor_share: f64,
+}
+
+/// Where the two processes run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Placement {
+    /// Controller on CPU 1, plant on CPU 0.
+    Separate,
+    /// Both on CPU 1.
+    Same,
+}
+
+impl Placement {
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            Placement::Separate => "separate",
+            Placement::Same => "same",
+        }
+    }
+    /// (controller CPU, plant CPU).
+    pub const fn cpus(self) -> (usize, usize) {
+        match self {
+            Placement::Separate => (1, 0),
+            Placement::Same => (1, 1),
+        }
+    }
+}
+
+/// The SCHED_FIFO priority of a configuration: event and hybrid waits sleep between samples and
+/// run under FIFO when `fifo > 0`; a busy-polling FIFO task never yields, and the kernel's RT
+/// throttling (`sched_rt_runtime_us`, 950 ms per second by default) then stops it for tens of
+/// ms every second, so busy-polling runs SCHED_OTHER unless throttling is off.
+pub fn fifo_of(wait: WaitStrategy, fifo: i32, rt_throttled: bool) -> Option<i32> {
+    (fifo > 0 && (wait != WaitStrategy::Spin || !rt_throttled)).then_some(fifo)
 }
 
 /// The scenario stretched to `steps` samples, its setpoint pattern repeated, written to `dir`.
@@ -78,6 +116,7 @@ fn bench_scenario(name: &str, steps: usize, dir: &std::path::Path) -> Result<Pat
 struct Outcome {
     ts_wall: Duration,
     wait: WaitStrategy,
+    placement: Placement,
     summary: RunSummary,
     /// The machine's wake-up floor in the same window, on the controller's core, same policy.
     floor: Option<super::floor::Floor>,
@@ -105,59 +144,58 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
     std::fs::create_dir_all(&out)?;
     let scenario_path = bench_scenario(&args.scenario, args.steps, &out)?;
     let mut outcomes = Vec::new();
-    for &ts_wall in &args.ts_wall {
-        for &wait in &args.wait {
-            let label = format!("{}us-{}", ts_wall.as_nanos() as f64 / 1e3, wait.as_str());
-            eprintln!("bench loop: Ts_wall {ts_wall:?}, wait {wait}, {} steps ...", args.steps);
-            let opts = RunOptions {
-                scenario_arg: scenario_path.to_string_lossy().into_owned(),
-                controller: ControllerKind::Madrpc,
-                mode: Mode::Realtime,
-                ts_wall: Some(ts_wall),
-                wait,
-                out: out.join(&label),
-                external_plant: false,
-                loop_name: LoopName::new(&format!("bench-{}-{}", std::process::id(), label.replace('.', "_")))?,
-                settings: LoopSettings { qp_budget_share: args.qp_budget, ..Default::default() },
-                connect_timeout: Duration::from_secs(30),
-                max_restarts: 0,
-                // The plant sleeps until shortly before each deadline (event wait): a margin of
-                // Ts_wall/5 keeps it from spinning through whole periods at short Ts_wall.
-                plant_args: vec![
-                    "--watchdog-misses".into(),
-                    "0".into(),
-                    "--spin-margin".into(),
-                    format!("{}ns", (ts_wall.as_nanos() / 5).clamp(1, 200_000)).into(),
-                ],
-                cpu: Some(1),
-                plant_cpu: Some(0),
-                // A busy-polling SCHED_FIFO task never yields: the kernel's RT throttling
-                // (sched_rt_runtime_us, 950 ms per second by default) then stops it for tens of
-                // ms every second. So only the event-driven configurations run under FIFO.
-                fifo: (args.fifo > 0 && (wait == WaitStrategy::Event || !rt_runtime_limited())).then_some(args.fifo),
-                mlock: true,
-                plot: false,
-            };
-            // The floor first: a timed sleep on the controller's core under the loop's policy.
-            let floor_cycles = (args.steps as f64 * args.floor_share.clamp(0.0, 10.0)) as usize;
-            let floor = (floor_cycles > 0).then(|| {
-                eprintln!("bench loop: floor, {floor_cycles} timed sleeps of {ts_wall:?} on CPU 1 ...");
-                super::floor::measure(ts_wall, floor_cycles, ts_wall / 2, 1, opts.fifo)
-            });
-            let (self0, child0) = super::floor::cpu_times();
-            let wall0 = std::time::Instant::now();
-            let summary = runtime::run(&opts)?;
-            let wall = wall0.elapsed().as_nanos().max(1) as f64;
-            let (self1, child1) = super::floor::cpu_times();
-            outcomes.push(Outcome {
-                ts_wall,
-                wait,
-                summary,
-                floor,
-                controller_cpu_pct: 100.0 * (self1 - self0) as f64 / wall,
-                plant_cpu_pct: 100.0 * (child1 - child0) as f64 / wall,
-            });
-        }
+    let configurations: Vec<(Duration, Placement, WaitStrategy)> =
+        args.ts_wall.iter().flat_map(|&t| args.placement.iter().flat_map(move |&p| args.wait.iter().map(move |&w| (t, p, w)))).collect();
+    for &(ts_wall, placement, wait) in &configurations {
+        let (cpu, plant_cpu) = placement.cpus();
+        let label = format!("{}us-{}-{}", ts_wall.as_nanos() as f64 / 1e3, placement.as_str(), wait.as_str());
+        eprintln!("bench loop: Ts_wall {ts_wall:?}, {} cores, wait {wait}, {} steps ...", placement.as_str(), args.steps);
+        let opts = RunOptions {
+            scenario_arg: scenario_path.to_string_lossy().into_owned(),
+            controller: ControllerKind::Madrpc,
+            mode: Mode::Realtime,
+            ts_wall: Some(ts_wall),
+            wait,
+            out: out.join(&label),
+            external_plant: false,
+            loop_name: LoopName::new(&format!("bench-{}-{}", std::process::id(), label.replace('.', "_")))?,
+            settings: LoopSettings { qp_budget_share: args.qp_budget, ..Default::default() },
+            connect_timeout: Duration::from_secs(30),
+            max_restarts: 0,
+            // The plant sleeps until shortly before each deadline (event wait): a margin of
+            // Ts_wall/5 keeps it from spinning through whole periods at short Ts_wall.
+            plant_args: vec![
+                "--watchdog-misses".into(),
+                "0".into(),
+                "--spin-margin".into(),
+                format!("{}ns", (ts_wall.as_nanos() / 5).clamp(1, 200_000)).into(),
+            ],
+            cpu: Some(cpu),
+            plant_cpu: Some(plant_cpu),
+            fifo: fifo_of(wait, args.fifo, rt_runtime_limited()),
+            mlock: true,
+            plot: false,
+        };
+        // The floor first: a timed sleep on the controller's core under the loop's policy.
+        let floor_cycles = (args.steps as f64 * args.floor_share.clamp(0.0, 10.0)) as usize;
+        let floor = (floor_cycles > 0).then(|| {
+            eprintln!("bench loop: floor, {floor_cycles} timed sleeps of {ts_wall:?} on CPUs {cpu} and {plant_cpu} ...");
+            super::floor::measure(ts_wall, floor_cycles, ts_wall / 2, (cpu, plant_cpu), opts.fifo)
+        });
+        let (self0, child0) = super::floor::cpu_times();
+        let wall0 = std::time::Instant::now();
+        let summary = runtime::run(&opts)?;
+        let wall = wall0.elapsed().as_nanos().max(1) as f64;
+        let (self1, child1) = super::floor::cpu_times();
+        outcomes.push(Outcome {
+            ts_wall,
+            wait,
+            placement,
+            summary,
+            floor,
+            controller_cpu_pct: 100.0 * (self1 - self0) as f64 / wall,
+            plant_cpu_pct: 100.0 * (child1 - child0) as f64 / wall,
+        });
     }
 
     // Summary: round trip (plant side), compute, misses; ratio of each configuration's round
@@ -166,12 +204,12 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
     let _ = writeln!(md, "# madrpc bench loop\n");
     let _ = writeln!(
         md,
-        "Machine: {}. Scenario `{}`, {} steps per configuration, controller on CPU 1, plant on CPU 0.",
+        "Machine: {}. Scenario `{}`, {} steps per configuration; placement `separate`: controller on CPU 1, plant on CPU 0; `same`: both on CPU 1.",
         machine, args.scenario, args.steps
     );
     for o in &outcomes {
         if let Some(rt) = o.summary.latency.faults["controller_rt"].as_str() {
-            let _ = writeln!(md, "- {:?} {}: controller {rt} (the plant is set up alike; spin configurations run SCHED_OTHER: a busy-polling FIFO task is throttled by the kernel).", o.ts_wall, o.wait);
+            let _ = writeln!(md, "- {:?} {} {}: controller {rt} (the plant is set up alike; spin configurations run SCHED_OTHER: a busy-polling FIFO task is throttled by the kernel).", o.ts_wall, o.placement.as_str(), o.wait);
         }
     }
     md.push('\n');
@@ -179,21 +217,22 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
         md,
         "Round trip = measurement published by the plant → matching actuation received by the plant (plant side). Values in µs. \
          `floor`: before each configuration, the machine's own wake-up lateness on the controller's core under the same \
-         policy (a `cyclictest`-like absolute timed sleep every Ts_wall, as many cycles as steps × `--floor-share`); its \
+         policy and placement (a `cyclictest`-like absolute timed sleep every Ts_wall, a companion sleeper in phase on the \
+         plant's core, as many cycles as steps × `--floor-share`); its \
          late wake-ups (later than Ts_wall/2) are what no software can beat. CPU: process CPU time over the run's wall time.\n"
     );
     let _ = writeln!(
         md,
-        "| Ts_wall | wait | histogram | p50 | p90 | p99 | p99.9 | p99.99 | max | p50 vs spin | deadline misses | miss rate | warm points | CPU controller / plant |"
+        "| Ts_wall | cores | wait | histogram | p50 | p90 | p99 | p99.9 | p99.99 | max | p50 vs spin | deadline misses | miss rate | warm points | CPU controller / plant |"
     );
-    let _ = writeln!(md, "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let _ = writeln!(md, "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     let us = |v: u64| format!("{:.2}", v as f64 / 1e3);
     let mut json = Vec::new();
     for o in &outcomes {
         let h = &o.summary.latency.histograms;
         let base = outcomes
             .iter()
-            .find(|b| b.ts_wall == o.ts_wall && b.wait == WaitStrategy::Spin)
+            .find(|b| b.ts_wall == o.ts_wall && b.placement == o.placement && b.wait == WaitStrategy::Spin)
             .map(|b| pct(&b.summary.latency.histograms, "round_trip"));
         let misses = o.summary.latency.deadline_misses();
         let steps = o.summary.trace.rows.len().max(1);
@@ -214,8 +253,9 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
             };
             let _ = writeln!(
                 md,
-                "| {:?} | {} | {name} | {} | {} | {} | {} | {} | {} | {ratio} | {} | {} | {} | {} | {} |",
+                "| {:?} | {} | {} | {name} | {} | {} | {} | {} | {} | {} | {ratio} | {} | {} | {} | {} | {} |",
                 o.ts_wall,
+                o.placement.as_str(),
                 o.wait,
                 us(p.p50_ns),
                 us(p.p90_ns),
@@ -234,8 +274,9 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
             let h = &f.lateness;
             let _ = writeln!(
                 md,
-                "| {:?} | {} | floor (wake-up lateness) | {} | {} | {} | {} | {} | {} | | {} late wake-ups | {:.1e} | | |",
+                "| {:?} | {} | {} | floor (wake-up lateness) | {} | {} | {} | {} | {} | {} | | {} late wake-ups | {:.1e} | | |",
                 o.ts_wall,
+                o.placement.as_str(),
                 o.wait,
                 us(h.value_at_quantile(0.5)),
                 us(h.value_at_quantile(0.9)),
@@ -250,6 +291,9 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
         json.push(serde_json::json!({
             "ts_wall_ns": o.ts_wall.as_nanos() as u64,
             "wait": o.wait.as_str(),
+            "placement": o.placement.as_str(),
+            "controller_cpu": o.placement.cpus().0,
+            "plant_cpu": o.placement.cpus().1,
             "steps": steps,
             "answers_later_than_half_ts_wall": late_half,
             "deadline_misses": late_half,
@@ -263,25 +307,27 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
     if let Some(j) = &args.json {
         std::fs::write(j, serde_json::to_string_pretty(&json)? + "\n")?;
     }
-    // Percentile plot: one panel per Ts_wall, one line per wake-up strategy (answer latency as
-    // the controller sees it, and the compute time), colours as listed in the summary.
+    // Percentile plot: one panel per Ts_wall, one line per placement and wake-up strategy
+    // (answer latency as the controller sees it, and the compute time), colours as listed in the
+    // summary.
     let mut panels = Vec::new();
     for &ts_wall in &args.ts_wall {
         let mut lines = Vec::new();
         let mut names = Vec::new();
         for (i, o) in outcomes.iter().filter(|o| o.ts_wall == ts_wall).enumerate() {
             lines.push((2 * i, &o.summary.histograms.answer));
-            names.push(format!("{} answer", o.wait));
+            names.push(format!("{} {} answer", o.placement.as_str(), o.wait));
             lines.push((2 * i + 1, &o.summary.histograms.compute));
-            names.push(format!("{} compute", o.wait));
+            names.push(format!("{} {} compute", o.placement.as_str(), o.wait));
         }
         panels.push(super::plot::Panel { title: format!("Ts_wall = {ts_wall:?}"), lines, names });
     }
     super::plot::write_percentile_plot(&out.join("percentiles.png"), &panels, panels.len())?;
     let mut legend = String::from("\nPlot `percentiles.png` (one panel per Ts_wall; latency against percentile, log scales):");
-    for (i, w) in args.wait.iter().enumerate() {
+    let per_panel = configurations.iter().filter(|c| Some(&c.0) == args.ts_wall.first());
+    for (i, (_, p, w)) in per_panel.enumerate() {
         let c = |k: usize| super::plot::COLOURS[k % super::plot::COLOURS.len()].1;
-        let _ = write!(legend, " {w}: {} = answer latency, {} = compute;", c(2 * i), c(2 * i + 1));
+        let _ = write!(legend, " {} {w}: {} = answer latency, {} = compute;", p.as_str(), c(2 * i), c(2 * i + 1));
     }
     legend.push('\n');
     std::fs::write(out.join("summary.md"), md.clone() + &legend)?;

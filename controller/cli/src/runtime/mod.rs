@@ -252,6 +252,10 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
     if let Some(rt) = &rt {
         eprintln!("madrpc: real-time set-up: {rt}");
     }
+    if opts.wait == WaitStrategy::Hybrid {
+        // Timed sleeps close to their instant (default slack 50 µs; SCHED_FIFO has none).
+        shared_types::clock::minimise_timer_slack();
+    }
     let ports = ControllerPorts::open(&opts.loop_name, opts.wait)?;
     // A plant already serving this loop would refuse our child's publishers: say so instead of
     // controlling it (docs/protocol.md §10).
@@ -502,6 +506,7 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             "foreign_subscribers": foreign_subscribers,
             "plant_watchdog": plant_json.as_ref().map(|j| j["watchdog"].clone()),
             "controller_rt": rt.as_ref().map(|r| r.to_string()),
+            "controller_hybrid": (opts.wait == WaitStrategy::Hybrid).then(|| hybrid_json(&ports.measurement.hybrid_stats())),
         }),
     };
     std::fs::write(opts.out.join("latency.json"), serde_json::to_string_pretty(&report.to_json()).map_err(std::io::Error::other)? + "\n")?;
@@ -517,5 +522,18 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         end,
         events: event_lines,
         histograms: latency,
+    })
+}
+
+/// What the hybrid waits for measurements did (docs/protocol.md §4): the last margin, the
+/// lateness envelope, the largest wake-up lateness, and how the waits ended.
+pub fn hybrid_json(s: &shared_types::transport::HybridStats) -> Value {
+    json!({
+        "margin_ns": s.margin_ns,
+        "envelope_ns": s.margin.envelope_ns(),
+        "max_lateness_ns": s.margin.max_lateness_ns,
+        "sleeps": s.sleeps,
+        "polled": s.polled,
+        "fallbacks": s.fallbacks,
     })
 }

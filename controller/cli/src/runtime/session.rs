@@ -7,7 +7,7 @@ use madrpc::control::{Controller, StepInput, StepPath};
 use madrpc::predictive::QpBudget;
 use madrpc::trace::{Trace, TraceRow};
 use shared_types::clock::mono_ns;
-use shared_types::transport::{ControllerPorts, Origin, Received, TransportError};
+use shared_types::transport::{ControllerPorts, Origin, Received, TransportError, WaitStrategy};
 use shared_types::Scenario;
 use shared_types::{actuation_flags, measurement_flags, Actuation, Header, Measurement, MessageKind, Mode, PlantHello, ProtocolError};
 use std::time::{Duration, Instant};
@@ -233,6 +233,9 @@ impl Session<'_> {
         let echo_ok = |u: f64| u.is_finite() && limits.u_min.is_none_or(|v| u >= v - 1e-6) && limits.u_max.is_none_or(|v| u <= v + 1e-6);
         let n_samples = self.hello.n_samples;
         let plant_node = self.plant_origin.map(|o| o.node);
+        // The next measurement's instant on the plant's schedule (real time): the deadline of
+        // the last one stepped, `t_{k+1}` (docs/protocol.md §7). `None`: not known.
+        let mut next_arrival: Option<u64> = None;
         loop {
             if let Some(sig) = shared_types::signal::termination_requested() {
                 return Ok(SessionEnd::Signal(sig));
@@ -241,7 +244,7 @@ impl Session<'_> {
             // one that is to be stepped (the expected sample or a later one of this run, or the
             // end of the run) is returned, the rest stay buffered for the next turn.
             let faults = &mut *self.faults;
-            let got = self.ports.measurement.receive_until_from(mono_ns() + wait_ns, false, |m: &Measurement, _, origin| {
+            let accept = |m: &Measurement, _, origin: Origin| {
                 faults.received += 1;
                 if plant_node.is_some_and(|n| n != origin.node) {
                     faults.foreign += 1;
@@ -273,12 +276,21 @@ impl Session<'_> {
                 } else {
                     true
                 }
-            })?;
+            };
+            // Hybrid: sleep until shortly before the sample's instant on the plant's schedule,
+            // poll, then the event wait (docs/protocol.md §4, "Wake-up").
+            let rx = &self.ports.measurement;
+            let got = if rx.strategy() == WaitStrategy::Hybrid {
+                rx.receive_hybrid_from(next_arrival, ts_wall, mono_ns() + wait_ns, accept)?
+            } else {
+                rx.receive_until_from(mono_ns() + wait_ns, false, accept)?
+            };
             self.faults.notifications = self.ports.measurement.notifications();
             let m: Measurement;
             let recv_ns;
             match got {
                 Received::TimedOut => {
+                    next_arrival = None;
                     if shared_types::signal::termination_requested().is_some() {
                         continue;
                     }
@@ -422,6 +434,7 @@ impl Session<'_> {
             self.record(TraceRow { k: k as usize, t: k as f64 * self.hello.ts, r, y: m.y, step: out });
             u_last = out.u;
             expected = k + 1;
+            next_arrival = (realtime && header_ok && m.deadline_ns != 0).then_some(m.deadline_ns);
             last_progress = sent_ns;
             if self.controller.finished() {
                 return Ok(SessionEnd::ControllerDone);

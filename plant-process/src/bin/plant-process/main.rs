@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! plant-process --scenario NAME|PATH [--loop NAME] [--mode lockstep|realtime] [--ts-wall DUR]
-//!               [--wait spin|event] [--watchdog-misses N] [--safe-input U] [--session ID]
+//!               [--wait spin|event|hybrid] [--watchdog-misses N] [--safe-input U] [--session ID]
 //!               [--give-up DUR] [--start-timeout DUR] [--spin-margin DUR] [--report FILE]
 //! ```
 //!
@@ -26,6 +26,7 @@ use shared_types::{LoopName, Mode};
 enum WaitArg {
     Spin,
     Event,
+    Hybrid,
 }
 
 /// Serve a benchmark plant over iceoryx2 shared memory (see docs/protocol.md).
@@ -44,7 +45,10 @@ struct Args {
     /// Realtime: wall-clock sample period (`1ms`, `100us`, `0.05s`); default = Ts in real time.
     #[arg(long, value_parser = parse_duration)]
     ts_wall: Option<Duration>,
-    /// How to wait for actuations: busy-poll or block on the event service.
+    /// How to wait for actuations: busy-poll, block on the event service, or `hybrid` (sleep
+    /// until shortly before the expected answer, poll, then the event wait; its own schedule
+    /// with an adaptive margin instead of --spin-margin; SCHED_FIFO 50 in real time unless
+    /// --fifo is given).
     #[arg(long, value_enum, default_value = "event")]
     wait: WaitArg,
     /// Consecutive missing actuations that engage the actuator watchdog (0 = never).
@@ -62,7 +66,8 @@ struct Args {
     /// Wait this long for the controller's hello (exit code 4).
     #[arg(long, value_parser = parse_duration, default_value = "60s")]
     start_timeout: Duration,
-    /// Realtime with --wait event: spin this long before each deadline for precision.
+    /// Realtime with --wait event: spin this long before each deadline for precision (hybrid
+    /// adapts its own margin).
     #[arg(long, value_parser = parse_duration, default_value = "200us")]
     spin_margin: Duration,
     /// Write the JSON summary here and the round-trip distribution as FILE with extension .hgrm.
@@ -135,6 +140,7 @@ fn main() -> ExitCode {
     cfg.wait = match args.wait {
         WaitArg::Spin => WaitStrategy::Spin,
         WaitArg::Event => WaitStrategy::Event,
+        WaitArg::Hybrid => WaitStrategy::Hybrid,
     };
     cfg.watchdog_misses = args.watchdog_misses;
     cfg.safe_input = args.safe_input;
@@ -145,8 +151,9 @@ fn main() -> ExitCode {
     cfg.start_timeout = args.start_timeout;
     cfg.spin_margin = args.spin_margin;
 
-    if args.cpu.is_some() || args.fifo.is_some() || args.mlock {
-        eprintln!("plant-process: real-time set-up: {}", shared_types::rt::setup(args.cpu, args.fifo, args.mlock));
+    let fifo = shared_types::rt::fifo_for(cfg.wait, mode == Mode::Realtime, args.fifo);
+    if args.cpu.is_some() || fifo.is_some() || args.mlock {
+        eprintln!("plant-process: real-time set-up: {}", shared_types::rt::setup(args.cpu, fifo, args.mlock));
     }
     eprintln!(
         "plant-process: serving scenario `{}` ({}) on loop `{}`, session {:#x}, {} / {}; waiting for a controller",

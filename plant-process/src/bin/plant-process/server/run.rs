@@ -6,6 +6,7 @@ use std::fmt;
 use shared_types::clock::{mono_ns, spin_until_ns, wait_until_ns};
 use shared_types::signal::termination_requested;
 use shared_types::transport::{Origin, PlantPorts, Received, TransportError, WaitStrategy};
+use shared_types::wake::{sleep_then_spin, AdaptiveMargin, LowEstimate};
 use shared_types::{
     encode_name, measurement_flags, Actuation, ControllerHello, Header, InputSource, LoopName, Measurement, MessageKind, Mode, PlantHello,
     ProtocolError,
@@ -289,7 +290,14 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
     let precise_margin = match cfg.wait {
         WaitStrategy::Spin => u64::MAX,
         WaitStrategy::Event => cfg.spin_margin.as_nanos() as u64,
+        // adaptive: `sched_margin` below
+        WaitStrategy::Hybrid => 0,
     };
+    // Hybrid (docs/protocol.md §4): the schedule's sleeps wake an adaptive margin early and spin
+    // to the instant; the answer is expected at publication + an early-biased round trip.
+    let hybrid = cfg.wait == WaitStrategy::Hybrid;
+    let mut sched_margin = AdaptiveMargin::new();
+    let mut round_trip_low = LowEstimate::default();
     let t0 = match cfg.mode {
         Mode::Lockstep => 0,
         Mode::Realtime => mono_ns() + ts_wall_ns.max(1_000_000),
@@ -318,7 +326,9 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
         // realtime: wait for the schedule instant of sample k (already there for k > 0)
         let t_k = t0 + k * ts_wall_ns;
         if cfg.mode == Mode::Realtime {
-            if let Some(sig) = wait_until_or_stop(t_k, precise_margin) {
+            let waited =
+                if hybrid { wait_hybrid_or_stop(t_k, ts_wall_ns, &mut sched_margin) } else { wait_until_or_stop(t_k, precise_margin) };
+            if let Some(sig) = waited {
                 stop = StopReason::Signal(sig);
                 break 'samples;
             }
@@ -400,7 +410,12 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
                 let give_up_at = t_pub + cfg.give_up.as_nanos() as u64;
                 loop {
                     let chunk = give_up_at.min(mono_ns() + STOP_CHECK);
-                    match ports.actuation.receive_until_from(chunk, false, &mut accept)? {
+                    let got = if hybrid {
+                        ports.actuation.receive_hybrid_from(None, 0, chunk, &mut accept)?
+                    } else {
+                        ports.actuation.receive_until_from(chunk, false, &mut accept)?
+                    };
+                    match got {
                         Received::Sample { value, recv_ns } => break Some((value, recv_ns)),
                         Received::TimedOut => {
                             if let Some(sig) = termination_requested() {
@@ -416,8 +431,20 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
                 }
             }
             Mode::Realtime => {
+                let precise_margin = if hybrid { sched_margin.margin_ns(ts_wall_ns) } else { precise_margin };
                 let coarse_until = deadline.saturating_sub(precise_margin.min(deadline));
                 let mut got = None;
+                // hybrid: poll from the expected answer on (the sleep, if any, then the poll,
+                // then the event wait below)
+                if hybrid {
+                    let expected = round_trip_low.get().map(|r| t_pub + r);
+                    let until = coarse_until.min(mono_ns() + STOP_CHECK);
+                    if let Received::Sample { value, recv_ns } =
+                        ports.actuation.receive_hybrid_from(expected, ts_wall_ns, until, &mut accept)?
+                    {
+                        got = Some((value, recv_ns));
+                    }
+                }
                 // blocking (event) or spinning (spin) part, in chunks to notice signals
                 while got.is_none() && mono_ns() < coarse_until {
                     let chunk = coarse_until.min(mono_ns() + STOP_CHECK);
@@ -436,7 +463,12 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
                 }
                 // the answer came early: the plant still advances at the deadline
                 if got.is_some() {
-                    if let Some(sig) = wait_until_or_stop(deadline, precise_margin) {
+                    let waited = if hybrid {
+                        wait_hybrid_or_stop(deadline, ts_wall_ns, &mut sched_margin)
+                    } else {
+                        wait_until_or_stop(deadline, precise_margin)
+                    };
+                    if let Some(sig) = waited {
                         stop = StopReason::Signal(sig);
                         break 'samples;
                     }
@@ -452,6 +484,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
                 accepted += 1;
                 answered[k as usize] = true;
                 rtt.saturating_record(recv_ns.saturating_sub(t_pub).max(1));
+                round_trip_low.observe(recv_ns.saturating_sub(t_pub));
                 actuator.on_actuation(a.u)
             }
             None => actuator.on_miss(k),
@@ -543,6 +576,19 @@ fn wait_until_or_stop(t_ns: u64, margin: u64) -> Option<i32> {
             continue;
         }
         if wait_until_ns(t_ns, margin) {
+            return None;
+        }
+    }
+}
+
+/// Hybrid: sleep until the adaptive margin before `t_ns`, spin to it, and feed the sleep's
+/// lateness to `margin` (docs/protocol.md §4); returns the signal if termination was requested.
+fn wait_hybrid_or_stop(t_ns: u64, period_ns: u64, margin: &mut AdaptiveMargin) -> Option<i32> {
+    loop {
+        if let Some(sig) = termination_requested() {
+            return Some(sig);
+        }
+        if sleep_then_spin(t_ns, period_ns, margin) {
             return None;
         }
     }
