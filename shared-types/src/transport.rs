@@ -463,7 +463,10 @@ impl<T> Received<T> {
 /// What the hybrid waits of one receiver did: the adaptive margin, and how the waits ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct HybridStats {
+    /// Wake-up margin, fed with the sleeps' lateness.
     pub margin: crate::wake::AdaptiveMargin,
+    /// Poll window after the expected arrival, fed with the samples' lateness after it.
+    pub arrival: crate::wake::AdaptiveMargin,
     /// The margin of the last wait (ns).
     pub margin_ns: u64,
     /// Waits that slept before polling.
@@ -672,7 +675,8 @@ impl<T: Wire> Receiver<T> {
     /// `clock_nanosleep` until the adaptive margin before `expected_ns` (the sample's expected
     /// arrival on the sender's schedule of period `period_ns`; `None`: no schedule, poll at
     /// once), feeding the wake-up's lateness to the margin; then poll until the sample is
-    /// accepted or the poll window ends ([`crate::wake::poll_window`]); then fall back to the
+    /// accepted or the poll window after `expected_ns` ends ([`crate::wake::poll_window`]: it
+    /// adapts to how late the samples arrived, fed here); then fall back to the
     /// event wait until `deadline_ns` ([`Receiver::receive_until_from`]). `accept` as there; the
     /// same bounds (at most [`MAX_SAMPLES_PER_WAKEUP`] samples between checks of the deadline and
     /// SIGINT/SIGTERM). In the steady state (the sample arrives in the window) the only syscall
@@ -688,7 +692,7 @@ impl<T: Wire> Receiver<T> {
         mut accept: F,
     ) -> Result<Received<T>, TransportError> {
         let mut stats = self.hybrid.get();
-        let window = crate::wake::poll_window(mono_ns(), deadline_ns, expected_ns, period_ns, &stats.margin);
+        let window = crate::wake::poll_window(mono_ns(), deadline_ns, expected_ns, period_ns, &stats.margin, &stats.arrival);
         let slept = window.wake_ns > mono_ns();
         let woke = crate::wake::sleep_observed(window.wake_ns, &mut stats.margin);
         stats.sleeps += u64::from(slept);
@@ -706,6 +710,9 @@ impl<T: Wire> Receiver<T> {
                 let recv_ns = mono_ns();
                 if accept(&value, recv_ns, origin) {
                     stats.polled += 1;
+                    if let Some(t) = expected_ns {
+                        stats.arrival.observe(recv_ns.saturating_sub(t));
+                    }
                     self.hybrid.set(stats);
                     return Ok(Received::Sample { value, recv_ns });
                 }
@@ -723,8 +730,12 @@ impl<T: Wire> Receiver<T> {
             }
         }
         stats.fallbacks += 1;
+        let got = self.receive_until_from(deadline_ns, false, accept)?;
+        if let (Received::Sample { recv_ns, .. }, Some(t)) = (&got, expected_ns) {
+            stats.arrival.observe(recv_ns.saturating_sub(t));
+        }
         self.hybrid.set(stats);
-        self.receive_until_from(deadline_ns, false, accept)
+        Ok(got)
     }
 
     /// Poll every [`HANDSHAKE_POLL`] (sleeping in between, whatever the strategy) until

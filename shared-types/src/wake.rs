@@ -10,6 +10,12 @@
 //! with a time constant of 2^DECAY_SHIFT observations (256: 0.26 s at 1 ms, 26 ms at 100 µs).
 //! Every observation is clamped to `MAX` first, so the margin is bounded whatever the machine
 //! does.
+//!
+//! The poll window after the expected arrival follows the same rule, fed with how late the
+//! samples arrived after their expected instant (the sender's own lateness), and is capped at a
+//! quarter of the period: `poll until = expected + min(clamp(arrival envelope + GUARD, MIN,
+//! cap), period/4)`. So a waiter spins at most `3/4` of a period even on a machine that is late
+//! all the time, and about `2 MIN` per sample on one that is punctual.
 
 use crate::clock::{mono_ns, sleep_until_ns, spin_until_ns};
 
@@ -24,9 +30,6 @@ pub const HYBRID_MARGIN_MAX_NS: u64 = 500_000;
 pub const HYBRID_DECAY_SHIFT: u32 = 8;
 /// The envelope before the first observation (a typical timer wake-up of a loaded VM).
 pub const HYBRID_INITIAL_ENVELOPE_NS: u64 = 50_000;
-/// Poll this long past the expected arrival before falling back to the event wait (capped at
-/// a quarter of the period).
-pub const HYBRID_POLL_AFTER_NS: u64 = 50_000;
 /// Without a schedule (lockstep): poll this long from the start of the wait, then the event wait.
 pub const HYBRID_UNSCHEDULED_POLL_NS: u64 = 50_000;
 
@@ -95,12 +98,22 @@ pub struct PollWindow {
 }
 
 /// The window of a wait that starts at `now_ns` and must end by `deadline_ns`, for a sample
-/// expected at `expected_ns` (`None`: no schedule — poll [`HYBRID_UNSCHEDULED_POLL_NS`] at once).
-pub fn poll_window(now_ns: u64, deadline_ns: u64, expected_ns: Option<u64>, period_ns: u64, margin: &AdaptiveMargin) -> PollWindow {
+/// expected at `expected_ns` (`None`: no schedule — poll [`HYBRID_UNSCHEDULED_POLL_NS`] at once):
+/// wake `margin` before it, poll until the `arrival` margin (capped at a quarter of the period)
+/// after it.
+pub fn poll_window(
+    now_ns: u64,
+    deadline_ns: u64,
+    expected_ns: Option<u64>,
+    period_ns: u64,
+    margin: &AdaptiveMargin,
+    arrival: &AdaptiveMargin,
+) -> PollWindow {
     match expected_ns {
         None => PollWindow { wake_ns: now_ns, poll_end_ns: deadline_ns.min(now_ns.saturating_add(HYBRID_UNSCHEDULED_POLL_NS)) },
         Some(t) => {
-            let after = if period_ns == 0 { HYBRID_POLL_AFTER_NS } else { HYBRID_POLL_AFTER_NS.min(period_ns / 4) };
+            let after = arrival.margin_ns(period_ns);
+            let after = if period_ns == 0 { after } else { after.min(period_ns / 4) };
             let wake = t.saturating_sub(margin.margin_ns(period_ns)).min(deadline_ns);
             PollWindow { wake_ns: wake, poll_end_ns: t.saturating_add(after).min(deadline_ns).max(now_ns.min(deadline_ns)) }
         }
@@ -209,20 +222,25 @@ mod tests {
     #[test]
     fn the_poll_window_sleeps_until_the_margin_before_the_expected_arrival() {
         let m = AdaptiveMargin::new(); // envelope 50 µs: margin 60 µs
-        let w = poll_window(1_000_000, 3_000_000, Some(2_000_000), 1_000_000, &m);
-        assert_eq!(w, PollWindow { wake_ns: 2_000_000 - 60_000, poll_end_ns: 2_000_000 + HYBRID_POLL_AFTER_NS });
+        let mut late = AdaptiveMargin::new();
+        for _ in 0..5000 {
+            late.observe(0);
+        }
+        late.observe(30_000); // arrivals up to 30 µs late: poll 40 µs after
+        let w = poll_window(1_000_000, 3_000_000, Some(2_000_000), 1_000_000, &m, &late);
+        assert_eq!(w, PollWindow { wake_ns: 2_000_000 - 60_000, poll_end_ns: 2_000_000 + 40_000 });
         // 100 µs period: the margin is capped at 50 µs, the poll after the expected arrival at 25 µs.
-        let w = poll_window(1_000_000, 3_000_000, Some(2_000_000), 100_000, &m);
+        let w = poll_window(1_000_000, 3_000_000, Some(2_000_000), 100_000, &m, &late);
         assert_eq!(w, PollWindow { wake_ns: 2_000_000 - 50_000, poll_end_ns: 2_000_000 + 25_000 });
         // Never past the deadline.
-        let w = poll_window(1_000_000, 1_500_000, Some(2_000_000), 1_000_000, &m);
+        let w = poll_window(1_000_000, 1_500_000, Some(2_000_000), 1_000_000, &m, &m);
         assert_eq!(w, PollWindow { wake_ns: 1_500_000, poll_end_ns: 1_500_000 });
         // Expected arrival already past: poll at once, until the poll window after it.
-        let w = poll_window(5_000_000, 9_000_000, Some(2_000_000), 1_000_000, &m);
+        let w = poll_window(5_000_000, 9_000_000, Some(2_000_000), 1_000_000, &m, &m);
         assert!(w.wake_ns <= 5_000_000);
         assert_eq!(w.poll_end_ns, 5_000_000);
         // No schedule: poll at once for the unscheduled window.
-        let w = poll_window(1_000_000, 9_000_000, None, 0, &m);
+        let w = poll_window(1_000_000, 9_000_000, None, 0, &m, &m);
         assert_eq!(w, PollWindow { wake_ns: 1_000_000, poll_end_ns: 1_000_000 + HYBRID_UNSCHEDULED_POLL_NS });
     }
 

@@ -1,6 +1,7 @@
 //! The hot loop does not allocate, lock or print after start-up: a counting global allocator
 //! watches the controller thread while it runs a real session against a plant thread over real
-//! iceoryx2 services.
+//! iceoryx2 services — busy-polling in lockstep, and the hybrid wake-up (docs/protocol.md §4) in
+//! lockstep and on a real-time schedule (its timed sleep, margin and poll).
 //!
 //! What it pins down: the control step, the latency histograms, the trace buffer and the fault
 //! bookkeeping allocate nothing; in the steady state the only allocations are iceoryx2 0.10's own, one small block
@@ -141,16 +142,32 @@ fn the_control_step_allocates_nothing() {
 
 #[test]
 fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
+    session_loop_allocates_only_iceoryx2_send_blocks(WaitStrategy::Spin, false);
+}
+
+#[test]
+fn the_hybrid_session_loop_allocates_only_iceoryx2_send_blocks_in_lockstep_and_real_time() {
+    session_loop_allocates_only_iceoryx2_send_blocks(WaitStrategy::Hybrid, false);
+    session_loop_allocates_only_iceoryx2_send_blocks(WaitStrategy::Hybrid, true);
+}
+
+/// Real time: the plant thread publishes on the schedule `t_k = t0 + k Ts_wall` with
+/// `deadline_ns = t_{k+1}` (docs/protocol.md §7), still waiting for each answer.
+const TS_WALL_NS: u64 = 1_000_000;
+
+fn session_loop_allocates_only_iceoryx2_send_blocks(strategy: WaitStrategy, realtime: bool) {
     // Real iceoryx2 services: serialised with the other real-process tests, whose nodes coming
     // and going make iceoryx2 update its connections (and allocate) inside our counted window.
     let _s = shared_types::testing::process_test_lock();
+    ARMED.store(false, Ordering::SeqCst);
+    SENDS.store(0, Ordering::SeqCst);
     let s = madrpc_cli::loops::builtin(SCENARIO).unwrap();
-    let name = LoopName::new(&format!("alloc-{}-{}", std::process::id(), mono_ns() % 1_000_000)).unwrap();
+    let name = LoopName::new(&format!("alloc-{}-{}-{}", strategy, std::process::id(), mono_ns() % 1_000_000)).unwrap();
     let n = s.n_samples() as u64;
     let plant_name = name.clone();
     let scen = s.clone();
     let plant_thread = std::thread::spawn(move || {
-        let ports = PlantPorts::open(&plant_name, WaitStrategy::Spin).unwrap();
+        let ports = PlantPorts::open(&plant_name, strategy).unwrap();
         let mut plant = madrpc_cli::loops::build_plant(&scen).unwrap();
         let session = 0xa110c_u64;
         let inf = |v: Option<f64>, d: f64| v.unwrap_or(d);
@@ -158,7 +175,7 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
         let hello = PlantHello {
             header: Header::new(MessageKind::PlantHello, session, 0, mono_ns()),
             ts: scen.ts,
-            ts_wall_ns: 0,
+            ts_wall_ns: if realtime { TS_WALL_NS } else { 0 },
             n_samples: n,
             u_min: inf(l.u_min, f64::NEG_INFINITY),
             u_max: inf(l.u_max, f64::INFINITY),
@@ -167,7 +184,7 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
             u_ss: scen.u_ss,
             y0: plant.output(),
             safe_input: scen.u_ss,
-            mode: Mode::Lockstep as u32,
+            mode: if realtime { Mode::Realtime } else { Mode::Lockstep } as u32,
             watchdog_misses: 0,
             model: encode_name("gf"),
             scenario: encode_name("gf"),
@@ -182,7 +199,12 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
         }
         let mut u = scen.u_ss;
         const STEADY: std::ops::Range<u64> = 20..280;
+        let t0 = mono_ns() + 2 * TS_WALL_NS;
         for k in 0..=n {
+            let t_k = t0 + k * TS_WALL_NS;
+            if realtime {
+                shared_types::clock::sleep_until_ns(t_k);
+            }
             // Arm the count for the answers to samples STEADY (the plant waits for each answer,
             // so the controller is idle when the flag flips).
             ARMED.store(STEADY.contains(&k), Ordering::SeqCst);
@@ -193,7 +215,7 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
                 header: Header::new(MessageKind::Measurement, session, k, mono_ns()),
                 y: plant.output(),
                 u_applied: u,
-                deadline_ns: 0,
+                deadline_ns: if realtime { t_k + TS_WALL_NS } else { 0 },
                 u_applied_source: if k == 0 { 0 } else { 1 },
                 flags: 0,
             };
@@ -209,14 +231,14 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
         }
     });
 
-    let ports = ControllerPorts::open(&name, WaitStrategy::Spin).unwrap();
+    let ports = ControllerPorts::open(&name, strategy).unwrap();
     let hello = ports.plant_hello.poll_until(mono_ns() + 20_000_000_000, |_| true, || false).unwrap().sample().unwrap();
     ports
         .controller_hello
         .send(&ControllerHello {
             header: Header::new(MessageKind::ControllerHello, hello.header.session, 0, mono_ns()),
             pid: std::process::id(),
-            wait: 0,
+            wait: strategy.code(),
             controller: encode_name("madrpc"),
         })
         .unwrap();
@@ -247,7 +269,14 @@ fn the_session_loop_allocates_only_iceoryx2_send_blocks() {
     assert_eq!(end, SessionEnd::Completed);
     assert_eq!(trace.rows.len() as u64, n);
     let sends = SENDS.load(Ordering::SeqCst);
-    eprintln!("session loop, steady state: {allocs} allocations, {frees} frees, largest {max_size} bytes, over {sends} samples");
+    let hybrid = ports.measurement.hybrid_stats();
+    eprintln!(
+        "session loop ({strategy}, realtime {realtime}), steady state: {allocs} allocations, {frees} frees, largest {max_size} bytes, over {sends} samples; hybrid {hybrid:?}"
+    );
+    if strategy == WaitStrategy::Hybrid {
+        // Every sample stepped came through a hybrid wait: taken by its poll or by its fallback.
+        assert!(hybrid.polled + hybrid.fallbacks > n, "{hybrid:?}");
+    }
     assert!(allocs <= sends, "{allocs} allocations over {sends} samples: more than iceoryx2's one block per send");
     assert!(max_size <= 64, "an allocation of {max_size} bytes is not iceoryx2's per-send block");
     assert_eq!(allocs, frees, "every block allocated in the loop must be freed in the loop");

@@ -532,6 +532,8 @@ pub fn hybrid_json(s: &shared_types::transport::HybridStats) -> Value {
         "margin_ns": s.margin_ns,
         "envelope_ns": s.margin.envelope_ns(),
         "max_lateness_ns": s.margin.max_lateness_ns,
+        "poll_after_ns": s.arrival.margin_ns(0),
+        "max_arrival_lateness_ns": s.arrival.max_lateness_ns,
         "sleeps": s.sleeps,
         "polled": s.polled,
         "fallbacks": s.fallbacks,
