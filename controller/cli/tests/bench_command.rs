@@ -59,7 +59,21 @@ fn bench_loop_runs_both_wake_up_strategies_over_iceoryx2_and_reports_them() {
     let lock = shared_types::testing::process_test_lock();
     let dir = tmpdir("loop");
     let o = Command::new(env!("CARGO_BIN_EXE_madrpc"))
-        .args(["bench", "loop", "--steps", "300", "--ts-wall", "2ms", "--wait", "spin,event", "--fifo", "0", "--out"])
+        .args([
+            "bench",
+            "loop",
+            "--steps",
+            "300",
+            "--ts-wall",
+            "2ms",
+            "--wait",
+            "spin,event",
+            "--placement",
+            "separate",
+            "--fifo",
+            "0",
+            "--out",
+        ])
         .arg(dir.join("out"))
         .arg("--json")
         .arg(dir.join("loop.json"))
@@ -99,5 +113,36 @@ fn bench_loop_runs_both_wake_up_strategies_over_iceoryx2_and_reports_them() {
     let summary = std::fs::read_to_string(dir.join("out/summary.md")).unwrap();
     assert!(summary.contains("round_trip") && summary.contains("vs spin") && summary.contains("floor"), "{summary}");
     assert!(dir.join("out/percentiles.png").is_file());
+    drop(lock);
+}
+
+#[test]
+fn bench_loop_records_the_placement_and_runs_hybrid_on_both() {
+    let lock = shared_types::testing::process_test_lock();
+    let dir = tmpdir("placement");
+    let o = Command::new(env!("CARGO_BIN_EXE_madrpc"))
+        .args(["bench", "loop", "--steps", "200", "--ts-wall", "2ms", "--wait", "hybrid", "--placement", "separate,same", "--out"])
+        .arg(dir.join("out"))
+        .arg("--json")
+        .arg(dir.join("loop.json"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let records = json(&dir.join("loop.json"));
+    let records = records.as_array().unwrap();
+    assert_eq!(records.len(), 2);
+    for (r, (placement, cpus)) in records.iter().zip([("separate", [1, 0]), ("same", [1, 1])]) {
+        assert_eq!(r["wait"], "hybrid");
+        assert_eq!(r["placement"], placement);
+        assert_eq!([r["controller_cpu"].as_u64().unwrap(), r["plant_cpu"].as_u64().unwrap()], cpus);
+        // The floor on the same cores as the loop.
+        assert_eq!(r["floor"]["cpus"], serde_json::json!(cpus), "{placement}");
+        assert!(r["floor"]["late_wakeups"].is_u64() && r["floor"]["companion_late_wakeups"].is_u64());
+        assert_eq!(r["latency"]["faults"]["end"], "completed", "{placement}");
+        assert!(r["latency"]["faults"]["controller_hybrid"]["polled"].is_u64(), "{placement}");
+        assert!(r["deadline_misses"].is_u64());
+    }
+    let summary = std::fs::read_to_string(dir.join("out/summary.md")).unwrap();
+    assert!(summary.contains("| separate | hybrid |") && summary.contains("| same | hybrid |"), "{summary}");
     drop(lock);
 }

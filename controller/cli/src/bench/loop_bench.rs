@@ -335,3 +335,38 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
     println!("wrote {}", out.display());
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: LoopArgs,
+    }
+
+    #[test]
+    fn the_wait_and_placement_lists_parse_and_default_to_every_configuration() {
+        let c = Cli::try_parse_from(["bench", "--wait", "hybrid,spin", "--placement", "same"]).unwrap();
+        assert_eq!(c.args.wait, vec![WaitStrategy::Hybrid, WaitStrategy::Spin]);
+        assert_eq!(c.args.placement, vec![Placement::Same]);
+        let d = Cli::try_parse_from(["bench"]).unwrap();
+        assert_eq!(d.args.wait, vec![WaitStrategy::Spin, WaitStrategy::Event, WaitStrategy::Hybrid]);
+        assert_eq!(d.args.placement, vec![Placement::Separate, Placement::Same]);
+        assert!(Cli::try_parse_from(["bench", "--placement", "separate,nowhere"]).is_err());
+        assert!(Cli::try_parse_from(["bench", "--wait", "spin,sleep"]).is_err());
+        assert_eq!(Placement::Separate.cpus(), (1, 0));
+        assert_eq!(Placement::Same.cpus(), (1, 1));
+    }
+
+    #[test]
+    fn only_busy_polling_runs_sched_other_while_the_kernel_throttles_real_time_tasks() {
+        assert_eq!(fifo_of(WaitStrategy::Hybrid, 50, true), Some(50));
+        assert_eq!(fifo_of(WaitStrategy::Event, 50, true), Some(50));
+        assert_eq!(fifo_of(WaitStrategy::Spin, 50, true), None);
+        assert_eq!(fifo_of(WaitStrategy::Spin, 50, false), Some(50));
+        assert_eq!(fifo_of(WaitStrategy::Hybrid, 0, true), None);
+    }
+}
