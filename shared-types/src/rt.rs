@@ -87,6 +87,29 @@ pub fn fifo_for(wait: crate::transport::WaitStrategy, realtime: bool, requested:
     requested.or((realtime && wait == crate::transport::WaitStrategy::Hybrid).then_some(HYBRID_FIFO_PRIORITY))
 }
 
+/// Whether the calling thread and process `peer` (its main thread) may each run on exactly one
+/// CPU, the same one: then a waiter that polls for its peer only keeps it from running (under
+/// SCHED_FIFO it never yields), so the hybrid wait blocks instead (docs/protocol.md §4). `false`
+/// when either affinity cannot be read. Two syscalls: at a hand-shake, not per sample.
+pub fn shares_single_cpu_with(peer: i32) -> bool {
+    fn single_cpu(pid: libc::pid_t) -> Option<usize> {
+        // SAFETY: a zeroed cpu_set_t is valid; sched_getaffinity writes within it.
+        let set = unsafe {
+            let mut set: libc::cpu_set_t = core::mem::zeroed();
+            if libc::sched_getaffinity(pid, core::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+                return None;
+            }
+            set
+        };
+        // SAFETY: CPU_COUNT and CPU_ISSET only read the set.
+        if unsafe { libc::CPU_COUNT(&set) } != 1 {
+            return None;
+        }
+        (0..libc::CPU_SETSIZE as usize).find(|&c| unsafe { libc::CPU_ISSET(c, &set) })
+    }
+    peer > 0 && matches!((single_cpu(0), single_cpu(peer)), (Some(a), Some(b)) if a == b)
+}
+
 /// Apply what is asked; report what was achieved.
 pub fn setup(cpu: Option<usize>, fifo: Option<i32>, mlock: bool) -> RtStatus {
     RtStatus { cpu: cpu.map(pin_to_cpu), fifo: fifo.map(set_fifo), mlock: mlock.then(lock_memory) }
@@ -105,6 +128,21 @@ mod tests {
         assert!(s.fifo.is_some());
         assert!(!s.to_string().is_empty());
         assert!(pin_to_cpu(100_000).is_err());
+    }
+
+    #[test]
+    fn a_thread_pinned_to_one_cpu_shares_it_with_itself_and_with_no_stranger() {
+        let (pinned, unknown, invalid) = std::thread::spawn(move || {
+            pin_to_cpu(0).unwrap();
+            // This thread's own tid is pinned to CPU 0; the process's main thread may not be.
+            let tid = unsafe { libc::gettid() };
+            (shares_single_cpu_with(tid), shares_single_cpu_with(i32::MAX), shares_single_cpu_with(0))
+        })
+        .join()
+        .unwrap();
+        assert!(pinned);
+        assert!(!unknown, "no such process");
+        assert!(!invalid);
     }
 
     #[test]

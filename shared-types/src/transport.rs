@@ -475,6 +475,9 @@ pub struct HybridStats {
     pub polled: u64,
     /// Waits whose poll window found nothing: they fell back to the event wait.
     pub fallbacks: u64,
+    /// The peer shares this waiter's only CPU ([`Receiver::set_hybrid_peer`]): the waits block
+    /// on the event service at once (polling would only keep the peer from running).
+    pub shared_cpu: bool,
 }
 
 impl<T: Wire> Receiver<T> {
@@ -527,6 +530,16 @@ impl<T: Wire> Receiver<T> {
     /// The hybrid wait's margin and counters so far (all zero until the first hybrid wait).
     pub fn hybrid_stats(&self) -> HybridStats {
         self.hybrid.get()
+    }
+
+    /// Tell the hybrid wait which process sends to it (at a hand-shake): when both are confined
+    /// to the same single CPU ([`crate::rt::shares_single_cpu_with`]) it does not poll.
+    /// Returns whether they share it.
+    pub fn set_hybrid_peer(&self, peer_pid: i32) -> bool {
+        let mut s = self.hybrid.get();
+        s.shared_cpu = self.strategy == WaitStrategy::Hybrid && crate::rt::shares_single_cpu_with(peer_pid);
+        self.hybrid.set(s);
+        s.shared_cpu
     }
 
     /// The process ids of the nodes that have a publisher on this service (at most one: the
@@ -679,7 +692,8 @@ impl<T: Wire> Receiver<T> {
     /// adapts to how late the samples arrived, fed here); then fall back to the
     /// event wait until `deadline_ns` ([`Receiver::receive_until_from`]). `accept` as there; the
     /// same bounds (at most [`MAX_SAMPLES_PER_WAKEUP`] samples between checks of the deadline and
-    /// SIGINT/SIGTERM). In the steady state (the sample arrives in the window) the only syscall
+    /// SIGINT/SIGTERM). A waiter whose peer shares its only CPU ([`Receiver::set_hybrid_peer`])
+    /// waits on the event service at once. In the steady state (the sample arrives in the window) the only syscall
     /// is the sleep: the notifications are drained only by the fallback (iceoryx2's notifier
     /// does not write to the socket again while a notification is pending), and nothing
     /// allocates.
@@ -692,6 +706,11 @@ impl<T: Wire> Receiver<T> {
         mut accept: F,
     ) -> Result<Received<T>, TransportError> {
         let mut stats = self.hybrid.get();
+        if stats.shared_cpu {
+            stats.fallbacks += 1;
+            self.hybrid.set(stats);
+            return self.receive_until_from(deadline_ns, false, accept);
+        }
         let window = crate::wake::poll_window(mono_ns(), deadline_ns, expected_ns, period_ns, &stats.margin, &stats.arrival);
         let slept = window.wake_ns > mono_ns();
         let woke = crate::wake::sleep_observed(window.wake_ns, &mut stats.margin);

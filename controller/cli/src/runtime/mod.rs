@@ -537,5 +537,6 @@ pub fn hybrid_json(s: &shared_types::transport::HybridStats) -> Value {
         "sleeps": s.sleeps,
         "polled": s.polled,
         "fallbacks": s.fallbacks,
+        "shared_cpu": s.shared_cpu,
     })
 }

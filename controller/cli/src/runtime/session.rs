@@ -236,6 +236,10 @@ impl Session<'_> {
         // The next measurement's instant on the plant's schedule (real time): the deadline of
         // the last one stepped, `t_{k+1}` (docs/protocol.md §7). `None`: not known.
         let mut next_arrival: Option<u64> = None;
+        if let Some(o) = self.plant_origin {
+            // Hybrid: no polling when the plant shares our only CPU (docs/protocol.md §4).
+            self.ports.measurement.set_hybrid_peer(o.pid);
+        }
         loop {
             if let Some(sig) = shared_types::signal::termination_requested() {
                 return Ok(SessionEnd::Signal(sig));

@@ -296,6 +296,11 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
     // Hybrid (docs/protocol.md §4): the schedule's sleeps wake an adaptive margin early and spin
     // to the instant; the answer is expected at publication + an early-biased round trip.
     let hybrid = cfg.wait == WaitStrategy::Hybrid;
+    // On the controller's only CPU the hybrid plant blocks instead of polling for the answer and
+    // sleeps to its instants without the spin (its own poll would keep the controller off it).
+    let shared_cpu = ports.actuation.set_hybrid_peer(controller_origin.pid);
+    let precise_margin = if hybrid && shared_cpu { 0 } else { precise_margin };
+    let hybrid_spins = hybrid && !shared_cpu;
     let mut sched_margin = AdaptiveMargin::new();
     let mut round_trip_low = LowEstimate::default();
     let t0 = match cfg.mode {
@@ -326,8 +331,11 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
         // realtime: wait for the schedule instant of sample k (already there for k > 0)
         let t_k = t0 + k * ts_wall_ns;
         if cfg.mode == Mode::Realtime {
-            let waited =
-                if hybrid { wait_hybrid_or_stop(t_k, ts_wall_ns, &mut sched_margin) } else { wait_until_or_stop(t_k, precise_margin) };
+            let waited = if hybrid_spins {
+                wait_hybrid_or_stop(t_k, ts_wall_ns, &mut sched_margin)
+            } else {
+                wait_until_or_stop(t_k, precise_margin)
+            };
             if let Some(sig) = waited {
                 stop = StopReason::Signal(sig);
                 break 'samples;
@@ -431,7 +439,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
                 }
             }
             Mode::Realtime => {
-                let precise_margin = if hybrid { sched_margin.margin_ns(ts_wall_ns) } else { precise_margin };
+                let precise_margin = if hybrid_spins { sched_margin.margin_ns(ts_wall_ns) } else { precise_margin };
                 let coarse_until = deadline.saturating_sub(precise_margin.min(deadline));
                 let mut got = None;
                 // hybrid: poll from the expected answer on (the sleep, if any, then the poll,
@@ -463,7 +471,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
                 }
                 // the answer came early: the plant still advances at the deadline
                 if got.is_some() {
-                    let waited = if hybrid {
+                    let waited = if hybrid_spins {
                         wait_hybrid_or_stop(deadline, ts_wall_ns, &mut sched_margin)
                     } else {
                         wait_until_or_stop(deadline, precise_margin)
