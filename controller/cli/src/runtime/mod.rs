@@ -314,6 +314,10 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
     if let Some(rt) = &rt {
         eprintln!("madrpc: loop `{}`: real-time set-up: {rt}", opts.loop_name);
     }
+    if opts.wait == WaitStrategy::Hybrid {
+        // Timed sleeps close to their instant (default slack 50 µs; SCHED_FIFO has none).
+        shared_types::clock::minimise_timer_slack();
+    }
     let ports = ControllerPorts::open(&opts.loop_name, opts.wait)?;
     // A plant already serving this loop would refuse our child's publishers: say so instead of
     // controlling it (docs/protocol.md §10).
@@ -647,6 +651,7 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
                 "snapshots": outcome.snapshots,
                 "write_error": outcome.write_error,
             },
+            "controller_hybrid": (opts.wait == WaitStrategy::Hybrid).then(|| hybrid_json(&ports.measurement.hybrid_stats())),
         }),
     };
     std::fs::write(opts.out.join("latency.json"), serde_json::to_string_pretty(&report.to_json()).map_err(std::io::Error::other)? + "\n")?;
@@ -664,5 +669,21 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         end,
         events: event_lines,
         histograms: latency,
+    })
+}
+
+/// What the hybrid waits for measurements did (docs/protocol.md §4): the last margin, the
+/// lateness envelope, the largest wake-up lateness, and how the waits ended.
+pub fn hybrid_json(s: &shared_types::transport::HybridStats) -> Value {
+    json!({
+        "margin_ns": s.margin_ns,
+        "envelope_ns": s.margin.envelope_ns(),
+        "max_lateness_ns": s.margin.max_lateness_ns,
+        "poll_after_ns": s.arrival.margin_ns(0),
+        "max_arrival_lateness_ns": s.arrival.max_lateness_ns,
+        "sleeps": s.sleeps,
+        "polled": s.polled,
+        "fallbacks": s.fallbacks,
+        "shared_cpu": s.shared_cpu,
     })
 }

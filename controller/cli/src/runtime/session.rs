@@ -11,7 +11,7 @@ use madrpc::metrics::OnlineMetrics;
 use madrpc::predictive::QpBudget;
 use madrpc::trace::TraceRow;
 use shared_types::clock::mono_ns;
-use shared_types::transport::{ControllerPorts, Origin, Received, TransportError};
+use shared_types::transport::{ControllerPorts, Origin, Received, TransportError, WaitStrategy};
 use shared_types::Scenario;
 use shared_types::{
     actuation_flags, measurement_flags, Actuation, Announce, Header, Measurement, MessageKind, Mode, PlantHello, ProtocolError,
@@ -300,6 +300,13 @@ impl Session<'_> {
         let echo_ok = |u: f64| u.is_finite() && limits.u_min.is_none_or(|v| u >= v - 1e-6) && limits.u_max.is_none_or(|v| u <= v + 1e-6);
         let n_samples = self.hello.n_samples;
         let plant_node = self.plant_origin.map(|o| o.node);
+        // The next measurement's instant on the plant's schedule (real time): the deadline of
+        // the last one stepped, `t_{k+1}` (docs/protocol.md §7). `None`: not known.
+        let mut next_arrival: Option<u64> = None;
+        if let Some(o) = self.plant_origin {
+            // Hybrid: no polling when the plant shares our only CPU (docs/protocol.md §4).
+            self.ports.measurement.set_hybrid_peer(o.pid);
+        }
         if let Some(c) = self.commands.as_deref_mut() {
             c.start_session(session, y0);
         }
@@ -316,9 +323,9 @@ impl Session<'_> {
             let faults = &mut *self.faults;
             let got = if let Some(m) = from_hello.take() {
                 faults.received += 1;
-                Ok(Received::Sample { value: m, recv_ns: mono_ns() })
+                Received::Sample { value: m, recv_ns: mono_ns() }
             } else {
-                self.ports.measurement.receive_until_from(mono_ns() + wait_ns, false, |m: &Measurement, _, origin| {
+                let accept = |m: &Measurement, _, origin: Origin| {
                     faults.received += 1;
                     if plant_node.is_some_and(|n| n != origin.node) {
                         faults.foreign += 1;
@@ -350,13 +357,22 @@ impl Session<'_> {
                     } else {
                         true
                     }
-                })
-            }?;
+                };
+                // Hybrid: sleep until shortly before the sample's instant on the plant's schedule,
+                // poll, then the event wait (docs/protocol.md §4, "Wake-up").
+                let rx = &self.ports.measurement;
+                if rx.strategy() == WaitStrategy::Hybrid {
+                    rx.receive_hybrid_from(next_arrival, ts_wall, mono_ns() + wait_ns, accept)?
+                } else {
+                    rx.receive_until_from(mono_ns() + wait_ns, false, accept)?
+                }
+            };
             self.faults.notifications = self.ports.measurement.notifications();
             let m: Measurement;
             let recv_ns;
             match got {
                 Received::TimedOut => {
+                    next_arrival = None;
                     if shared_types::signal::termination_requested().is_some() {
                         continue;
                     }
@@ -535,6 +551,7 @@ impl Session<'_> {
             });
             u_last = out.u;
             expected = k + 1;
+            next_arrival = (realtime && header_ok && m.deadline_ns != 0).then_some(m.deadline_ns);
             last_progress = sent_ns;
             // Between two samples: live commands (bounded, after the answer was sent).
             self.poll_commands(expected, u_last)?;
