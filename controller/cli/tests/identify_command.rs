@@ -98,6 +98,7 @@ fn external_plant_in_lockstep_gives_the_in_process_fit() {
         baseline_samples: 20,
         max_samples: 250,
         prbs_hold: 5,
+        span: None,
     };
     let mut e = Experiment::new(cfg);
     let rec = experiment::run_in_process(p.as_mut(), &mut e, 1000);

@@ -20,6 +20,12 @@ pub enum Signal {
     /// A pseudo-random binary sequence `u_ss ± du` (7-bit LFSR), each bit held `hold` samples,
     /// for the maximum duration.
     Prbs,
+    /// A staircase across the operating range (docs/method.md §10.1): from `u_ss`, steps of
+    /// `du` each held until the response settles, in the direction of `du` until the output has
+    /// passed the far end of [`ExperimentConfig::span`] in that direction (or the input reached
+    /// its magnitude limit), then back the other way until the output has passed the other end;
+    /// every stage is fitted on its own (an operating point of a non-linear plant).
+    Staircase,
 }
 
 impl std::str::FromStr for Signal {
@@ -29,7 +35,8 @@ impl std::str::FromStr for Signal {
             "step" => Ok(Signal::Step),
             "doublet" => Ok(Signal::Doublet),
             "prbs" => Ok(Signal::Prbs),
-            _ => Err(format!("unknown signal {s:?} (expected `step`, `doublet` or `prbs`)")),
+            "staircase" => Ok(Signal::Staircase),
+            _ => Err(format!("unknown signal {s:?} (expected `step`, `doublet`, `prbs` or `staircase`)")),
         }
     }
 }
@@ -62,6 +69,28 @@ pub struct ExperimentConfig {
     pub max_samples: usize,
     /// PRBS: samples per bit.
     pub prbs_hold: usize,
+    /// Staircase: the output range `(low, high)` to cover (the loop file's setpoints and the
+    /// operating point at rest); `None`: one stage in each direction.
+    pub span: Option<(f64, f64)>,
+}
+
+/// The most stages a staircase plays (its record is preallocated).
+pub const MAX_STAGES: usize = 32;
+
+/// One stage of a staircase (or the single stage of a step): the input moved from `u_from`
+/// towards `u_to` at sample `start` and was held there until sample `end` (exclusive).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Stage {
+    /// First sample of the stage (its input differs from the previous stage's level).
+    pub start: usize,
+    /// One past its last sample.
+    pub end: usize,
+    /// The level the input left (input units).
+    pub u_from: f64,
+    /// The level the input was held at (input units, within the magnitude limits).
+    pub u_to: f64,
+    /// Whether its response settled (else the test's maximum duration or the guard ended it).
+    pub settled: bool,
 }
 
 impl ExperimentConfig {
@@ -146,6 +175,14 @@ pub struct Experiment {
     bit: bool,
     level_steady: usize,
     slope_steady: usize,
+    stages: Vec<Stage>,
+    stage_start: usize,
+    stage_ref: f64,
+    level: f64,
+    level_from: f64,
+    dir: f64,
+    reversed: bool,
+    gain_sign: f64,
 }
 
 impl Experiment {
@@ -164,7 +201,24 @@ impl Experiment {
             bit: true,
             level_steady: 0,
             slope_steady: 0,
+            stages: Vec::with_capacity(MAX_STAGES),
+            stage_start: cfg.baseline_samples,
+            stage_ref: f64::NAN,
+            level: cfg.u_ss,
+            level_from: cfg.u_ss,
+            dir: 1.0,
+            reversed: false,
+            gain_sign: 0.0,
         }
+    }
+
+    /// The stages played so far (a staircase's; empty for the other signals).
+    pub fn stages(&self) -> &[Stage] {
+        &self.stages
+    }
+    /// The sample count so far (the index of the next sample).
+    pub fn samples(&self) -> usize {
+        self.k
     }
 
     /// The phase the experiment is in (after the last [`Controller::step`]).
@@ -185,6 +239,7 @@ impl Experiment {
             Phase::Baseline | Phase::Returning | Phase::Done => self.cfg.u_ss,
             Phase::Test => match self.cfg.signal {
                 Signal::Prbs => self.cfg.u_ss + if self.bit { self.cfg.du } else { -self.cfg.du },
+                Signal::Staircase => self.level,
                 _ => self.cfg.u_ss + self.cfg.du,
             },
             Phase::Reverse => self.cfg.u_ss - self.cfg.du,
@@ -209,9 +264,11 @@ impl Experiment {
         }
         let base = &self.ys[..self.test_start.min(self.ys.len())];
         let nb = base.iter().filter(|v| v.is_finite()).count();
-        let y_ref = if nb > 0 { base.iter().filter(|v| v.is_finite()).sum::<f64>() / nb as f64 } else { ys[0] };
+        let y_base = if nb > 0 { base.iter().filter(|v| v.is_finite()).sum::<f64>() / nb as f64 } else { ys[0] };
+        // A later stage of a staircase responds from the level the previous one settled at.
+        let y_ref = if self.stage_ref.is_finite() { self.stage_ref } else { y_base };
         let sigma = if nb >= 5 {
-            (base.iter().filter(|v| v.is_finite()).map(|v| (v - y_ref).powi(2)).sum::<f64>() / (nb - 1) as f64).sqrt()
+            (base.iter().filter(|v| v.is_finite()).map(|v| (v - y_base).powi(2)).sum::<f64>() / (nb - 1) as f64).sqrt()
         } else {
             0.0
         };
@@ -235,6 +292,104 @@ impl Experiment {
         let (s0, s1, s2) = (m0 - m1, m1 - m2, m2 - m3);
         let agree = |a: f64, b: f64| (a - b).abs() <= 0.02 * a.abs().max(b.abs()) + e;
         (level, s0.abs() > 0.05 * big && agree(s0, s1) && agree(s1, s2), len)
+    }
+
+    fn clamp_u(&self, u: f64) -> f64 {
+        let l = &self.cfg.limits;
+        u.max(l.u_min.unwrap_or(f64::NEG_INFINITY)).min(l.u_max.unwrap_or(f64::INFINITY))
+    }
+
+    /// Mean of the finite outputs among the last `n` samples (NaN if none).
+    fn recent_mean(&self, n: usize) -> f64 {
+        let tail = &self.ys[self.ys.len().saturating_sub(n)..];
+        let (s, c) = tail.iter().filter(|v| v.is_finite()).fold((0.0, 0usize), |(s, c), v| (s + v, c + 1));
+        if c > 0 {
+            s / c as f64
+        } else {
+            f64::NAN
+        }
+    }
+
+    fn close_stage(&mut self, k: usize, settled: bool) {
+        if self.stages.len() < MAX_STAGES {
+            self.stages.push(Stage { start: self.stage_start, end: k, u_from: self.level_from, u_to: self.level, settled });
+        }
+    }
+
+    fn finish(&mut self, end: TestEnd) {
+        self.end = Some(end);
+        self.phase = Phase::Returning;
+    }
+
+    /// One sample of the staircase's test phase (docs/method.md §10.1): close the stage when
+    /// its response has settled and choose the next level, or end the test.
+    fn staircase_step(&mut self, k: usize) {
+        let elapsed = k - self.test_start;
+        let (level, slope, len) = if self.ys.len() == self.k { self.settled(self.stage_start) } else { (false, false, 0) };
+        self.level_steady = if level { self.level_steady + 1 } else { 0 };
+        self.slope_steady = if slope { self.slope_steady + 1 } else { 0 };
+        if elapsed >= self.cfg.max_samples {
+            self.close_stage(k, false);
+            return self.finish(TestEnd::MaxDuration { k });
+        }
+        if len > 0 && self.slope_steady >= (len / 3).max(8) {
+            // An integrating plant has no operating points to step between: one stage.
+            self.close_stage(k, true);
+            return self.finish(TestEnd::Settled { k });
+        }
+        if self.level_steady < 5 {
+            return;
+        }
+        let y_now = self.recent_mean(5);
+        self.close_stage(k, true);
+        if self.gain_sign == 0.0 {
+            let y_ref = if self.stage_ref.is_finite() { self.stage_ref } else { self.recent_mean_of(0, self.test_start) };
+            let g = (y_now - y_ref) * (self.level - self.level_from);
+            self.gain_sign = if g < 0.0 { -1.0 } else { 1.0 };
+        }
+        let step = self.cfg.du.abs();
+        let passed = |me: &Self| match me.cfg.span {
+            Some((lo, hi)) => {
+                if me.gain_sign * me.dir > 0.0 {
+                    y_now >= hi
+                } else {
+                    y_now <= lo
+                }
+            }
+            None => true,
+        };
+        let mut next = self.clamp_u(self.level + self.dir * step);
+        if passed(self) || next == self.level {
+            if self.reversed {
+                return self.finish(TestEnd::Settled { k });
+            }
+            self.reversed = true;
+            self.dir = -self.dir;
+            next = self.clamp_u(self.level + self.dir * step);
+            if next == self.level {
+                return self.finish(TestEnd::Settled { k });
+            }
+        }
+        if self.stages.len() >= MAX_STAGES {
+            return self.finish(TestEnd::Settled { k });
+        }
+        self.level_from = self.level;
+        self.level = next;
+        self.stage_start = k;
+        self.stage_ref = y_now;
+        self.level_steady = 0;
+        self.slope_steady = 0;
+    }
+
+    /// Mean of the finite outputs of samples `a..b`.
+    fn recent_mean_of(&self, a: usize, b: usize) -> f64 {
+        let w = &self.ys[a.min(self.ys.len())..b.min(self.ys.len())];
+        let (s, c) = w.iter().filter(|v| v.is_finite()).fold((0.0, 0usize), |(s, c), v| (s + v, c + 1));
+        if c > 0 {
+            s / c as f64
+        } else {
+            f64::NAN
+        }
     }
 
     fn guard_violated(&self, y: f64) -> bool {
@@ -261,14 +416,21 @@ impl Controller for Experiment {
         let u_prev = if input.u_applied_prev.is_finite() { input.u_applied_prev } else { self.cfg.u_ss };
         // Phase transitions on this sample's measurement.
         if matches!(self.phase, Phase::Test | Phase::Reverse | Phase::Baseline) && y.is_finite() && self.guard_violated(y) {
-            self.end = Some(TestEnd::GuardAbort { k, y });
-            self.phase = Phase::Returning;
+            if self.phase == Phase::Test && self.cfg.signal == Signal::Staircase {
+                self.close_stage(k, false);
+            }
+            self.finish(TestEnd::GuardAbort { k, y });
         }
         match self.phase {
             Phase::Baseline if k >= self.cfg.baseline_samples => {
                 self.phase = Phase::Test;
                 self.test_start = k;
+                self.stage_start = k;
+                self.level_from = self.cfg.u_ss;
+                self.level = self.clamp_u(self.cfg.u_ss + self.cfg.du);
+                self.dir = if self.cfg.du < 0.0 { -1.0 } else { 1.0 };
             }
+            Phase::Test if self.cfg.signal == Signal::Staircase => self.staircase_step(k),
             Phase::Test => {
                 let elapsed = k - self.test_start;
                 if self.cfg.signal == Signal::Prbs && elapsed.is_multiple_of(self.cfg.prbs_hold.max(1)) {

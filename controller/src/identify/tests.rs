@@ -18,6 +18,7 @@ fn experiment(ts: f64, u_ss: f64, limits: Limits, du: f64, max_samples: usize) -
         baseline_samples: 20,
         max_samples,
         prbs_hold: 5,
+        span: None,
     })
 }
 

@@ -73,8 +73,45 @@ pub struct Tried {
     /// The candidate's `gamma/lambda` (`gamma = 1`): `rho (du/dy)^2` with the test's largest
     /// deviations, the only ratio of the two weights that matters (docs/method.md §9.6).
     pub gamma_over_lambda: f64,
-    /// Its simulated closed loop on the check step.
+    /// Its simulated closed loop on the check step at the primary operating point (the one
+    /// whose fit gave the largest `b0`).
     pub check: Check,
+    /// Whether it was also admissible at every other operating point (the other points are
+    /// only simulated for a candidate admissible at the primary one, and stop at the first
+    /// failure).
+    pub all_points: bool,
+}
+
+/// One operating point the tuning must work at: a fit (of a step test, or of one stage of a
+/// staircase), the loop set-up at that point (`u_ss`, `y0` the level the stage started from)
+/// and the setpoint step it is checked with there (signed, output units).
+#[derive(Debug, Clone, Copy)]
+pub struct OperatingPoint<'a> {
+    /// The fit at this point.
+    pub fit: &'a Fit,
+    /// The loop at this point: its `Ts`, limits, and the rest `u_ss`, `y0` of the point.
+    pub setup: LoopSetup,
+    /// The check step at this point (output units, signed).
+    pub step: f64,
+}
+
+/// The chosen tuning simulated at one operating point.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PointCheck {
+    /// The operating point's rest input and output.
+    pub u_ss: f64,
+    /// The operating point's rest output.
+    pub y0: f64,
+    /// The check step there.
+    pub step: f64,
+    /// The early-response `b0` and `tau` fitted there.
+    pub fit_b0: f64,
+    /// The early-response `tau` fitted there.
+    pub fit_tau: f64,
+    /// The richer model's lag there.
+    pub model_lag: f64,
+    /// The chosen tuning's check there (`None`: the simulation failed).
+    pub check: Option<Check>,
 }
 
 /// The chosen tuning and how it was chosen.
@@ -103,8 +140,13 @@ pub struct Tuning {
     pub jitter_limit: Option<f64>,
     /// The rules applied, in words.
     pub rules: Vec<String>,
-    /// Every candidate simulated by the search, in the order tried (each once).
+    /// Every candidate simulated by the search, each once, in the order of the candidate grid
+    /// (not of the search: the result does not depend on it).
     pub tried: Vec<Tried>,
+    /// Index (into the operating points given) of the primary point: the largest fitted `b0`.
+    pub primary_point: usize,
+    /// The chosen tuning at every operating point.
+    pub points: Vec<PointCheck>,
 }
 
 fn check_scenario(setup: &LoopSetup, step: f64, duration: f64, cfg: &MadrpcConfig) -> Scenario {
@@ -229,7 +271,7 @@ pub fn input_jitter(fit: &Fit, setup: &LoopSetup, cfg: &MadrpcConfig, std: f64) 
 /// The ordering of candidates: admissible first; then `max(t98, target)` (meeting the target
 /// is enough), then the input's total variation (the calmest of those meeting it); an
 /// inadmissible candidate ranks by how badly it fails.
-fn score(c: &Check, target: f64) -> (u8, f64, f64) {
+fn score(c: &Check, target: f64) -> Key {
     if c.admissible {
         (0, c.t98.unwrap_or(f64::INFINITY).max(target), c.tv)
     } else {
@@ -237,40 +279,118 @@ fn score(c: &Check, target: f64) -> (u8, f64, f64) {
     }
 }
 
-fn better(a: &(u8, f64, f64), b: &(u8, f64, f64)) -> bool {
-    a.0 < b.0 || (a.0 == b.0 && (a.1 < b.1 * (1.0 - 1e-9) || ((a.1 - b.1).abs() <= 1e-9 * b.1.abs() && a.2 < b.2)))
+/// The score of a candidate (lower is better); compared exactly (`f64::total_cmp`), so the
+/// order of candidates is total and the search's result does not depend on the order in which
+/// candidates are simulated.
+type Key = (u8, f64, f64);
+
+fn key_cmp(a: &Key, b: &Key) -> std::cmp::Ordering {
+    a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.total_cmp(&b.2))
 }
 
-/// Choose the tuning (docs/method.md §10.3).
+/// A position in the candidate grid: indices into the `tau`, `b0`-factor, `wo` and `rho` axes
+/// (each sorted ascending).
+type Cell = [usize; 4];
+
+/// Indices `0, 3, 6, …` and the last one: the coarse grid of one axis (docs/method.md §10.3).
+fn coarse(n: usize) -> Vec<usize> {
+    let mut v: Vec<usize> = (0..n).step_by(3).collect();
+    if n > 0 && v.last() != Some(&(n - 1)) {
+        v.push(n - 1);
+    }
+    v
+}
+
+/// Simulate one candidate at every operating point (docs/method.md §10.3): at the primary one
+/// first; only if it is admissible there, at the others in turn, stopping at the first failure.
+/// Returns the worst score over the points simulated, the primary check, and whether every
+/// point was admissible.
+fn evaluate(
+    points: &[OperatingPoint],
+    primary: usize,
+    cfg: &MadrpcConfig,
+    duration: f64,
+    target: f64,
+    os_max: f64,
+) -> Option<(Key, Check, bool)> {
+    let p = &points[primary];
+    let c0 = check(p.fit, &p.setup, cfg, p.step, duration, os_max)?;
+    let mut worst = score(&c0, target);
+    if !c0.admissible {
+        return Some((worst, c0, false));
+    }
+    for (j, q) in points.iter().enumerate() {
+        if j == primary {
+            continue;
+        }
+        let s = match check(q.fit, &q.setup, cfg, q.step, duration, os_max) {
+            Some(c) => score(&c, target),
+            None => (2, f64::INFINITY, f64::INFINITY),
+        };
+        if key_cmp(&s, &worst).is_gt() {
+            worst = s;
+        }
+        if worst.0 != 0 {
+            return Some((worst, c0, false));
+        }
+    }
+    Some((worst, c0, true))
+}
+
+/// Choose the tuning from one fit (docs/method.md §10.3): [`tune_points`] at one operating
+/// point, the check step [`TuneOptions::step`] or the test's largest output deviation.
 pub fn tune(fit: &Fit, setup: &LoopSetup, opts: &TuneOptions) -> Tuning {
+    let step = opts.step.unwrap_or(if fit.dy_max > 0.0 { fit.dy_max } else { 1.0 });
+    tune_points(&[OperatingPoint { fit, setup: *setup, step }], opts)
+}
+
+/// Choose the tuning that works at every operating point (docs/method.md §10.3): `b0` and
+/// `tau` from the point whose early-response `b0` is the largest (the safe side of §9.9 at
+/// every other point), the settling target from the slowest point, and a deterministic search
+/// over a fixed candidate grid (a coarse grid, then steepest descent over the neighbours in
+/// the full grid) in which every candidate is simulated at every point.
+///
+/// # Panics
+/// If `points` is empty.
+pub fn tune_points(points: &[OperatingPoint], opts: &TuneOptions) -> Tuning {
+    assert!(!points.is_empty(), "tune_points needs at least one operating point");
+    let primary = (0..points.len()).fold(0, |b, j| if points[j].fit.modified.b0 > points[b].fit.modified.b0 { j } else { b });
+    let fit = points[primary].fit;
+    let setup = points[primary].setup;
+    let step = points[primary].step;
     let ts = setup.ts;
     let mut rules = Vec::new();
+    if points.len() > 1 {
+        rules.push(format!(
+            "{} operating points: b0 and tau from point {primary} (the largest early-response b0, {:.4e}: errors of b0 on the high side are the safe ones, docs/method.md §9.9), settling target from the slowest point, every candidate simulated at every point",
+            points.len(),
+            fit.modified.b0
+        ));
+    }
     let lag = fit.model.model.lag();
+    let slowest = points.iter().map(|q| q.fit.model.model.lag() + q.fit.dead_time).fold(0.0f64, f64::max);
     let (settle_target, settle_source) = match opts.settle {
         Some(s) => (s, "given"),
-        None => ((2.0 * (lag + fit.dead_time)).max(10.0 * ts), "default"),
+        None => ((2.0 * slowest).max(10.0 * ts), "default"),
     };
     if settle_source == "default" {
         rules.push(format!(
-            "settling target = 2 x (lag {lag:.4} + dead time {:.4}) of the fitted {} model = {settle_target:.4}",
-            fit.dead_time,
-            fit.model.model.name()
+            "settling target = 2 x (lag + dead time) of the fitted model (the slowest operating point) = 2 x {slowest:.4} = {settle_target:.4}, at least 10 Ts"
         ));
     }
-    let step = opts.step.unwrap_or(if fit.dy_max > 0.0 { fit.dy_max } else { 1.0 }) * 1.0;
     let duration = (4.0 * settle_target).max(60.0 * ts);
     let p = ((1.2 * settle_target / ts).ceil() as usize).clamp(8, 250);
     let c = ((p as f64 / 5.0).round() as usize).clamp(3, 20).min(p);
     rules.push(format!("p = ceil(1.2 x settling target / Ts) = {p} (within [8, 250]); c = round(p/5) = {c} (within [3, 20])"));
     let fs = 2.0 * std::f64::consts::PI / ts;
     let wo_floor = 12.0 / settle_target;
-    let mut wos: Vec<f64> = [10.0, 6.0, 20.0, 40.0].iter().map(|d| fs / d).filter(|w| *w >= wo_floor).collect();
+    let mut wos: Vec<f64> = [40.0, 20.0, 10.0, 6.0].iter().map(|d| fs / d).filter(|w| *w >= wo_floor).collect();
     if wos.is_empty() {
         wos.push(fs / 10.0);
     }
-    rules.push(format!("wo from (2 pi/Ts)/{{10, 6, 20, 40}}, kept at or above 3 x the closed-loop bandwidth 4/target = {wo_floor:.4}"));
+    rules.push(format!("wo from (2 pi/Ts)/{{40, 20, 10, 6}}, kept at or above 3 x the closed-loop bandwidth 4/target = {wo_floor:.4}"));
     let factors: &[f64] =
-        if fit.integrating { &[1.0, 1.25, 1.6, 2.5] } else { &[3.0, 1.5, 2.0, 4.5, 6.0, 10.0, 16.0, 25.0, 40.0, 64.0, 1.0] };
+        if fit.integrating { &[1.0, 1.25, 1.6, 2.5] } else { &[1.0, 1.5, 2.0, 3.0, 4.5, 6.0, 10.0, 16.0, 25.0, 40.0, 64.0] };
     rules.push(if fit.integrating {
         "b0 = the fitted b0 x {1, 1.25, 1.6, 2.5}, tau = the fitted tau (integrating plant: the fit is exact, errors on the high side are the safe ones)".into()
     } else {
@@ -281,84 +401,88 @@ pub fn tune(fit: &Fit, setup: &LoopSetup, opts: &TuneOptions) -> Tuning {
     let rhos: Vec<f64> = (-4..=3).map(|e| 10f64.powi(e)).collect();
     rules.push(format!("gamma = 1, lambda = 1/(rho x (du/dy)^2) with (du/dy)^2 = {scale:.4e} of the test, rho in 1e-4 .. 1e3"));
     rules.push(format!(
-        "each candidate simulated (ESO + MPC, the loop's limits) on a setpoint step of {step:.4} against the fitted {} model; admissible: settles, overshoot <= {} %, only optimal QP steps, no guard clamp, limits kept, total variation <= 3 x the input swing, offset-free; chosen: the calmest (least total variation) among those meeting the target, else the fastest",
+        "each candidate simulated (ESO + MPC, the loop's limits) on a setpoint step of {step:.4} against the fitted {} model (and the check step of every other operating point against its own model); admissible: settles, overshoot <= {} %, only optimal QP steps, no guard clamp, limits kept, total variation <= 3 x the input swing, offset-free, robust to the perturbed models; chosen: the calmest (least total variation) among those meeting the target, else the fastest; at several points the worst point decides",
         fit.model.model.name(),
         opts.os_max_pct
     ));
-
     let taus: Vec<f64> = if fit.integrating {
         vec![fit.modified.tau]
     } else {
         let t0 = fit.modified.tau.min(3.0 * lag).max(2.0 * ts);
+        let mut v = vec![t0];
         if (lag - t0).abs() > 1e-9 * lag {
-            vec![t0, lag]
-        } else {
-            vec![t0]
+            v.push(lag);
         }
+        v.sort_by(f64::total_cmp);
+        v
     };
-    let tau_sel = std::cell::Cell::new(taus[0]);
-    let make = |factor: f64, wo: f64, rho: f64| MadrpcConfig {
-        tau: tau_sel.get(),
-        b0: fit.modified.b0 * factor,
+    let make = |cell: &Cell, wo: f64| MadrpcConfig {
+        tau: taus[cell[0]],
+        b0: fit.modified.b0 * factors[cell[1]],
         wo,
         p,
         c,
         gamma: 1.0,
-        lambda: 1.0 / (rho * scale),
+        lambda: 1.0 / (rhos[cell[3]] * scale),
         eps1: 1e5,
         eps2: 1e5,
         max_iter: 200,
         backend: Default::default(),
     };
-    let mut tried: Vec<Tried> = Vec::new();
-    let eval = |factor: f64, wo: f64, rho: f64, tried: &mut Vec<Tried>| -> Option<(u8, f64, f64)> {
-        if let Some(t) =
-            tried.iter().find(|t| t.b0_factor == factor && t.wo == wo && t.gamma_over_lambda == rho * scale && t.tau == tau_sel.get())
-        {
-            return Some(score(&t.check, settle_target));
-        }
-        let chk = check(fit, setup, &make(factor, wo, rho), step, duration, opts.os_max_pct)?;
-        tried.push(Tried { tau: tau_sel.get(), b0_factor: factor, wo, gamma_over_lambda: rho * scale, check: chk });
-        Some(score(&chk, settle_target))
+    let sizes = [taus.len(), factors.len(), wos.len(), rhos.len()];
+    rules.push(format!(
+        "search: the coarse grid (every third value of each axis and its last: {} candidates), then steepest descent over the neighbours (one step along one axis) in the full grid until no neighbour scores better; scores compared exactly, ties to the lower grid position: deterministic and independent of the order of simulation",
+        sizes.iter().map(|n| coarse(*n).len()).product::<usize>()
+    ));
+    let mut cache: BTreeMap<Cell, Option<(Key, Check, bool)>> = BTreeMap::new();
+    let mut eval = |cell: Cell| -> Option<Key> {
+        cache
+            .entry(cell)
+            .or_insert_with(|| evaluate(points, primary, &make(&cell, wos[cell[2]]), duration, settle_target, opts.os_max_pct))
+            .as_ref()
+            .map(|e| e.0)
     };
-    let mut best = (factors[0], wos[0], 10.0);
-    let mut best_score = (2u8, f64::INFINITY, f64::INFINITY);
-    let consider = |f: f64, w: f64, r: f64, best: &mut (f64, f64, f64), bs: &mut (u8, f64, f64), tried: &mut Vec<Tried>| {
-        if let Some(s) = eval(f, w, r, tried) {
-            if better(&s, bs) {
-                *bs = s;
-                *best = (f, w, r);
+    let unset: Key = (3, f64::INFINITY, f64::INFINITY);
+    let better = |a: &(Key, Cell), b: &(Key, Cell)| key_cmp(&a.0, &b.0).then(a.1.cmp(&b.1)).is_lt();
+    let mut best: (Key, Cell) = (unset, [0; 4]);
+    for &a in &coarse(sizes[0]) {
+        for &b in &coarse(sizes[1]) {
+            for &w in &coarse(sizes[2]) {
+                for &r in &coarse(sizes[3]) {
+                    let cell = [a, b, w, r];
+                    let k = eval(cell).unwrap_or(unset);
+                    if better(&(k, cell), &best) {
+                        best = (k, cell);
+                    }
+                }
             }
         }
-    };
-    // Coordinate search: rho, b0 factor, wo, rho again.
-    for &r in &rhos {
-        consider(best.0, best.1, r, &mut best, &mut best_score, &mut tried);
     }
-    for &f in factors {
-        consider(f, best.1, best.2, &mut best, &mut best_score, &mut tried);
-    }
-    for &w in &wos {
-        consider(best.0, w, best.2, &mut best, &mut best_score, &mut tried);
-    }
-    if taus.len() > 1 {
-        let mut best_tau = tau_sel.get();
-        for &t in &taus[1..] {
-            tau_sel.set(t);
-            let before = best_score;
-            for &f in factors {
-                consider(f, best.1, best.2, &mut best, &mut best_score, &mut tried);
-            }
-            if better(&best_score, &before) {
-                best_tau = t;
+    for _ in 0..64 {
+        let mut next = best;
+        for axis in 0..4 {
+            for up in [false, true] {
+                let mut cell = best.1;
+                if up && cell[axis] + 1 < sizes[axis] {
+                    cell[axis] += 1;
+                } else if !up && cell[axis] > 0 {
+                    cell[axis] -= 1;
+                } else {
+                    continue;
+                }
+                let k = eval(cell).unwrap_or(unset);
+                if better(&(k, cell), &next) {
+                    next = (k, cell);
+                }
             }
         }
-        tau_sel.set(best_tau);
+        if next.1 == best.1 {
+            break;
+        }
+        best = next;
     }
-    for &r in &rhos {
-        consider(best.0, best.1, r, &mut best, &mut best_score, &mut tried);
-    }
-    let (bf, mut bw, br) = best;
+    let best_cell = best.1;
+    let mut bw = wos[best_cell[2]];
     // Measurement noise: lower wo until the input jitter at rest is within 2 % of the input
     // range (10 % of the test amplitude without magnitude limits), as long as the candidate
     // stays admissible.
@@ -371,16 +495,16 @@ pub fn tune(fit: &Fit, setup: &LoopSetup, opts: &TuneOptions) -> Tuning {
     let mut jitter_limit_v = None;
     if fit.noise_std > 0.0 {
         jitter_limit_v = Some(jitter_limit);
-        let mut j = input_jitter(fit, setup, &make(bf, bw, br), fit.noise_std);
+        let mut j = input_jitter(fit, &setup, &make(&best_cell, bw), fit.noise_std);
         let mut tries = 0;
         while j.is_some_and(|v| v > jitter_limit) && tries < 6 && bw / 1.5 >= wo_floor.min(fs / 40.0) {
             let w2 = bw / 1.5;
-            let ok = check(fit, setup, &make(bf, w2, br), step, duration, opts.os_max_pct).is_some_and(|c| c.admissible);
-            if !ok && best_score.0 == 0 {
+            let ok = evaluate(points, primary, &make(&best_cell, w2), duration, settle_target, opts.os_max_pct).is_some_and(|e| e.2);
+            if !ok && best.0 .0 == 0 {
                 break;
             }
             bw = w2;
-            j = input_jitter(fit, setup, &make(bf, bw, br), fit.noise_std);
+            j = input_jitter(fit, &setup, &make(&best_cell, bw), fit.noise_std);
             tries += 1;
         }
         rules.push(format!(
@@ -390,8 +514,8 @@ pub fn tune(fit: &Fit, setup: &LoopSetup, opts: &TuneOptions) -> Tuning {
         ));
         input_jitter_v = j;
     }
-    let cfg = make(bf, bw, br);
-    let predicted = check(fit, setup, &cfg, step, duration, opts.os_max_pct).unwrap_or(Check {
+    let cfg = make(&best_cell, bw);
+    let failed = Check {
         t98: None,
         os_pct: f64::NAN,
         tv: f64::NAN,
@@ -402,10 +526,38 @@ pub fn tune(fit: &Fit, setup: &LoopSetup, opts: &TuneOptions) -> Tuning {
         offset_pct: f64::NAN,
         robust: false,
         admissible: false,
-    });
+    };
+    let point_checks: Vec<PointCheck> = points
+        .iter()
+        .map(|q| PointCheck {
+            u_ss: q.setup.u_ss,
+            y0: q.setup.y0,
+            step: q.step,
+            fit_b0: q.fit.modified.b0,
+            fit_tau: q.fit.modified.tau,
+            model_lag: q.fit.model.model.lag(),
+            check: check(q.fit, &q.setup, &cfg, q.step, duration, opts.os_max_pct),
+        })
+        .collect();
+    let mut predicted = point_checks[primary].check.unwrap_or(failed);
+    // Admissible means admissible at every point.
+    predicted.admissible = point_checks.iter().all(|q| q.check.is_some_and(|c| c.admissible));
+    let tried = cache
+        .into_iter()
+        .filter_map(|(cell, e)| {
+            e.map(|(_, chk, all)| Tried {
+                tau: taus[cell[0]],
+                b0_factor: factors[cell[1]],
+                wo: wos[cell[2]],
+                gamma_over_lambda: rhos[cell[3]] * scale,
+                check: chk,
+                all_points: all,
+            })
+        })
+        .collect();
     Tuning {
         madrpc: cfg,
-        b0_factor: bf,
+        b0_factor: factors[best_cell[1]],
         settle_target,
         settle_source,
         step,
@@ -414,5 +566,7 @@ pub fn tune(fit: &Fit, setup: &LoopSetup, opts: &TuneOptions) -> Tuning {
         jitter_limit: jitter_limit_v,
         rules,
         tried,
+        primary_point: primary,
+        points: point_checks,
     }
 }

@@ -135,6 +135,7 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
         baseline_samples: 20,
         max_samples,
         prbs_hold: 5,
+        span: None,
     };
 
     // 1. The experiment (or the recorded one).
