@@ -347,29 +347,25 @@ impl Experiment {
             let g = (y_now - y_ref) * (self.level - self.level_from);
             self.gain_sign = if g < 0.0 { -1.0 } else { 1.0 };
         }
-        let step = self.cfg.du.abs();
-        let passed = |me: &Self| match me.cfg.span {
-            Some((lo, hi)) => {
-                if me.gain_sign * me.dir > 0.0 {
-                    y_now >= hi
-                } else {
-                    y_now <= lo
-                }
-            }
-            None => true,
-        };
-        let mut next = self.clamp_u(self.level + self.dir * step);
-        if passed(self) || next == self.level {
+        let y_ref = if self.stage_ref.is_finite() { self.stage_ref } else { self.recent_mean_of(0, self.test_start) };
+        // The secant gain of the stage just closed (output per input).
+        let moved = self.level - self.level_from;
+        let gain = if moved != 0.0 { (y_now - y_ref) / moved } else { 0.0 };
+        let (next, reverse) = self.next_level(y_now, gain);
+        let next = if reverse {
             if self.reversed {
                 return self.finish(TestEnd::Settled { k });
             }
             self.reversed = true;
             self.dir = -self.dir;
-            next = self.clamp_u(self.level + self.dir * step);
-            if next == self.level {
+            let (n, again) = self.next_level(y_now, gain);
+            if again || n == self.level {
                 return self.finish(TestEnd::Settled { k });
             }
-        }
+            n
+        } else {
+            next
+        };
         if self.stages.len() >= MAX_STAGES {
             return self.finish(TestEnd::Settled { k });
         }
@@ -379,6 +375,31 @@ impl Experiment {
         self.stage_ref = y_now;
         self.level_steady = 0;
         self.slope_steady = 0;
+    }
+
+    /// The next level of the staircase from the output `y_now` where the last stage settled and
+    /// its secant gain `gain` (docs/method.md §10.1), and whether the current direction is
+    /// done instead: it is when the output is already within 2 % of the span of its far end
+    /// (or past it), or the input at its magnitude limit. A full step `|du|` whose predicted
+    /// end (`y_now + gain x step`) would pass the far end is shortened to end there (at least
+    /// 10 % of `|du|`): the test does not drive a non-linear plant far beyond the range it
+    /// will be controlled in. Without a span every direction is one stage.
+    fn next_level(&self, y_now: f64, gain: f64) -> (f64, bool) {
+        let full = self.cfg.du.abs();
+        let Some((lo, hi)) = self.cfg.span else { return (self.level, true) };
+        let towards_hi = self.gain_sign * self.dir > 0.0;
+        let far = if towards_hi { hi } else { lo };
+        let room = if towards_hi { far - y_now } else { y_now - far };
+        if room <= 0.02 * (hi - lo) {
+            return (self.level, true);
+        }
+        let mut step = full;
+        let predicted = (gain * step).abs();
+        if gain != 0.0 && predicted > room {
+            step = (room / gain.abs()).max(0.1 * full);
+        }
+        let next = self.clamp_u(self.level + self.dir * step);
+        (next, next == self.level)
     }
 
     /// Mean of the finite outputs of samples `a..b`.
@@ -392,8 +413,14 @@ impl Experiment {
         }
     }
 
+    /// The output guard: the loop's (or `--y-guard`'s) bounds; for a staircase also the span
+    /// widened by a quarter of its width on each side.
     fn guard_violated(&self, y: f64) -> bool {
-        self.cfg.y_max.is_some_and(|m| y > m) || self.cfg.y_min.is_some_and(|m| y < m)
+        let span_out = match (self.cfg.signal, self.cfg.span) {
+            (Signal::Staircase, Some((lo, hi))) => y > hi + 0.25 * (hi - lo) || y < lo - 0.25 * (hi - lo),
+            _ => false,
+        };
+        span_out || self.cfg.y_max.is_some_and(|m| y > m) || self.cfg.y_min.is_some_and(|m| y < m)
     }
 }
 

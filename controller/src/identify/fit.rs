@@ -368,3 +368,49 @@ pub fn fit(rec: &Record) -> Result<Fit, IdentifyError> {
         noise_source,
     })
 }
+
+/// One stage of a staircase fitted on its own (docs/method.md §10.2): an operating point.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StageFit {
+    /// The stage (its samples, the levels it moved between).
+    pub stage: super::experiment::Stage,
+    /// Where its response ended: the mean of its last 5 finite outputs (output units).
+    pub y_end: f64,
+    /// The fit of the stage as a step test from the level it started at: `y0` is the output
+    /// at rest there (the end of the previous stage), `u_ss` the previous level.
+    pub fit: Fit,
+}
+
+impl StageFit {
+    /// The stage's output change `y_end - y0` (signed): the check step at this point.
+    pub fn step(&self) -> f64 {
+        self.y_end - self.fit.y0
+    }
+}
+
+/// Fit every stage of a staircase as a step test of its own: the stage's samples, preceded by
+/// up to 20 samples at the level it started from (the end of the previous stage, or the
+/// baseline), in deviations from that level. A stage whose record cannot be fitted is an error
+/// in its place.
+pub fn fit_stages(rec: &Record, stages: &[super::experiment::Stage]) -> Vec<Result<StageFit, IdentifyError>> {
+    stages
+        .iter()
+        .map(|st| {
+            let (start, end) = (st.start.min(rec.u.len()), st.end.min(rec.u.len()));
+            if end <= start {
+                return Err(IdentifyError::Record(format!("stage from sample {} to {}: empty", st.start, st.end)));
+            }
+            let mut a = start.saturating_sub(20);
+            // Only samples held at the starting level count as rest.
+            if let Some(j) = (a..start).rev().find(|&j| (rec.u[j] - st.u_from).abs() > 1e-12) {
+                a = j + 1;
+            }
+            let sub = Record { ts: rec.ts, u_ss: st.u_from, u: rec.u[a..end].to_vec(), y: rec.y[a..end].to_vec() };
+            let f = fit(&sub)?;
+            let tail = &rec.y[end.saturating_sub(5).max(start)..end];
+            let (s, c) = tail.iter().filter(|v| v.is_finite()).fold((0.0, 0usize), |(s, c), v| (s + v, c + 1));
+            let y_end = if c > 0 { s / c as f64 } else { f.y0 + f.dy_max };
+            Ok(StageFit { stage: *st, y_end, fit: f })
+        })
+        .collect()
+}

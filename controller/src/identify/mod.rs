@@ -12,10 +12,10 @@ pub mod fit;
 pub mod model;
 pub mod tune;
 
-pub use experiment::{Experiment, ExperimentConfig, Signal, TestEnd};
-pub use fit::{fit, Fit};
+pub use experiment::{Experiment, ExperimentConfig, Signal, Stage, TestEnd};
+pub use fit::{fit, fit_stages, Fit, StageFit};
 pub use model::{FittedModel, ModelKind, ModelPlant};
-pub use tune::{tune, Check, TuneOptions, Tuning};
+pub use tune::{tune, tune_points, Check, OperatingPoint, TuneOptions, Tuning};
 
 /// Errors of the identification.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

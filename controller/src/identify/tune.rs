@@ -268,10 +268,10 @@ pub fn input_jitter(fit: &Fit, setup: &LoopSetup, cfg: &MadrpcConfig, std: f64) 
     Some((tail.iter().map(|r| (r.step.u - setup.u_ss).powi(2)).sum::<f64>() / tail.len() as f64).sqrt())
 }
 
-/// The ordering of candidates: admissible first; then `max(t98, target)` (meeting the target
-/// is enough), then the input's total variation (the calmest of those meeting it); an
-/// inadmissible candidate ranks by how badly it fails.
-fn score(c: &Check, target: f64) -> Key {
+/// The ordering of candidates at one point: admissible first; then `max(t98, target)` (meeting
+/// the target is enough), then the input's total variation (the calmest of those meeting it);
+/// an inadmissible candidate ranks by how badly it fails.
+fn score(c: &Check, target: f64) -> (u8, f64, f64) {
     if c.admissible {
         (0, c.t98.unwrap_or(f64::INFINITY).max(target), c.tv)
     } else {
@@ -279,13 +279,14 @@ fn score(c: &Check, target: f64) -> Key {
     }
 }
 
-/// The score of a candidate (lower is better); compared exactly (`f64::total_cmp`), so the
-/// order of candidates is total and the search's result does not depend on the order in which
-/// candidates are simulated.
-type Key = (u8, f64, f64);
+/// The score of a candidate over the operating points (lower is better): admissible at every
+/// point first, then the fewest points where it is not, then the worst point's [`score`].
+/// Compared exactly (`f64::total_cmp`), so the order of candidates is total and the search's
+/// result does not depend on the order in which candidates are simulated.
+type Key = (u8, usize, f64, f64);
 
 fn key_cmp(a: &Key, b: &Key) -> std::cmp::Ordering {
-    a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.total_cmp(&b.2))
+    a.0.cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.total_cmp(&b.2)).then(a.3.total_cmp(&b.3))
 }
 
 /// A position in the candidate grid: indices into the `tau`, `b0`-factor, `wo` and `rho` axes
@@ -294,17 +295,16 @@ type Cell = [usize; 4];
 
 /// Indices `0, 3, 6, …` and the last one: the coarse grid of one axis (docs/method.md §10.3).
 fn coarse(n: usize) -> Vec<usize> {
-    let mut v: Vec<usize> = (0..n).step_by(3).collect();
+    let mut v: Vec<usize> = (0..n).step_by(2).collect();
     if n > 0 && v.last() != Some(&(n - 1)) {
         v.push(n - 1);
     }
     v
 }
 
-/// Simulate one candidate at every operating point (docs/method.md §10.3): at the primary one
-/// first; only if it is admissible there, at the others in turn, stopping at the first failure.
-/// Returns the worst score over the points simulated, the primary check, and whether every
-/// point was admissible.
+/// Simulate one candidate at the operating points (docs/method.md §10.3): at the primary one
+/// first; only if it is admissible there, at every other one. Returns its [`Key`], the
+/// primary check, and whether every point was admissible.
 fn evaluate(
     points: &[OperatingPoint],
     primary: usize,
@@ -315,10 +315,12 @@ fn evaluate(
 ) -> Option<(Key, Check, bool)> {
     let p = &points[primary];
     let c0 = check(p.fit, &p.setup, cfg, p.step, duration, os_max)?;
-    let mut worst = score(&c0, target);
+    let s0 = score(&c0, target);
     if !c0.admissible {
-        return Some((worst, c0, false));
+        return Some(((1, points.len(), s0.1, s0.2), c0, false));
     }
+    let mut worst = s0;
+    let mut failed = 0;
     for (j, q) in points.iter().enumerate() {
         if j == primary {
             continue;
@@ -327,14 +329,14 @@ fn evaluate(
             Some(c) => score(&c, target),
             None => (2, f64::INFINITY, f64::INFINITY),
         };
-        if key_cmp(&s, &worst).is_gt() {
+        if s.0 != 0 {
+            failed += 1;
+        }
+        if s.0.cmp(&worst.0).then(s.1.total_cmp(&worst.1)).then(s.2.total_cmp(&worst.2)).is_gt() {
             worst = s;
         }
-        if worst.0 != 0 {
-            return Some((worst, c0, false));
-        }
     }
-    Some((worst, c0, true))
+    Some(((u8::from(failed > 0), failed, worst.1, worst.2), c0, failed == 0))
 }
 
 /// Choose the tuning from one fit (docs/method.md §10.3): [`tune_points`] at one operating
@@ -354,7 +356,17 @@ pub fn tune(fit: &Fit, setup: &LoopSetup, opts: &TuneOptions) -> Tuning {
 /// If `points` is empty.
 pub fn tune_points(points: &[OperatingPoint], opts: &TuneOptions) -> Tuning {
     assert!(!points.is_empty(), "tune_points needs at least one operating point");
-    let primary = (0..points.len()).fold(0, |b, j| if points[j].fit.modified.b0 > points[b].fit.modified.b0 { j } else { b });
+    // A stage shortened at the end of the range moves the input little, so its early window
+    // is too short to fit b0 from; such points are checked but do not give b0.
+    let full = points.iter().map(|q| q.fit.du_max).fold(0.0f64, f64::max);
+    let eligible = |j: usize| points[j].fit.du_max >= 0.5 * full;
+    let primary = (0..points.len())
+        .filter(|&j| eligible(j))
+        .fold(None, |b: Option<usize>, j| match b {
+            Some(b) if points[j].fit.modified.b0 <= points[b].fit.modified.b0 => Some(b),
+            _ => Some(j),
+        })
+        .unwrap_or(0);
     let fit = points[primary].fit;
     let setup = points[primary].setup;
     let step = points[primary].step;
@@ -362,7 +374,7 @@ pub fn tune_points(points: &[OperatingPoint], opts: &TuneOptions) -> Tuning {
     let mut rules = Vec::new();
     if points.len() > 1 {
         rules.push(format!(
-            "{} operating points: b0 and tau from point {primary} (the largest early-response b0, {:.4e}: errors of b0 on the high side are the safe ones, docs/method.md §9.9), settling target from the slowest point, every candidate simulated at every point",
+            "{} operating points: b0 and tau from point {primary} (the largest early-response b0 among the points whose input moved at least half the largest stage, {:.4e}: errors of b0 on the high side are the safe ones, docs/method.md §9.9), settling target from the slowest point, every candidate simulated at every point",
             points.len(),
             fit.modified.b0
         ));
@@ -378,7 +390,9 @@ pub fn tune_points(points: &[OperatingPoint], opts: &TuneOptions) -> Tuning {
             "settling target = 2 x (lag + dead time) of the fitted model (the slowest operating point) = 2 x {slowest:.4} = {settle_target:.4}, at least 10 Ts"
         ));
     }
-    let duration = (4.0 * settle_target).max(60.0 * ts);
+    // Several operating points: a longer window (6 x the target), since the slowest point
+    // decides and must also end offset-free within it.
+    let duration = (if points.len() > 1 { 6.0 } else { 4.0 } * settle_target).max(60.0 * ts);
     let p = ((1.2 * settle_target / ts).ceil() as usize).clamp(8, 250);
     let c = ((p as f64 / 5.0).round() as usize).clamp(3, 20).min(p);
     rules.push(format!("p = ceil(1.2 x settling target / Ts) = {p} (within [8, 250]); c = round(p/5) = {c} (within [3, 20])"));
@@ -442,7 +456,7 @@ pub fn tune_points(points: &[OperatingPoint], opts: &TuneOptions) -> Tuning {
             .as_ref()
             .map(|e| e.0)
     };
-    let unset: Key = (3, f64::INFINITY, f64::INFINITY);
+    let unset: Key = (3, usize::MAX, f64::INFINITY, f64::INFINITY);
     let better = |a: &(Key, Cell), b: &(Key, Cell)| key_cmp(&a.0, &b.0).then(a.1.cmp(&b.1)).is_lt();
     let mut best: (Key, Cell) = (unset, [0; 4]);
     for &a in &coarse(sizes[0]) {
@@ -569,4 +583,20 @@ pub fn tune_points(points: &[OperatingPoint], opts: &TuneOptions) -> Tuning {
         primary_point: primary,
         points: point_checks,
     }
+}
+
+/// The operating points of a staircase's stage fits (docs/method.md §10.3): each stage's rest
+/// level (`u_from`, its `y0`) and, as its check step, its own output change with its sign but
+/// at least half the largest stage's (a shortened last stage is checked on a step of the size
+/// of the others, not on a sliver whose final offset is lost in rounding).
+pub fn operating_points<'a>(stages: &'a [super::fit::StageFit], ts: f64, limits: shared_types::Limits) -> Vec<OperatingPoint<'a>> {
+    let largest = stages.iter().map(|s| s.step().abs()).fold(0.0f64, f64::max);
+    stages
+        .iter()
+        .map(|s| OperatingPoint {
+            fit: &s.fit,
+            setup: LoopSetup { ts, limits, u_ss: s.stage.u_from, y0: s.fit.y0 },
+            step: s.step().signum() * s.step().abs().max(0.5 * largest),
+        })
+        .collect()
 }
