@@ -377,3 +377,50 @@ fn cstr_staircase_covers_the_schedule_and_tunes_every_point() {
     let last = trace.rows.last().unwrap();
     assert!((last.y - last.r).abs() <= 0.005 * (hi - lo), "offset {} at the end", last.y - last.r);
 }
+
+/// `--signal doublet` and `--signal prbs` on a known linear plant, `2/(s (0.5 s + 1))` as a
+/// `transfer_function` (exactly the modified plant: `b0 = K/T = 4`, `tau = T = 0.5`): each
+/// keeps the input within its magnitude and rate limits at every sample, and fits `b0`, `tau`
+/// within 1 % of the plant's and of the step test's.
+#[test]
+fn doublet_and_prbs_respect_the_limits_and_fit_like_the_step() {
+    let text = r#"
+name = "tf-fopi"
+ts = 0.05
+duration = 20.0
+u_ss = 0.0
+[plant]
+model = "transfer_function"
+num = [2.0]
+den = [0.5, 1.0, 0.0]
+[limits]
+u_min = -1.0
+u_max = 1.0
+du_min = -0.1
+du_max = 0.1
+"#;
+    let lp = plant_process::scenarios::from_toml_str(text, "test").unwrap();
+    let sc = lp.scenario.clone();
+    let (b0, tau) = (2.0 / 0.5, 0.5);
+    let mut fits = Vec::new();
+    for signal in [Signal::Step, Signal::Doublet, Signal::Prbs] {
+        let mut plant = lp.build().unwrap();
+        let mut e = Experiment::new(ExperimentConfig { signal, ..*experiment(sc.ts, sc.u_ss, sc.limits, 0.5, 300).config() });
+        let rec = experiment::run_in_process(plant.as_mut(), &mut e, 2000);
+        assert!(e.finished(), "{signal:?} did not finish");
+        let mut prev = sc.u_ss;
+        for (k, u) in rec.u.iter().enumerate() {
+            assert!((-1.0..=1.0).contains(u), "{signal:?}: u {u} at sample {k}");
+            assert!((u - prev).abs() <= 0.1 + 1e-12, "{signal:?}: du {} at sample {k}", u - prev);
+            prev = *u;
+        }
+        assert!(rec.u.iter().any(|u| *u < sc.u_ss - 0.25) || signal == Signal::Step, "{signal:?} never went below u_ss");
+        let f = fit(&rec).unwrap();
+        assert!(f.integrating, "{signal:?}");
+        assert!((f.modified.b0 / b0 - 1.0).abs() < 0.01 && (f.modified.tau / tau - 1.0).abs() < 0.01, "{signal:?}: b0 {} tau {}", f.modified.b0, f.modified.tau);
+        fits.push(f);
+    }
+    for f in &fits[1..] {
+        assert!((f.modified.b0 / fits[0].modified.b0 - 1.0).abs() < 0.01 && (f.modified.tau / fits[0].modified.tau - 1.0).abs() < 0.01);
+    }
+}
