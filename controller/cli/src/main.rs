@@ -90,7 +90,8 @@ struct IdentifyArgs {
     /// Wake-up strategy: `spin` or `event`.
     #[arg(long, default_value = "event")]
     wait: shared_types::WaitStrategy,
-    /// Test signal: `step`, `doublet` or `prbs`.
+    /// Test signal: `step`, `doublet`, `prbs` or `staircase` (across the setpoint range; a
+    /// plant whose gain or dynamics change with the operating point).
     #[arg(long, default_value = "step")]
     signal: madrpc::identify::Signal,
     /// Test amplitude (input units; default 10 % of the input range).

@@ -186,3 +186,62 @@ fn two_tank_python_plant_is_identified_and_tuned() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Real-time identification (the plant paced by `--ts-wall`): the DC motor's `b0`, `tau` within
+/// 2 % of `K/T`, `T`, the input within its limits at every sample of the recorded experiment,
+/// and progress lines on stderr.
+#[test]
+fn dc_motor_identified_in_real_time() {
+    let _s = serial();
+    let (dir, lp) = tmp("rt");
+    let mut c = Command::new(env!("CARGO_BIN_EXE_madrpc"))
+        .args(["identify", "--scenario", "dcmotor", "--loop", &lp, "--mode", "realtime", "--ts-wall", "5ms", "--no-verify", "--out"])
+        .arg(&dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (code, out, err) = wait_exit(&mut c, Duration::from_secs(120));
+    assert_eq!(code, 0, "madrpc identify: {out}\n{err}");
+    assert!(err.contains("identify: t = ") && err.contains("done"), "progress lines: {err}");
+    let j: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("identification.json")).unwrap()).unwrap();
+    let b0 = j["fit"]["modified"]["b0"].as_f64().unwrap();
+    let tau = j["fit"]["modified"]["tau"].as_f64().unwrap();
+    assert!((b0 / (2.5 / 0.9) - 1.0).abs() < 0.02 && (tau / 0.9 - 1.0).abs() < 0.02, "b0 {b0} tau {tau}");
+    let trace = std::fs::read_to_string(dir.join("experiment/trace.csv")).unwrap();
+    let mut prev = 0.0;
+    for line in trace.lines().skip(1) {
+        let u: f64 = line.split(',').nth(3).unwrap().parse().unwrap();
+        assert!(u.abs() <= 24.0 && (u - prev).abs() <= 5.0 + 1e-9, "u {u} after {prev}");
+        prev = u;
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `--signal staircase` on the CSTR: the stages cover the loop file's setpoint range within the
+/// input limits, every settled stage is fitted and is an operating point of the tuning, and the
+/// check run over the full schedule keeps the limits exactly and reports which setpoint
+/// segments do not end settled (today the steps near the plant's Hopf point, docs/method.md
+/// §10.5).
+#[test]
+fn cstr_staircase_over_the_protocol() {
+    let _s = serial();
+    let (dir, lp) = tmp("stair");
+    let (_, j) = identify(&["--scenario", "cstr", "--signal", "staircase", "--loop", &lp], &dir);
+    let stages = j["experiment"]["stages"].as_array().unwrap();
+    assert!(stages.len() >= 4, "{} stages", stages.len());
+    let ends: Vec<f64> = stages.iter().map(|s| s["y_end"].as_f64().unwrap()).collect();
+    let (lo, hi) = (0.05, 0.135);
+    let near = 0.02 * (hi - lo) + 1e-12;
+    assert!(ends.iter().any(|y| *y >= hi - near) && ends.iter().any(|y| *y <= lo + near), "stage ends {ends:?}");
+    for s in stages {
+        let u = s["stage"]["u_to"].as_f64().unwrap();
+        assert!((80.0..=115.0).contains(&u));
+    }
+    assert_eq!(j["tuning"]["points"].as_array().unwrap().len(), stages.len());
+    let v = &j["verification"];
+    assert_eq!(v["audit"]["u_violation_max"].as_f64(), Some(0.0));
+    assert!(v["audit"]["du_violation_max"].as_f64().unwrap() <= 1e-9);
+    assert!(j["verification_unsettled_segments"].is_array());
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -276,22 +276,8 @@ fn setpoint_span(sc: &Scenario, y0: f64) -> (f64, f64) {
     sc.setpoints.iter().fold((y0, y0), |(lo, hi), s| (lo.min(s.r), hi.max(s.r)))
 }
 
-/// A sustained oscillation (or drift), measured: over the last quarter of a setpoint segment
-/// (events included), the output leaves the band of 2 % of the segment's step around the
-/// setpoint. `None` when every segment ends inside its band, else the first offending
-/// segment's start time.
 fn oscillating_segment(sc: &Scenario, trace: &crate::trace::Trace) -> Option<f64> {
-    let mut r_prev = trace.rows.first().map(|r| r.r).unwrap_or(0.0);
-    for (i, s) in sc.setpoints.iter().enumerate() {
-        let t_end = sc.setpoints.get(i + 1).map_or(sc.duration, |n| n.t);
-        let band = 0.02 * (s.r - r_prev).abs().max(1e-12);
-        r_prev = s.r;
-        let t_from = t_end - 0.25 * (t_end - s.t);
-        if trace.rows.iter().filter(|r| r.t >= t_from && r.t < t_end).any(|r| (r.y - s.r).abs() > band) {
-            return Some(s.t);
-        }
-    }
-    None
+    tune::segments_not_settled_at_end(sc, trace).first().copied()
 }
 
 /// The CSTR over its full schedule (docs/method.md §10.5): a staircase across the setpoint
@@ -417,7 +403,12 @@ du_max = 0.1
         assert!(rec.u.iter().any(|u| *u < sc.u_ss - 0.25) || signal == Signal::Step, "{signal:?} never went below u_ss");
         let f = fit(&rec).unwrap();
         assert!(f.integrating, "{signal:?}");
-        assert!((f.modified.b0 / b0 - 1.0).abs() < 0.01 && (f.modified.tau / tau - 1.0).abs() < 0.01, "{signal:?}: b0 {} tau {}", f.modified.b0, f.modified.tau);
+        assert!(
+            (f.modified.b0 / b0 - 1.0).abs() < 0.01 && (f.modified.tau / tau - 1.0).abs() < 0.01,
+            "{signal:?}: b0 {} tau {}",
+            f.modified.b0,
+            f.modified.tau
+        );
         fits.push(f);
     }
     for f in &fits[1..] {

@@ -295,7 +295,7 @@ type Cell = [usize; 4];
 
 /// Indices `0, 3, 6, …` and the last one: the coarse grid of one axis (docs/method.md §10.3).
 fn coarse(n: usize) -> Vec<usize> {
-    let mut v: Vec<usize> = (0..n).step_by(2).collect();
+    let mut v: Vec<usize> = (0..n).step_by(3).collect();
     if n > 0 && v.last() != Some(&(n - 1)) {
         v.push(n - 1);
     }
@@ -599,4 +599,23 @@ pub fn operating_points<'a>(stages: &'a [super::fit::StageFit], ts: f64, limits:
             step: s.step().signum() * s.step().abs().max(0.5 * largest),
         })
         .collect()
+}
+
+/// No sustained oscillation or drift, measured (docs/method.md §10.4): the start times of the
+/// setpoint segments of `scenario` (from one setpoint change to the next, input disturbances
+/// and parameter events included) during whose last quarter the output leaves the band of
+/// 2 % of the segment's step around its setpoint. Empty when every segment ends settled.
+pub fn segments_not_settled_at_end(scenario: &Scenario, trace: &crate::trace::Trace) -> Vec<f64> {
+    let mut out = Vec::new();
+    let mut r_prev = trace.rows.first().map(|r| r.r).unwrap_or(0.0);
+    for (i, s) in scenario.setpoints.iter().enumerate() {
+        let t_end = scenario.setpoints.get(i + 1).map_or(scenario.duration, |n| n.t);
+        let band = 0.02 * (s.r - r_prev).abs().max(1e-12);
+        r_prev = s.r;
+        let t_from = t_end - 0.25 * (t_end - s.t);
+        if trace.rows.iter().filter(|r| r.t >= t_from && r.t < t_end).any(|r| (r.y - s.r).abs() > band) {
+            out.push(s.t);
+        }
+    }
+    out
 }

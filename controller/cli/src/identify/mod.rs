@@ -3,12 +3,13 @@
 //! `DIR/identification.json`, `DIR/identification.png`, `DIR/tuned.toml` (docs/method.md §10).
 
 pub mod figure;
+pub mod progress;
 pub mod tuned_file;
 
 use crate::runtime::{self, CustomController, RunOptions};
 use madrpc::config::LoopSetup;
 use madrpc::control::{Controller, StepInput};
-use madrpc::identify::{self, Experiment, ExperimentConfig, Fit, Record, Signal, TestEnd, TuneOptions, Tuning};
+use madrpc::identify::{self, Experiment, ExperimentConfig, Fit, Record, Signal, Stage, StageFit, TestEnd, TuneOptions, Tuning};
 use madrpc::metrics::{Metrics, Segment};
 use madrpc::ControllerKind;
 use serde_json::json;
@@ -51,6 +52,11 @@ pub struct IdentifySummary {
     pub predicted: Metrics,
     pub measured: Option<Metrics>,
     pub test_end: Option<TestEnd>,
+    /// The staircase's stages, each fitted (empty for the other signals).
+    pub stages: Vec<StageFit>,
+    /// Start times of the setpoint segments of the check run that did not end settled
+    /// (`madrpc::identify::tune::segments_not_settled_at_end`; `None` without a check run).
+    pub unsettled_segments: Option<Vec<f64>>,
 }
 
 type DynError = Box<dyn std::error::Error>;
@@ -75,9 +81,9 @@ fn experiment_file(text: &str, samples: usize, ts: f64) -> Result<String, DynErr
     Ok(toml::to_string(&t)?)
 }
 
-/// Replay the record through a fresh experiment to learn how the test ended (the experiment
-/// itself ran inside the loop; it is deterministic given its inputs).
-fn replay_end(cfg: ExperimentConfig, rec: &Record) -> Option<TestEnd> {
+/// Replay the record through a fresh experiment to learn how the test ended and its stages
+/// (the experiment itself ran inside the loop; it is deterministic given its inputs).
+fn replay(cfg: ExperimentConfig, rec: &Record) -> (Option<TestEnd>, Vec<Stage>) {
     let mut e = Experiment::new(cfg);
     let mut u_prev = cfg.u_ss;
     for (k, y) in rec.y.iter().enumerate() {
@@ -89,7 +95,7 @@ fn replay_end(cfg: ExperimentConfig, rec: &Record) -> Option<TestEnd> {
         });
         u_prev = rec.u[k];
     }
-    e.end()
+    (e.end(), e.stages().to_vec())
 }
 
 fn servo(m: &Metrics) -> Vec<(f64, Option<f64>, f64)> {
@@ -124,6 +130,12 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
     let max_samples = (max_duration / ts).round().max(10.0) as usize;
     let y_min = opts.y_guard.0.or(limits.y_min);
     let y_max = opts.y_guard.1.or(limits.y_max);
+    // A staircase covers the loop file's setpoint range (docs/method.md §10.1).
+    let span = scenario.setpoints.iter().map(|s| s.r).fold(None, |a: Option<(f64, f64)>, r| match a {
+        Some((lo, hi)) => Some((lo.min(r), hi.max(r))),
+        None => Some((r, r)),
+    });
+    let span = span.filter(|(lo, hi)| hi > lo);
     let exp_cfg = ExperimentConfig {
         ts,
         u_ss: scenario.u_ss,
@@ -135,18 +147,23 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
         baseline_samples: 20,
         max_samples,
         prbs_hold: 5,
-        span: None,
+        span: if opts.signal == Signal::Staircase { span } else { None },
     };
 
     // 1. The experiment (or the recorded one).
-    let (record, test_end) = match &opts.from_csv {
+    let (record, test_end, stages) = match &opts.from_csv {
         Some((path, csv_ts)) => {
             let t = std::fs::read_to_string(path).map_err(|e| format!("--from-csv {}: {e}", path.display()))?;
-            (Record::from_csv(&t, *csv_ts, Some(scenario.u_ss))?, None)
+            (Record::from_csv(&t, *csv_ts, Some(scenario.u_ss))?, None, Vec::new())
         }
         None => {
             let rate = limits.du_max.unwrap_or(f64::INFINITY).min(-limits.du_min.unwrap_or(f64::NEG_INFINITY));
-            let ramp = if rate.is_finite() && rate > 0.0 { (2.0 * du.abs() / rate).ceil() as usize } else { 1 };
+            // The return ramp: from u_ss + du (a staircase: from anywhere in the input range).
+            let swing = match (opts.signal, limits.u_min, limits.u_max) {
+                (Signal::Staircase, Some(lo), Some(hi)) => (hi - lo).max(2.0 * du.abs()),
+                _ => 2.0 * du.abs(),
+            };
+            let ramp = if rate.is_finite() && rate > 0.0 { (swing / rate).ceil() as usize } else { 1 };
             let samples = exp_cfg.baseline_samples + max_samples * if opts.signal == Signal::Doublet { 2 } else { 1 } + 2 * ramp + 16;
             let file = opts.out.join("experiment.toml");
             std::fs::write(&file, experiment_file(&text, samples, ts)?)?;
@@ -156,6 +173,7 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
                     Signal::Step => "step",
                     Signal::Doublet => "doublet",
                     Signal::Prbs => "PRBS",
+                    Signal::Staircase => "staircase",
                 },
                 scenario.u_ss,
                 opts.loop_name,
@@ -164,12 +182,23 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
                 y_max.map_or("+inf".into(), |v| v.to_string()),
                 scenario.time_unit
             );
+            if let (Signal::Staircase, Some((lo, hi))) = (opts.signal, exp_cfg.span) {
+                eprintln!(
+                    "identify: staircase across the setpoint range [{lo}, {hi}] (the output guard widens it by a quarter on each side)"
+                );
+            }
             let run_opts = run_options(opts, &file, "experiment");
-            let mut build = |_: &shared_types::PlantHello| -> Box<dyn Controller> { Box::new(Experiment::new(exp_cfg)) };
+            let shared = std::sync::Arc::new(progress::Shared::default());
+            let mut build = |_: &shared_types::PlantHello| -> Box<dyn Controller> {
+                Box::new(progress::Reporting::new(Experiment::new(exp_cfg), shared.clone()))
+            };
+            let printer = progress::Printer::start(shared.clone(), ts, scenario.time_unit.clone());
             let s = runtime::run_with(
                 &run_opts,
                 Some(CustomController { name: "identify", build: &mut build, any_length: opts.external_plant }),
-            )?;
+            );
+            drop(printer);
+            let s = s?;
             if s.trace.rows.is_empty() {
                 return Err(format!("the experiment recorded no sample (end: {})", s.end).into());
             }
@@ -179,7 +208,7 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
                 u: s.trace.rows.iter().map(|r| r.step.u).collect(),
                 y: s.trace.rows.iter().map(|r| r.y).collect(),
             };
-            let end = replay_end(exp_cfg, &rec);
+            let (end, stages) = replay(exp_cfg, &rec);
             eprintln!(
                 "identify: test ended ({}) after {} samples: {}",
                 s.end,
@@ -192,12 +221,44 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
                     None => "before its end (the plant stopped)".into(),
                 }
             );
-            (rec, end)
+            (rec, end, stages)
         }
     };
 
-    // 2. The fit.
-    let fit = identify::fit(&record)?;
+    // 2. The fit (a staircase: every settled stage on its own; the first one is the fit at the
+    // loop's initial operating point).
+    let stage_fits: Vec<StageFit> = identify::fit_stages(&record, &stages)
+        .into_iter()
+        .zip(&stages)
+        .filter_map(|(f, st)| match f {
+            Ok(f) if st.settled => Some(f),
+            Ok(_) => {
+                eprintln!("identify: stage from sample {} did not settle: not used", st.start);
+                None
+            }
+            Err(e) => {
+                eprintln!("identify: stage from sample {}: {e}: not used", st.start);
+                None
+            }
+        })
+        .collect();
+    for (i, f) in stage_fits.iter().enumerate() {
+        eprintln!(
+            "identify: stage {i}: u {} -> {}, y {:.6} -> {:.6}: b0 = {:.6}, tau = {:.6}, model {} (lag {:.4})",
+            f.stage.u_from,
+            f.stage.u_to,
+            f.fit.y0,
+            f.y_end,
+            f.fit.modified.b0,
+            f.fit.modified.tau,
+            f.fit.model.model.name(),
+            f.fit.model.model.lag()
+        );
+    }
+    let fit = match stage_fits.first() {
+        Some(f) => f.fit.clone(),
+        None => identify::fit(&record)?,
+    };
     eprintln!(
         "identify: {} plant; modified plant b0 = {:.6}, tau = {:.6} (early-response fit, RMS {:.3e}); model {:?}, dead time {}, noise std {:.3e}",
         if fit.integrating { "integrating" } else { "self-regulating" },
@@ -212,7 +273,13 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
     // 3. The tuning, and its prediction on the loop file's own schedule.
     let setup = LoopSetup { ts, limits, u_ss: scenario.u_ss, y0: fit.y0 };
     let first_step = scenario.setpoints.iter().map(|s| s.r - fit.y0).find(|d| d.abs() > 0.0);
-    let tuning = identify::tune(&fit, &setup, &TuneOptions { settle: opts.settle, step: first_step, ..Default::default() });
+    let tune_opts = TuneOptions { settle: opts.settle, step: first_step, ..Default::default() };
+    eprintln!("identify: tuning ({} operating point(s))", stage_fits.len().max(1));
+    let tuning = if stage_fits.len() > 1 {
+        identify::tune_points(&identify::tune::operating_points(&stage_fits, ts, limits), &tune_opts)
+    } else {
+        identify::tune(&fit, &setup, &tune_opts)
+    };
     let t98 = tuning.predicted.t98.unwrap_or(tuning.settle_target);
     let note = format!(
         "Tuned by `madrpc identify` from {}: b0 = {:.4} x the early-response fit, target t98 {:.4} {};\npredicted on a step of {:.4} against the fitted {} model: t98 {}, overshoot {:.2} %.",
@@ -236,6 +303,7 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
 
     // 5. The check on the real plant.
     let mut measured = None;
+    let mut unsettled = None;
     if opts.verify && opts.from_csv.is_some() && scenario.is_external() {
         eprintln!(
             "identify: no closed-loop check: the loop's plant is external (run `madrpc run --external-plant --scenario {}`)",
@@ -245,8 +313,10 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
         if opts.external_plant {
             eprintln!("identify: closed-loop check with {}: start the plant again on loop `{}`", tuned_path.display(), opts.loop_name);
         }
+        eprintln!("identify: closed-loop check of {} on the plant", tuned_path.display());
         let run_opts = run_options(opts, &tuned_path, "verify");
         let s = runtime::run(&run_opts)?;
+        unsettled = Some(identify::tune::segments_not_settled_at_end(&tuned_sc, &s.trace));
         measured = Some(s.metrics);
     }
 
@@ -269,6 +339,7 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
             "config": exp_cfg,
             "end": test_end,
             "samples": record.y.len(),
+            "stages": stage_fits,
         },
         "fit": fit,
         "tuning": {
@@ -283,13 +354,25 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
             "rules": tuning.rules,
             "candidates_tried": tuning.tried.len(),
             "tried": tuning.tried,
+            "primary_point": tuning.primary_point,
+            "points": tuning.points,
         },
         "prediction": predicted,
         "verification": measured,
+        "verification_unsettled_segments": unsettled,
         "servo_predicted_vs_measured": compare,
     });
     std::fs::write(opts.out.join("identification.json"), serde_json::to_string_pretty(&j)? + "\n")?;
-    Ok(IdentifySummary { out: opts.out.clone(), fit, tuning, predicted, measured, test_end })
+    Ok(IdentifySummary {
+        out: opts.out.clone(),
+        fit,
+        tuning,
+        predicted,
+        measured,
+        test_end,
+        stages: stage_fits,
+        unsettled_segments: unsettled,
+    })
 }
 
 /// The terminal side: run and print the result.
@@ -328,6 +411,13 @@ pub fn main(opts: IdentifyOptions) -> Result<(), DynError> {
             mm.map_or("-".into(), |x| fmt_opt(x.1)),
             mm.map_or("-".into(), |x| format!("{:.2}", x.2))
         );
+    }
+    if let Some(u) = &s.unsettled_segments {
+        if u.is_empty() {
+            println!("check run: every setpoint segment ends settled (its last quarter within 2 % of its step)");
+        } else {
+            println!("warning: check run: the setpoint segments starting at {u:?} do not end settled (oscillation or drift in their last quarter)");
+        }
     }
     if let Some(m) = &s.measured {
         let a = &m.audit;
