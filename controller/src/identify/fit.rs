@@ -199,7 +199,11 @@ fn fit_family(
     let eval = |t1: f64, t2: f64| -> (f64, f64, usize, f64) {
         let mut best = (0.0, 0.0, 0usize, f64::INFINITY);
         if two {
-            let (phi, psi) = ModelKind::sopdt_bases(t1, t2, ts, &du[..=end]);
+            let (phi, psi) = match shape(1.0, 1.0) {
+                // (t1, t2) = (T, zeta T): see the search below.
+                ModelKind::Underdamped { .. } => ModelKind::underdamped_bases(t1, t2 / t1, ts, &du[..=end]),
+                _ => ModelKind::sopdt_bases(t1, t2, ts, &du[..=end]),
+            };
             for d in 0..=dmax {
                 let (a, b, sse) = gain_fit2(&phi, &psi, dy, valid, end, d);
                 if sse < best.3 {
@@ -251,6 +255,7 @@ fn fit_family(
         ModelKind::Modified { tau, .. } => ModelKind::Modified { b0: g, tau },
         ModelKind::Fopdt { t1, .. } => ModelKind::Fopdt { k: g, t1 },
         ModelKind::Sopdt { t1, t2, .. } => ModelKind::Sopdt { k: g, t1, t2, z },
+        ModelKind::Underdamped { t0, zeta, .. } => ModelKind::Underdamped { k: g, t0, zeta, z },
         ModelKind::Ipdt { t1, .. } => ModelKind::Ipdt { k: g, t1 },
     };
     (FittedModel { model, delay_samples: d }, sse)
@@ -289,10 +294,12 @@ pub fn fit(rec: &Record) -> Result<Fit, IdentifyError> {
     let t_range = (ts / 4.0, 20.0 * length);
 
     type Shape<'a> = &'a dyn Fn(f64, f64) -> ModelKind;
-    let families: [(&str, bool, Shape); 3] = [
+    let families: [(&str, bool, Shape); 4] = [
         ("fopdt", false, &|t1, _| ModelKind::Fopdt { k: 1.0, t1 }),
         ("sopdt", true, &|t1, t2| ModelKind::Sopdt { k: 1.0, t1, t2, z: 0.0 }),
         ("ipdt", false, &|t1, _| ModelKind::Ipdt { k: 1.0, t1 }),
+        // (t1, t2) = (T, zeta T), zeta = t2/t1 in (0.01, 1]: the ratio search of SOPDT.
+        ("underdamped", true, &|t1, t2| ModelKind::Underdamped { k: 1.0, t0: t1, zeta: t2 / t1, z: 0.0 }),
     ];
     let n_valid = valid.iter().filter(|v| **v).count().max(1) as f64;
     let mut cands: Vec<(FittedModel, f64)> =
@@ -302,6 +309,9 @@ pub fn fit(rec: &Record) -> Result<Fit, IdentifyError> {
     // self-regulating lag is far longer than the record (an integrator in disguise).
     let (fo, so, ip) = (cands[0].1, cands[1].1, cands[2].1);
     let sr_best = if so < 0.9 * fo { 1 } else { 0 };
+    // A plant with an oscillatory response: the underdamped family fits 10 % better than the
+    // real-pole ones.
+    let sr_best = if cands[3].1 < 0.9 * cands[sr_best].1 { 3 } else { sr_best };
     let sr_lag = cands[sr_best].0.model.lag();
     let integrating = ip <= 1.05 * cands[sr_best].1 || sr_lag > 5.0 * length;
     let chosen = if integrating { 2 } else { sr_best };

@@ -39,6 +39,18 @@ pub enum ModelKind {
         /// response, `0` none.
         z: f64,
     },
+    /// `K (1 + z s) e^{-L s} / (T^2 s^2 + 2 zeta T s + 1)` with `zeta < 1`: a lightly damped
+    /// plant (an oscillatory step response), which SOPDT with real poles cannot describe.
+    Underdamped {
+        /// Static gain `K` (output units per input unit).
+        k: f64,
+        /// `T = 1/omega_n` (time units).
+        t0: f64,
+        /// Damping ratio, in `(0, 1]`.
+        zeta: f64,
+        /// Time constant `z` of the zero (time units), as in SOPDT.
+        z: f64,
+    },
     /// `K e^{-L s} / (s (T s + 1))`: integrating, `b0 = K/T`, `tau = T`.
     Ipdt {
         /// Velocity gain `K`: the final slope of the step response per unit input (output
@@ -65,6 +77,7 @@ impl ModelKind {
             ModelKind::Modified { .. } => "modified",
             ModelKind::Fopdt { .. } => "fopdt",
             ModelKind::Sopdt { .. } => "sopdt",
+            ModelKind::Underdamped { .. } => "underdamped",
             ModelKind::Ipdt { .. } => "ipdt",
         }
     }
@@ -80,6 +93,7 @@ impl ModelKind {
             ModelKind::Modified { b0, tau } => (ModelKind::Modified { b0: 1.0, tau }, b0),
             ModelKind::Fopdt { k, t1 } => (ModelKind::Fopdt { k: 1.0, t1 }, k),
             ModelKind::Sopdt { k, t1, t2, z } => (ModelKind::Sopdt { k: 1.0, t1, t2, z }, k),
+            ModelKind::Underdamped { k, t0, zeta, z } => (ModelKind::Underdamped { k: 1.0, t0, zeta, z }, k),
             ModelKind::Ipdt { k, t1 } => (ModelKind::Ipdt { k: 1.0, t1 }, k),
         }
     }
@@ -96,6 +110,11 @@ impl ModelKind {
             ModelKind::Sopdt { k, t1, t2, .. } => {
                 (DMatrix::from_row_slice(2, 2, &[-1.0 / t2, 1.0 / t2, 0.0, -1.0 / t1]), DVector::from_vec(vec![0.0, k / t1]))
             }
+            // x = [yb, yb']: T^2 yb'' + 2 zeta T yb' + yb = k u.
+            ModelKind::Underdamped { k, t0, zeta, .. } => (
+                DMatrix::from_row_slice(2, 2, &[0.0, 1.0, -1.0 / (t0 * t0), -2.0 * zeta / t0]),
+                DVector::from_vec(vec![0.0, k / (t0 * t0)]),
+            ),
             // x = [y, x2]: x2' = (-x2 + k u)/t1, y' = x2.
             ModelKind::Ipdt { k, t1 } => (DMatrix::from_row_slice(2, 2, &[0.0, 1.0, 0.0, -1.0 / t1]), DVector::from_vec(vec![0.0, k / t1])),
         }
@@ -106,6 +125,7 @@ impl ModelKind {
     pub fn output_row(&self) -> [f64; 2] {
         match *self {
             ModelKind::Sopdt { t2, z, .. } => [1.0 - z / t2, z / t2],
+            ModelKind::Underdamped { z, .. } => [1.0, z],
             _ => [1.0, 0.0],
         }
     }
@@ -162,6 +182,23 @@ impl ModelKind {
         (y, yd)
     }
 
+    /// Underdamped without zero, unit gain: its response `yb` and derivative `yb'` at the
+    /// samples (`y = K (yb + z yb')`, linear in `K` and `K z`).
+    pub(crate) fn underdamped_bases(t0: f64, zeta: f64, ts: f64, du: &[f64]) -> (Vec<f64>, Vec<f64>) {
+        let (a, b) = ModelKind::Underdamped { k: 1.0, t0, zeta, z: 0.0 }.discretise(ts);
+        let mut x = DVector::zeros(2);
+        let mut tmp = DVector::zeros(2);
+        let (mut y, mut yd) = (Vec::with_capacity(du.len()), Vec::with_capacity(du.len()));
+        for &u in du {
+            y.push(x[0]);
+            yd.push(x[1]);
+            a.mul_to(&x, &mut tmp);
+            tmp.axpy(u, &b, 1.0);
+            std::mem::swap(&mut x, &mut tmp);
+        }
+        (y, yd)
+    }
+
     /// The same model with its gain and time constants scaled (the robustness checks of
     /// docs/method.md §10.3).
     pub fn scaled(&self, gain: f64, lag: f64) -> ModelKind {
@@ -169,6 +206,7 @@ impl ModelKind {
             ModelKind::Modified { b0, tau } => ModelKind::Modified { b0: b0 * gain / lag, tau: tau * lag },
             ModelKind::Fopdt { k, t1 } => ModelKind::Fopdt { k: k * gain, t1: t1 * lag },
             ModelKind::Sopdt { k, t1, t2, z } => ModelKind::Sopdt { k: k * gain, t1: t1 * lag, t2: t2 * lag, z: z * lag },
+            ModelKind::Underdamped { k, t0, zeta, z } => ModelKind::Underdamped { k: k * gain, t0: t0 * lag, zeta, z: z * lag },
             ModelKind::Ipdt { k, t1 } => ModelKind::Ipdt { k: k * gain, t1: t1 * lag },
         }
     }
@@ -189,6 +227,10 @@ impl ModelKind {
             ModelKind::Modified { tau, .. } => tau,
             ModelKind::Fopdt { t1, .. } => t1,
             ModelKind::Sopdt { t1, t2, z, .. } => t1 + t2 + (-z).max(0.0),
+            // The sum of the time constants of a second-order lag, 2 zeta T (= 2T at zeta = 1, as
+            // SOPDT with T1 = T2 = T), but at least T/(2 zeta) (equal at zeta = 0.5): a lightly
+            // damped plant rings for long, its envelope's time constant is T/zeta.
+            ModelKind::Underdamped { t0, zeta, z, .. } => (2.0 * zeta * t0).max(t0 / (2.0 * zeta)) + (-z).max(0.0),
             ModelKind::Ipdt { t1, .. } => t1,
         }
     }
@@ -355,6 +397,24 @@ mod tests {
             let base = k * (1.0 - (t1 * (-t / t1).exp() - t2 * (-t / t2).exp()) / (t1 - t2));
             let slope = k * ((-t / t1).exp() - (-t / t2).exp()) / (t1 - t2);
             assert!((v - (base + z * slope)).abs() < 1e-10, "{i}");
+        }
+    }
+
+    /// The underdamped model's step response against the closed form
+    /// `K (1 - e^{-zeta t/T} (cos wd t + zeta/sqrt(1 - zeta^2) sin wd t))`, `wd = sqrt(1 - zeta^2)/T`,
+    /// plus `z` times its derivative `K e^{-zeta t/T} sin(wd t) / (T sqrt(1 - zeta^2))`.
+    #[test]
+    fn underdamped_step_response_is_the_closed_form() {
+        let (k, t0, zeta, z, ts) = (0.8, 0.4, 0.1, 0.3, 0.05);
+        let y = ModelKind::Underdamped { k, t0, zeta, z }.response(ts, &[1.0; 200]);
+        let q = (1.0 - zeta * zeta).sqrt();
+        let wd = q / t0;
+        for (i, v) in y.iter().enumerate() {
+            let t = i as f64 * ts;
+            let env = (-zeta * t / t0).exp();
+            let base = k * (1.0 - env * ((wd * t).cos() + zeta / q * (wd * t).sin()));
+            let slope = k * env * (wd * t).sin() / (t0 * q);
+            assert!((v - (base + z * slope)).abs() < 1e-10, "{i}: {v} vs {}", base + z * slope);
         }
     }
 
