@@ -220,9 +220,8 @@ fn dc_motor_identified_in_real_time() {
 
 /// `--signal staircase` on the CSTR: the stages cover the loop file's setpoint range within the
 /// input limits, every settled stage is fitted and is an operating point of the tuning, and the
-/// check run over the full schedule keeps the limits exactly and reports which setpoint
-/// segments do not end settled (today the steps near the plant's Hopf point, docs/method.md
-/// §10.5).
+/// check run over the full schedule keeps the limits exactly, settles every step with
+/// overshoot <= 5 % and ends every setpoint segment settled (docs/method.md §10.5).
 #[test]
 fn cstr_staircase_over_the_protocol() {
     let _s = serial();
@@ -242,6 +241,10 @@ fn cstr_staircase_over_the_protocol() {
     let v = &j["verification"];
     assert_eq!(v["audit"]["u_violation_max"].as_f64(), Some(0.0));
     assert!(v["audit"]["du_violation_max"].as_f64().unwrap() <= 1e-9);
-    assert!(j["verification_unsettled_segments"].is_array());
+    assert_eq!(j["verification_unsettled_segments"].as_array().map(|a| a.len()), Some(0), "segments not ending settled");
+    for s in j["servo_predicted_vs_measured"].as_array().unwrap() {
+        assert!(s["measured_t98"].as_f64().is_some(), "a step never settles: {s}");
+        assert!(s["measured_os_pct"].as_f64().unwrap() <= 5.0, "overshoot: {s}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -388,8 +388,9 @@ pub fn main(opts: IdentifyOptions) -> Result<(), DynError> {
         s.fit.dead_time,
         s.fit.noise_std
     );
+    let of = if s.stages.len() > 1 { format!("the fit of stage {}", s.tuning.primary_point) } else { "fit".to_owned() };
     println!(
-        "tuning: tau {:.6}, b0 {:.6} ({:.2} x fit), wo {:.4}, p {}, c {}, gamma {}, lambda {:.4e}",
+        "tuning: tau {:.6}, b0 {:.6} ({:.2} x {of}), wo {:.4}, p {}, c {}, gamma {}, lambda {:.4e}",
         c.tau, c.b0, s.tuning.b0_factor, c.wo, c.p, c.c, c.gamma, c.lambda
     );
     if let Some(TestEnd::GuardAbort { y, .. }) = s.test_end {
