@@ -189,9 +189,10 @@ fn two_tank_python_plant_is_identified_and_tuned() {
 
 /// Real-time identification (the plant paced by `--ts-wall`): the input within its limits at
 /// every sample of the recorded experiment, progress lines on stderr, and the DC motor's `b0`,
-/// `tau` near `K/T`, `T`. Near, not to 1 %: in real time a late answer leaves the plant holding
-/// the previous input while the record holds the command (measured on a loaded machine: 2.0 %
-/// and 2.6 % off), so the bound is 10 %, a sanity check that the test and the fit ran.
+/// `tau` within 1 % of `K/T`, `T`: the record holds the plant's echo of the input it applied
+/// (`Measurement.u_applied`), so a late answer, which leaves the plant on the previous input,
+/// is in the record as it happened and does not bias the fit (measured on a loaded machine:
+/// 0.0000 % off in three runs).
 #[test]
 fn dc_motor_identified_in_real_time() {
     let _s = serial();
@@ -209,7 +210,7 @@ fn dc_motor_identified_in_real_time() {
     let j: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("identification.json")).unwrap()).unwrap();
     let b0 = j["fit"]["modified"]["b0"].as_f64().unwrap();
     let tau = j["fit"]["modified"]["tau"].as_f64().unwrap();
-    assert!((b0 / (2.5 / 0.9) - 1.0).abs() < 0.1 && (tau / 0.9 - 1.0).abs() < 0.1, "b0 {b0} tau {tau}");
+    assert!((b0 / (2.5 / 0.9) - 1.0).abs() < 0.01 && (tau / 0.9 - 1.0).abs() < 0.01, "b0 {b0} tau {tau}");
     let trace = std::fs::read_to_string(dir.join("experiment/trace.csv")).unwrap();
     let mut prev = 0.0;
     for line in trace.lines().skip(1) {

@@ -188,7 +188,7 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
                 );
             }
             let run_opts = run_options(opts, &file, "experiment");
-            let shared = std::sync::Arc::new(progress::Shared::default());
+            let shared = std::sync::Arc::new(progress::Shared::new(samples + 1));
             let mut build = |_: &shared_types::PlantHello| -> Box<dyn Controller> {
                 Box::new(progress::Reporting::new(Experiment::new(exp_cfg), shared.clone()))
             };
@@ -205,7 +205,10 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
             let rec = Record {
                 ts,
                 u_ss: scenario.u_ss,
-                u: s.trace.rows.iter().map(|r| r.step.u).collect(),
+                // The input over [k, k+1) is the one the plant reports at sample k+1 (its echo,
+                // docs/protocol.md): a late answer leaves the plant on the previous input, which
+                // the fit must see. The last sample has no echo: its command.
+                u: s.trace.rows.iter().map(|r| shared.applied_before(r.k + 1).unwrap_or(r.step.u)).collect(),
                 y: s.trace.rows.iter().map(|r| r.y).collect(),
             };
             let (end, stages) = replay(exp_cfg, &rec);

@@ -2,7 +2,9 @@
 //! loop, which must not print; it publishes its phase, stage and level through atomics, and a
 //! printer thread polls them every 250 ms and prints a line when they changed (at most four
 //! lines a second, whatever the loop's rate; a fast lockstep run may skip phases in between, and the
-//! final state is always printed).
+//! final state is always printed). It also records, per sample, the input the plant reports it
+//! applied over the previous interval (`Measurement.u_applied`, docs/protocol.md): the
+//! identification record holds what the plant applied, not what was commanded.
 
 use madrpc::control::{Controller, StepInput, StepOutput};
 use madrpc::identify::experiment::Phase;
@@ -12,13 +14,35 @@ use std::sync::Arc;
 use std::time::Duration;
 
 /// What the experiment publishes.
-#[derive(Default)]
 pub struct Shared {
     phase: AtomicU64,
     stages: AtomicU64,
     samples: AtomicU64,
     level: AtomicU64,
     stop: AtomicBool,
+    /// `applied[k]`: the input the step of sample `k` was told was applied over `[k-1, k)`
+    /// (the plant's echo; the held command for a sample that never arrived). Allocated before
+    /// the run, one slot per sample the experiment file lasts; `NaN` until written.
+    applied: Box<[AtomicU64]>,
+}
+
+impl Shared {
+    /// Room for `samples` echoes.
+    pub fn new(samples: usize) -> Shared {
+        Shared {
+            phase: AtomicU64::new(0),
+            stages: AtomicU64::new(0),
+            samples: AtomicU64::new(0),
+            level: AtomicU64::new(0),
+            stop: AtomicBool::new(false),
+            applied: (0..samples).map(|_| AtomicU64::new(f64::NAN.to_bits())).collect(),
+        }
+    }
+
+    /// The input applied over `[k-1, k)` as the step of sample `k` was told, if recorded.
+    pub fn applied_before(&self, k: usize) -> Option<f64> {
+        self.applied.get(k).map(|a| f64::from_bits(a.load(Ordering::Relaxed))).filter(|v| v.is_finite())
+    }
 }
 
 fn phase_code(p: Phase) -> u64 {
@@ -38,11 +62,12 @@ const PHASE_NAMES: [&str; 5] = ["baseline at u_ss", "test", "second half (double
 pub struct Reporting {
     inner: Experiment,
     shared: Arc<Shared>,
+    k: usize,
 }
 
 impl Reporting {
     pub fn new(inner: Experiment, shared: Arc<Shared>) -> Reporting {
-        Reporting { inner, shared }
+        Reporting { inner, shared, k: 0 }
     }
 }
 
@@ -53,6 +78,10 @@ impl Controller for Reporting {
     fn step(&mut self, input: &StepInput) -> StepOutput {
         let out = self.inner.step(input);
         let s = &self.shared;
+        if let Some(a) = s.applied.get(self.k) {
+            a.store(input.u_applied_prev.to_bits(), Ordering::Relaxed);
+        }
+        self.k += 1;
         s.phase.store(phase_code(self.inner.phase()), Ordering::Relaxed);
         s.stages.store(self.inner.stages().len() as u64, Ordering::Relaxed);
         s.samples.store(self.inner.samples() as u64, Ordering::Relaxed);
