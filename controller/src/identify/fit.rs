@@ -401,8 +401,23 @@ impl StageFit {
 /// Fit every stage of a staircase as a step test of its own: the stage's samples, preceded by
 /// up to 20 samples at the level it started from (the end of the previous stage, or the
 /// baseline), in deviations from that level. A stage whose record cannot be fitted is an error
-/// in its place.
+/// in its place. The measurement noise is the sensor's, the same at every level: every stage
+/// takes the first stage's estimate (its rest samples are the experiment's baseline at `u_ss`;
+/// a later stage's rest is the tail of the stage before, still settling, whose spread is drift
+/// and model mismatch rather than noise).
 pub fn fit_stages(rec: &Record, stages: &[super::experiment::Stage]) -> Vec<Result<StageFit, IdentifyError>> {
+    let mut fits = fit_stages_each(rec, stages);
+    let first = fits.first().and_then(|f| f.as_ref().ok()).map(|f| (f.fit.noise_std, f.fit.noise_source));
+    if let Some((std, source)) = first {
+        for f in fits.iter_mut().skip(1).flatten() {
+            f.fit.noise_std = std;
+            f.fit.noise_source = source;
+        }
+    }
+    fits
+}
+
+fn fit_stages_each(rec: &Record, stages: &[super::experiment::Stage]) -> Vec<Result<StageFit, IdentifyError>> {
     stages
         .iter()
         .map(|st| {

@@ -197,14 +197,38 @@ pub fn perturbations(m: &FittedModel) -> [FittedModel; 2] {
     ]
 }
 
+/// The part of the overshoot bound the measurement noise takes (docs/method.md §10.3 rule 5):
+/// the overshoot is measured on the noisy output, whose peak sample can sit `3 sigma` above the
+/// plant's, so the noise-free prediction must leave `3 sigma / |step|` (in %) of the bound free.
+pub fn noise_margin_pct(noise_std: f64, step: f64) -> f64 {
+    if noise_std > 0.0 && step != 0.0 {
+        300.0 * noise_std / step.abs()
+    } else {
+        0.0
+    }
+}
+
+/// Seed of the noisy nominal check (fixed: the check is deterministic).
+const CHECK_NOISE_SEED: u64 = 0x2545_f491_4f6c_dd1d;
+
 /// Simulate one candidate on a setpoint step of `step` against the fitted model, and against
-/// its [`perturbations`]: admissible only if the nominal check passes and every perturbed loop
+/// its [`perturbations`]: admissible only if the nominal check passes with the overshoot bound
+/// less the [`noise_margin_pct`], the same loop with the estimated measurement noise added to
+/// the model's output stays on the optimal path without guard clamps, and every perturbed loop
 /// still settles with overshoot <= 3 x the limit and only optimal QP steps.
 pub fn check(fit: &Fit, setup: &LoopSetup, cfg: &MadrpcConfig, step: f64, duration: f64, os_max_pct: f64) -> Option<Check> {
-    let mut c = check_model(&fit.model, setup, cfg, step, duration, os_max_pct)?;
+    let os_nominal = os_max_pct - noise_margin_pct(fit.noise_std, step);
+    let mut c = check_model(&fit.model, setup, cfg, step, duration, os_nominal, 0.0)?;
+    if c.admissible && fit.noise_std > 0.0 {
+        let n = check_model(&fit.model, setup, cfg, step, duration, os_max_pct, fit.noise_std)?;
+        if n.non_optimal > 0 || n.guard_clamps > 0 {
+            c.admissible = false;
+            c.robust = false;
+        }
+    }
     if c.admissible {
         for m in perturbations(&fit.model).iter() {
-            let p = check_model(m, setup, cfg, step, duration * 1.5, os_max_pct)?;
+            let p = check_model(m, setup, cfg, step, duration * 1.5, os_max_pct, 0.0)?;
             if !(p.t98.is_some() && p.os_pct <= 3.0 * os_max_pct && p.non_optimal == 0 && p.offset_pct <= 0.5) {
                 c.admissible = false;
                 c.robust = false;
@@ -215,10 +239,22 @@ pub fn check(fit: &Fit, setup: &LoopSetup, cfg: &MadrpcConfig, step: f64, durati
     Some(c)
 }
 
-/// One candidate against one model.
-pub fn check_model(model: &FittedModel, setup: &LoopSetup, cfg: &MadrpcConfig, step: f64, duration: f64, os_max_pct: f64) -> Option<Check> {
+/// One candidate against one model, with measurement noise of standard deviation `noise_std`
+/// on its output (0: none; a fixed seed).
+pub fn check_model(
+    model: &FittedModel,
+    setup: &LoopSetup,
+    cfg: &MadrpcConfig,
+    step: f64,
+    duration: f64,
+    os_max_pct: f64,
+    noise_std: f64,
+) -> Option<Check> {
     let sc = check_scenario(setup, step, duration, cfg);
     let mut plant = ModelPlant::new(model, setup.ts, setup.u_ss, setup.y0);
+    if noise_std > 0.0 {
+        plant = plant.with_noise(noise_std, CHECK_NOISE_SEED);
+    }
     let mut c = Madrpc::new(cfg.clone(), *setup).ok()?;
     let trace = crate::sim::run_with(&sc, &mut plant, &mut c).ok()?;
     let m = metrics::compute(&sc, "madrpc", &trace);
