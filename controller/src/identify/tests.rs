@@ -309,6 +309,10 @@ fn cstr_staircase_tuning_holds_over_the_full_schedule() {
         prev = *u;
     }
     let fits: Vec<StageFit> = fit_stages(&rec, &stages).into_iter().map(|f| f.unwrap()).collect();
+    // The noise is the baseline's at every stage (the plant is noise-free), not the spread of
+    // the previous stage's settling tail.
+    assert!(fits[0].fit.noise_std < 1e-12, "baseline noise {}", fits[0].fit.noise_std);
+    assert!(fits.iter().all(|f| f.fit.noise_std == fits[0].fit.noise_std && f.fit.noise_source == fits[0].fit.noise_source));
     for f in &fits {
         eprintln!(
             "stage {:?}: y0 {:.4} -> {:.4}, b0 {:.4e} tau {:.3}, model {:?}",
@@ -410,4 +414,42 @@ du_max = 0.1
     for f in &fits[1..] {
         assert!((f.modified.b0 / fits[0].modified.b0 - 1.0).abs() < 0.01 && (f.modified.tau / fits[0].modified.tau - 1.0).abs() < 0.01);
     }
+}
+
+/// The overshoot bound leaves `3 sigma / |step|` for the measured noise (docs/method.md §10.3
+/// item 5): a candidate admissible without noise whose overshoot is within the margin of 5 %
+/// is not admissible with that noise.
+#[test]
+fn noise_margin_tightens_the_overshoot_bound() {
+    assert_eq!(tune::noise_margin_pct(0.0, 5.0), 0.0);
+    assert!((tune::noise_margin_pct(0.02, 5.0) - 1.2).abs() < 1e-12);
+    assert!((tune::noise_margin_pct(0.02, -4.0) - 1.5).abs() < 1e-12);
+    // G_F's own tuning search, noise-free: take the admissible candidate with the most
+    // overshoot; a noise whose margin exceeds what is left of the 5 % makes it inadmissible.
+    let (sc, mut plant) = builtin("gf");
+    let (_, mut fit) = identify_builtin(&sc, plant.as_mut());
+    assert_eq!(fit.noise_std, 0.0);
+    let setup = LoopSetup { ts: sc.ts, limits: sc.limits, u_ss: sc.u_ss, y0: fit.y0 };
+    let t = tune(&fit, &setup, &TuneOptions::default());
+    let worst = t
+        .tried
+        .iter()
+        .filter(|c| c.check.admissible && c.check.os_pct > 0.0)
+        .max_by(|a, b| a.check.os_pct.total_cmp(&b.check.os_pct))
+        .expect("an admissible candidate with overshoot");
+    let cfg = crate::config::MadrpcConfig {
+        tau: worst.tau,
+        b0: fit.modified.b0 * worst.b0_factor,
+        wo: worst.wo,
+        lambda: 1.0 / worst.gamma_over_lambda,
+        ..t.madrpc.clone()
+    };
+    let (step, duration) = (t.step, (4.0 * t.settle_target).max(60.0 * sc.ts));
+    let quiet = tune::check(&fit, &setup, &cfg, step, duration, 5.0).unwrap();
+    assert!(quiet.admissible && quiet.os_pct == worst.check.os_pct, "{quiet:?} vs {:?}", worst.check);
+    // A margin 0.5 % larger than the room left under 5 %.
+    fit.noise_std = (5.0 - quiet.os_pct + 0.5) * step.abs() / 300.0;
+    let noisy = tune::check(&fit, &setup, &cfg, step, duration, 5.0).unwrap();
+    assert_eq!(noisy.os_pct, quiet.os_pct, "the overshoot rule is on the noise-free simulation");
+    assert!(!noisy.admissible, "overshoot {} % with a {} % margin", noisy.os_pct, tune::noise_margin_pct(fit.noise_std, step));
 }

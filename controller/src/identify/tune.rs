@@ -451,7 +451,7 @@ pub fn tune_points(points: &[OperatingPoint], opts: &TuneOptions) -> Tuning {
     let rhos: Vec<f64> = (-4..=3).map(|e| 10f64.powi(e)).collect();
     rules.push(format!("gamma = 1, lambda = 1/(rho x (du/dy)^2) with (du/dy)^2 = {scale:.4e} of the test, rho in 1e-4 .. 1e3"));
     rules.push(format!(
-        "each candidate simulated (ESO + MPC, the loop's limits) on a setpoint step of {step:.4} against the fitted {} model (and the check step of every other operating point against its own model); admissible: settles, overshoot <= {} %, only optimal QP steps, no guard clamp, limits kept, total variation <= 3 x the input swing, offset-free, robust to the perturbed models; chosen: the calmest (least total variation) among those meeting the target, else the fastest; at several points the worst point decides",
+        "each candidate simulated (ESO + MPC, the loop's limits) on a setpoint step of {step:.4} against the fitted {} model (and the check step of every other operating point against its own model); admissible: settles, overshoot <= {} % less 3 x the noise std / |step| (and the loop with the noise added stays on the optimal path), only optimal QP steps, no guard clamp, limits kept, total variation <= 3 x the input swing, offset-free, robust to the perturbed models; chosen: the calmest (least total variation) among those meeting the target, else the fastest; at several points the worst point decides",
         fit.model.model.name(),
         opts.os_max_pct
     ));
