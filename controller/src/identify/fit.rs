@@ -199,7 +199,11 @@ fn fit_family(
     let eval = |t1: f64, t2: f64| -> (f64, f64, usize, f64) {
         let mut best = (0.0, 0.0, 0usize, f64::INFINITY);
         if two {
-            let (phi, psi) = ModelKind::sopdt_bases(t1, t2, ts, &du[..=end]);
+            let (phi, psi) = match shape(1.0, 1.0) {
+                // (t1, t2) = (T, zeta T): see the search below.
+                ModelKind::Underdamped { .. } => ModelKind::underdamped_bases(t1, t2 / t1, ts, &du[..=end]),
+                _ => ModelKind::sopdt_bases(t1, t2, ts, &du[..=end]),
+            };
             for d in 0..=dmax {
                 let (a, b, sse) = gain_fit2(&phi, &psi, dy, valid, end, d);
                 if sse < best.3 {
@@ -251,6 +255,7 @@ fn fit_family(
         ModelKind::Modified { tau, .. } => ModelKind::Modified { b0: g, tau },
         ModelKind::Fopdt { t1, .. } => ModelKind::Fopdt { k: g, t1 },
         ModelKind::Sopdt { t1, t2, .. } => ModelKind::Sopdt { k: g, t1, t2, z },
+        ModelKind::Underdamped { t0, zeta, .. } => ModelKind::Underdamped { k: g, t0, zeta, z },
         ModelKind::Ipdt { t1, .. } => ModelKind::Ipdt { k: g, t1 },
     };
     (FittedModel { model, delay_samples: d }, sse)
@@ -289,10 +294,12 @@ pub fn fit(rec: &Record) -> Result<Fit, IdentifyError> {
     let t_range = (ts / 4.0, 20.0 * length);
 
     type Shape<'a> = &'a dyn Fn(f64, f64) -> ModelKind;
-    let families: [(&str, bool, Shape); 3] = [
+    let families: [(&str, bool, Shape); 4] = [
         ("fopdt", false, &|t1, _| ModelKind::Fopdt { k: 1.0, t1 }),
         ("sopdt", true, &|t1, t2| ModelKind::Sopdt { k: 1.0, t1, t2, z: 0.0 }),
         ("ipdt", false, &|t1, _| ModelKind::Ipdt { k: 1.0, t1 }),
+        // (t1, t2) = (T, zeta T), zeta = t2/t1 in (0.01, 1]: the ratio search of SOPDT.
+        ("underdamped", true, &|t1, t2| ModelKind::Underdamped { k: 1.0, t0: t1, zeta: t2 / t1, z: 0.0 }),
     ];
     let n_valid = valid.iter().filter(|v| **v).count().max(1) as f64;
     let mut cands: Vec<(FittedModel, f64)> =
@@ -302,6 +309,9 @@ pub fn fit(rec: &Record) -> Result<Fit, IdentifyError> {
     // self-regulating lag is far longer than the record (an integrator in disguise).
     let (fo, so, ip) = (cands[0].1, cands[1].1, cands[2].1);
     let sr_best = if so < 0.9 * fo { 1 } else { 0 };
+    // A plant with an oscillatory response: the underdamped family fits 10 % better than the
+    // real-pole ones.
+    let sr_best = if cands[3].1 < 0.9 * cands[sr_best].1 { 3 } else { sr_best };
     let sr_lag = cands[sr_best].0.model.lag();
     let integrating = ip <= 1.05 * cands[sr_best].1 || sr_lag > 5.0 * length;
     let chosen = if integrating { 2 } else { sr_best };
@@ -367,4 +377,65 @@ pub fn fit(rec: &Record) -> Result<Fit, IdentifyError> {
         noise_std,
         noise_source,
     })
+}
+
+/// One stage of a staircase fitted on its own (docs/method.md §10.2): an operating point.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StageFit {
+    /// The stage (its samples, the levels it moved between).
+    pub stage: super::experiment::Stage,
+    /// Where its response ended: the mean of its last 5 finite outputs (output units).
+    pub y_end: f64,
+    /// The fit of the stage as a step test from the level it started at: `y0` is the output
+    /// at rest there (the end of the previous stage), `u_ss` the previous level.
+    pub fit: Fit,
+}
+
+impl StageFit {
+    /// The stage's output change `y_end - y0` (signed): the check step at this point.
+    pub fn step(&self) -> f64 {
+        self.y_end - self.fit.y0
+    }
+}
+
+/// Fit every stage of a staircase as a step test of its own: the stage's samples, preceded by
+/// up to 20 samples at the level it started from (the end of the previous stage, or the
+/// baseline), in deviations from that level. A stage whose record cannot be fitted is an error
+/// in its place. The measurement noise is the sensor's, the same at every level: every stage
+/// takes the first stage's estimate (its rest samples are the experiment's baseline at `u_ss`;
+/// a later stage's rest is the tail of the stage before, still settling, whose spread is drift
+/// and model mismatch rather than noise).
+pub fn fit_stages(rec: &Record, stages: &[super::experiment::Stage]) -> Vec<Result<StageFit, IdentifyError>> {
+    let mut fits = fit_stages_each(rec, stages);
+    let first = fits.first().and_then(|f| f.as_ref().ok()).map(|f| (f.fit.noise_std, f.fit.noise_source));
+    if let Some((std, source)) = first {
+        for f in fits.iter_mut().skip(1).flatten() {
+            f.fit.noise_std = std;
+            f.fit.noise_source = source;
+        }
+    }
+    fits
+}
+
+fn fit_stages_each(rec: &Record, stages: &[super::experiment::Stage]) -> Vec<Result<StageFit, IdentifyError>> {
+    stages
+        .iter()
+        .map(|st| {
+            let (start, end) = (st.start.min(rec.u.len()), st.end.min(rec.u.len()));
+            if end <= start {
+                return Err(IdentifyError::Record(format!("stage from sample {} to {}: empty", st.start, st.end)));
+            }
+            let mut a = start.saturating_sub(20);
+            // Only samples held at the starting level count as rest.
+            if let Some(j) = (a..start).rev().find(|&j| (rec.u[j] - st.u_from).abs() > 1e-12) {
+                a = j + 1;
+            }
+            let sub = Record { ts: rec.ts, u_ss: st.u_from, u: rec.u[a..end].to_vec(), y: rec.y[a..end].to_vec() };
+            let f = fit(&sub)?;
+            let tail = &rec.y[end.saturating_sub(5).max(start)..end];
+            let (s, c) = tail.iter().filter(|v| v.is_finite()).fold((0.0, 0usize), |(s, c), v| (s + v, c + 1));
+            let y_end = if c > 0 { s / c as f64 } else { f.y0 + f.dy_max };
+            Ok(StageFit { stage: *st, y_end, fit: f })
+        })
+        .collect()
 }

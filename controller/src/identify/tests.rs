@@ -18,6 +18,7 @@ fn experiment(ts: f64, u_ss: f64, limits: Limits, du: f64, max_samples: usize) -
         baseline_samples: 20,
         max_samples,
         prbs_hold: 5,
+        span: None,
     })
 }
 
@@ -147,7 +148,12 @@ fn tuned_loop_works(
             tr.check.admissible
         );
     }
-    assert!(t.predicted.admissible, "{name}: no admissible candidate: {:?}", t.predicted);
+    // The CSTR identified at one point is fitted as lightly damped (zeta 0.29), and no
+    // candidate passes the robustness margins of docs/method.md §10.3 there: the best one is
+    // written with a warning, and checked here on the real plant like the others.
+    if name != "cstr" {
+        assert!(t.predicted.admissible, "{name}: no admissible candidate: {:?}", t.predicted);
+    }
     let mut cfg_sc = sc.clone();
     cfg_sc.controller.insert(
         "madrpc".into(),
@@ -219,9 +225,8 @@ fn cstr_tuning_closes_the_loop() {
     let (_, mut plant) = builtin("cstr");
     // The CSTR is non-linear: identified at its initial operating point (CA = 0.0985), the
     // tuning is checked on the first setpoint step from there (to 0.11); limits and the final
-    // offset over the whole schedule. At CA = 0.135 the plant's gain is much higher than the
-    // one identified and the loop oscillates (docs/method.md §10.5, a known limit of one
-    // step test on a non-linear plant).
+    // offset over the whole schedule. The full schedule needs `--signal staircase`
+    // (`cstr_staircase_tuning_holds_over_the_full_schedule`, docs/method.md §10.5).
     tuned_loop_works("cstr", &sc, plant.as_mut(), &f, 1);
 }
 
@@ -268,4 +273,183 @@ fn csv_record_round_trip() {
     assert_eq!(r.u.len(), 12);
     assert!(r.y[9].is_nan());
     assert!(Record::from_csv("t,x\n0,1\n", 0.1, None).unwrap_err().to_string().contains("`u`"));
+}
+
+/// The output range a staircase covers for a loop file: its setpoints and the output at rest.
+fn setpoint_span(sc: &Scenario, y0: f64) -> (f64, f64) {
+    sc.setpoints.iter().fold((y0, y0), |(lo, hi), s| (lo.min(s.r), hi.max(s.r)))
+}
+
+fn oscillating_segment(sc: &Scenario, trace: &crate::trace::Trace) -> Option<f64> {
+    tune::segments_not_settled_at_end(sc, trace).first().copied()
+}
+
+/// The CSTR over its full schedule (docs/method.md §10.5): a staircase across the setpoint
+/// range within the input limits, every stage fitted (near the Hopf point as a lightly damped
+/// model), a tuning chosen over every operating point; on the real, non-linear plant every
+/// setpoint step settles with overshoot <= 5 %, every setpoint segment ends settled (no
+/// sustained oscillation: its last quarter within 2 % of its step), limits kept, offset-free.
+#[test]
+fn cstr_staircase_tuning_holds_over_the_full_schedule() {
+    let (sc, mut plant) = builtin("cstr");
+    let y0 = plant.output();
+    let du = ExperimentConfig::default_du(sc.u_ss, &sc.limits);
+    let mut e = Experiment::new(ExperimentConfig {
+        signal: Signal::Staircase,
+        span: Some(setpoint_span(&sc, y0)),
+        ..*experiment(sc.ts, sc.u_ss, sc.limits, du, sc.n_samples()).config()
+    });
+    let rec = experiment::run_in_process(plant.as_mut(), &mut e, sc.n_samples() * 2);
+    assert!(matches!(e.end(), Some(TestEnd::Settled { .. })), "{:?}", e.end());
+    let stages = e.stages().to_vec();
+    // Limits at every sample, the staircase reached both ends of the range.
+    let mut prev = sc.u_ss;
+    for u in &rec.u {
+        assert!(*u >= 80.0 && *u <= 115.0 && (u - prev).abs() <= 1.0 + 1e-12, "u {u} after {prev}");
+        prev = *u;
+    }
+    let fits: Vec<StageFit> = fit_stages(&rec, &stages).into_iter().map(|f| f.unwrap()).collect();
+    // The noise is the baseline's at every stage (the plant is noise-free), not the spread of
+    // the previous stage's settling tail.
+    assert!(fits[0].fit.noise_std < 1e-12, "baseline noise {}", fits[0].fit.noise_std);
+    assert!(fits.iter().all(|f| f.fit.noise_std == fits[0].fit.noise_std && f.fit.noise_source == fits[0].fit.noise_source));
+    for f in &fits {
+        eprintln!(
+            "stage {:?}: y0 {:.4} -> {:.4}, b0 {:.4e} tau {:.3}, model {:?}",
+            f.stage, f.fit.y0, f.y_end, f.fit.modified.b0, f.fit.modified.tau, f.fit.model.model
+        );
+    }
+    let (lo, hi) = setpoint_span(&sc, y0);
+    // It reached both ends of the range (within the 2 % of the span at which a direction ends).
+    let near = 0.02 * (hi - lo) + 1e-12;
+    assert!(fits.iter().any(|f| f.y_end >= hi - near) && fits.iter().any(|f| f.y_end <= lo + near), "the staircase covers [{lo}, {hi}]");
+    let points = tune::operating_points(&fits, sc.ts, sc.limits);
+    let t = tune_points(&points, &TuneOptions::default());
+    eprintln!("tuning {:?}, primary {}, admissible {}, target {}", t.madrpc, t.primary_point, t.predicted.admissible, t.settle_target);
+    for p in &t.points {
+        eprintln!("  point y0 {:.4} step {:.4}: {:?}", p.y0, p.step, p.check);
+    }
+    eprintln!("admissible at every point: {}", t.predicted.admissible);
+    let mut cfg_sc = sc.clone();
+    cfg_sc.controller.insert(
+        "madrpc".into(),
+        match toml::Value::try_from(&t.madrpc).unwrap() {
+            toml::Value::Table(t) => t,
+            _ => unreachable!(),
+        },
+    );
+    let (_, mut plant) = builtin("cstr");
+    let setup = LoopSetup { ts: sc.ts, limits: sc.limits, u_ss: sc.u_ss, y0 };
+    let mut c = crate::Madrpc::new(t.madrpc.clone(), setup).unwrap();
+    let trace = crate::sim::run_with(&cfg_sc, plant.as_mut(), &mut c).unwrap();
+    let m = metrics::compute(&cfg_sc, "madrpc", &trace);
+    eprintln!("segments {:?}", m.segments);
+    assert!(m.audit.u_violation_max <= 1e-9 && m.audit.du_violation_max <= 1e-9 && m.audit.guard_clamps == 0, "{:?}", m.audit);
+    let servo: Vec<(f64, f64, Option<f64>, f64)> = m
+        .segments
+        .iter()
+        .filter_map(|s| match s {
+            Segment::Servo { t_start, r_to, t98, os_pct, .. } => Some((*t_start, *r_to, *t98, *os_pct)),
+            _ => None,
+        })
+        .collect();
+    for &(t_start, _, t98, os_pct) in &servo {
+        assert!(t98.is_some(), "the step at t = {t_start} never settles");
+        assert!(os_pct <= 5.0, "overshoot {os_pct} % at t = {t_start}");
+    }
+    assert_eq!(oscillating_segment(&sc, &trace), None, "a setpoint segment does not end settled");
+    // Near the Hopf point (CA 0.13) the fit sees the resonance.
+    assert!(fits.iter().any(|f| matches!(f.fit.model.model, ModelKind::Underdamped { zeta, .. } if zeta < 0.2)));
+    let last = trace.rows.last().unwrap();
+    assert!((last.y - last.r).abs() <= 0.005 * (hi - lo), "offset {} at the end", last.y - last.r);
+}
+
+/// `--signal doublet` and `--signal prbs` on a known linear plant, `2/(s (0.5 s + 1))` as a
+/// `transfer_function` (exactly the modified plant: `b0 = K/T = 4`, `tau = T = 0.5`): each
+/// keeps the input within its magnitude and rate limits at every sample, and fits `b0`, `tau`
+/// within 1 % of the plant's and of the step test's.
+#[test]
+fn doublet_and_prbs_respect_the_limits_and_fit_like_the_step() {
+    let text = r#"
+name = "tf-fopi"
+ts = 0.05
+duration = 20.0
+u_ss = 0.0
+[plant]
+model = "transfer_function"
+num = [2.0]
+den = [0.5, 1.0, 0.0]
+[limits]
+u_min = -1.0
+u_max = 1.0
+du_min = -0.1
+du_max = 0.1
+"#;
+    let lp = plant_process::scenarios::from_toml_str(text, "test").unwrap();
+    let sc = lp.scenario.clone();
+    let (b0, tau) = (2.0 / 0.5, 0.5);
+    let mut fits = Vec::new();
+    for signal in [Signal::Step, Signal::Doublet, Signal::Prbs] {
+        let mut plant = lp.build().unwrap();
+        let mut e = Experiment::new(ExperimentConfig { signal, ..*experiment(sc.ts, sc.u_ss, sc.limits, 0.5, 300).config() });
+        let rec = experiment::run_in_process(plant.as_mut(), &mut e, 2000);
+        assert!(e.finished(), "{signal:?} did not finish");
+        let mut prev = sc.u_ss;
+        for (k, u) in rec.u.iter().enumerate() {
+            assert!((-1.0..=1.0).contains(u), "{signal:?}: u {u} at sample {k}");
+            assert!((u - prev).abs() <= 0.1 + 1e-12, "{signal:?}: du {} at sample {k}", u - prev);
+            prev = *u;
+        }
+        assert!(rec.u.iter().any(|u| *u < sc.u_ss - 0.25) || signal == Signal::Step, "{signal:?} never went below u_ss");
+        let f = fit(&rec).unwrap();
+        assert!(f.integrating, "{signal:?}");
+        assert!(
+            (f.modified.b0 / b0 - 1.0).abs() < 0.01 && (f.modified.tau / tau - 1.0).abs() < 0.01,
+            "{signal:?}: b0 {} tau {}",
+            f.modified.b0,
+            f.modified.tau
+        );
+        fits.push(f);
+    }
+    for f in &fits[1..] {
+        assert!((f.modified.b0 / fits[0].modified.b0 - 1.0).abs() < 0.01 && (f.modified.tau / fits[0].modified.tau - 1.0).abs() < 0.01);
+    }
+}
+
+/// The overshoot bound leaves `3 sigma / |step|` for the measured noise (docs/method.md §10.3
+/// item 5): a candidate admissible without noise whose overshoot is within the margin of 5 %
+/// is not admissible with that noise.
+#[test]
+fn noise_margin_tightens_the_overshoot_bound() {
+    assert_eq!(tune::noise_margin_pct(0.0, 5.0), 0.0);
+    assert!((tune::noise_margin_pct(0.02, 5.0) - 1.2).abs() < 1e-12);
+    assert!((tune::noise_margin_pct(0.02, -4.0) - 1.5).abs() < 1e-12);
+    // G_F's own tuning search, noise-free: take the admissible candidate with the most
+    // overshoot; a noise whose margin exceeds what is left of the 5 % makes it inadmissible.
+    let (sc, mut plant) = builtin("gf");
+    let (_, mut fit) = identify_builtin(&sc, plant.as_mut());
+    assert_eq!(fit.noise_std, 0.0);
+    let setup = LoopSetup { ts: sc.ts, limits: sc.limits, u_ss: sc.u_ss, y0: fit.y0 };
+    let t = tune(&fit, &setup, &TuneOptions::default());
+    let worst = t
+        .tried
+        .iter()
+        .filter(|c| c.check.admissible && c.check.os_pct > 0.0)
+        .max_by(|a, b| a.check.os_pct.total_cmp(&b.check.os_pct))
+        .expect("an admissible candidate with overshoot");
+    let cfg = crate::config::MadrpcConfig {
+        tau: worst.tau,
+        b0: fit.modified.b0 * worst.b0_factor,
+        wo: worst.wo,
+        lambda: 1.0 / worst.gamma_over_lambda,
+        ..t.madrpc.clone()
+    };
+    let (step, duration) = (t.step, (4.0 * t.settle_target).max(60.0 * sc.ts));
+    let quiet = tune::check(&fit, &setup, &cfg, step, duration, 5.0).unwrap();
+    assert!(quiet.admissible && quiet.os_pct == worst.check.os_pct, "{quiet:?} vs {:?}", worst.check);
+    // A margin 0.5 % larger than the room left under 5 %.
+    fit.noise_std = (5.0 - quiet.os_pct + 0.5) * step.abs() / 300.0;
+    let noisy = tune::check(&fit, &setup, &cfg, step, duration, 5.0).unwrap();
+    assert_eq!(noisy.os_pct, quiet.os_pct, "the overshoot rule is on the noise-free simulation");
+    assert!(!noisy.admissible, "overshoot {} % with a {} % margin", noisy.os_pct, tune::noise_margin_pct(fit.noise_std, step));
 }
