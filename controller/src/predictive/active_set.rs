@@ -80,7 +80,7 @@
 //! * Non-finite `q`/`b_eq`, NaN in `b_ineq`, wrong slice lengths, or non-finite iterates give
 //!   `NumericalError`; nothing in `solve` panics on bad data.
 
-use super::backend::{QpBackend, QpBudget, QpReport, QpSetupError, QpStatus, QpStructure};
+use super::backend::{ParametricVectors, QpBackend, QpBudget, QpReport, QpSetupError, QpStatus, QpStructure};
 use std::time::Instant;
 
 const NAME: &str = "active_set";
@@ -224,6 +224,32 @@ fn classify(row: &[f64], dense: &mut Vec<f64>) -> RowKind {
     }
 }
 
+/// The inequality rows by [`RowKind`], for the violation scan (zero rows are left out).
+#[derive(Debug, Clone, Default)]
+struct RowGroups {
+    /// `(row, col, val)` of the unit rows.
+    unit: Vec<(usize, usize, f64)>,
+    /// `(row, last, val)` of the prefix rows.
+    prefix: Vec<(usize, usize, f64)>,
+    /// `(row, lo, len, off)` of the dense rows.
+    dense: Vec<(usize, usize, usize, usize)>,
+}
+
+impl RowGroups {
+    fn new(kinds: &[RowKind]) -> Self {
+        let mut g = RowGroups::default();
+        for (k, &kind) in kinds.iter().enumerate() {
+            match kind {
+                RowKind::Zero => {}
+                RowKind::Unit { col, val } => g.unit.push((k, col, val)),
+                RowKind::Prefix { last, val } => g.prefix.push((k, last, val)),
+                RowKind::Dense { lo, len, off } => g.dense.push((k, lo, len, off)),
+            }
+        }
+        g
+    }
+}
+
 /// The equality phase of every solve, precomputed at construction. The equalities are always
 /// added first and in the same order, and `J`, `R` after them depend on the (constant) normals
 /// only; the point and the multipliers after them are linear in `(q, rhs_eq)`:
@@ -247,6 +273,32 @@ struct EqualityPhase {
     u_map: Vec<f64>,
 }
 
+/// Relative size of the margin of [`SlackScreen`]: the screened value and the solver's own value
+/// of a slack are both within `k eps` (k = the depth of their sums, at most a few times `n + m`)
+/// of the same real number, scaled by the sum of the absolute values of their terms; `1e-12`
+/// leaves a factor of about 50 over that for the sizes this crate builds (`n + m <= 210`).
+const SCREEN_MARGIN: f64 = 1e-12;
+
+/// Lower bounds on the slacks of the dense inequality rows at the start point of a solve, from
+/// the parameter `theta` of [`ParametricVectors`] (see [`DenseActiveSet::set_parametrisation`]):
+/// the start point `x = X_q q + X_r rhs_eq` and the normalised slack `s_k = n_k'x - rhs_k` are
+/// affine in `theta`, so `s_k = S_k theta + c_k` costs `m` products instead of a dot over the
+/// row's nonzero range. The bound `S_k theta + c_k - margin_k` (margin from the absolute values
+/// of every term, [`SCREEN_MARGIN`]) is rigorous, so a row whose bound is `>= 0` is not
+/// evaluated and the iterates are those of the full scan, bit for bit.
+#[derive(Debug, Clone)]
+struct SlackScreen {
+    m: usize,
+    /// Screened inequality rows (dense rows described by the parametrisation).
+    rows: Vec<usize>,
+    /// `S`, row-major `rows.len() x m`, and `c`.
+    s: Vec<f64>,
+    c: Vec<f64>,
+    /// `margin_k = smax_k |theta|_1 + cabs_k` (both already times [`SCREEN_MARGIN`]).
+    smax: Vec<f64>,
+    cabs: Vec<f64>,
+}
+
 /// Dense Goldfarb–Idnani dual active-set solver (see the module docs).
 #[derive(Debug, Clone)]
 pub struct DenseActiveSet {
@@ -260,6 +312,8 @@ pub struct DenseActiveSet {
     nrm: Vec<f64>,
     /// How the violation scan evaluates each inequality row (see [`RowKind`]).
     kinds: Vec<RowKind>,
+    /// The same rows grouped by kind (see [`RowGroups`]).
+    groups: RowGroups,
     /// Nonzero ranges of the [`RowKind::Dense`] rows, packed.
     dense_vals: Vec<f64>,
     /// Inequality rows that are all zero (checked once per solve, never active).
@@ -281,6 +335,11 @@ pub struct DenseActiveSet {
     /// The equality phase, precomputed (see [`EqualityPhase`]); `None` when an equality row is
     /// zero or dependent on the others (the generic path then handles them every solve).
     eq_phase: Option<EqualityPhase>,
+    /// Lower bounds on the dense rows' slacks at the start point from the vectors'
+    /// parametrisation (see [`SlackScreen`]); `None` without one.
+    screen: Option<SlackScreen>,
+    /// Rows evaluated exactly by the violation scans of the last solve (for tests of the pruning).
+    evaluated: usize,
     /// Whether `j` / `r` currently hold the factorisation of the active set (lazily restored
     /// from the equality phase only when an inequality must be added).
     factor_valid: bool,
@@ -450,6 +509,7 @@ impl DenseActiveSet {
             lin_dep_tol,
             default_max_iter,
             nrm,
+            groups: RowGroups::new(&kinds),
             kinds,
             dense_vals,
             zero_rows,
@@ -480,6 +540,8 @@ impl DenseActiveSet {
             warm_set: vec![0; n],
             warm_len: 0,
             eq_phase: None,
+            screen: None,
+            evaluated: 0,
             factor_valid: false,
         };
         solver.eq_phase = solver.precompute_equality_phase();
@@ -542,6 +604,108 @@ impl DenseActiveSet {
             return None;
         }
         Some(EqualityPhase { j: self.j.clone(), r: self.r.clone(), x_map, u_map })
+    }
+
+    /// The [`SlackScreen`] of a parametrisation: `None` without a precomputed equality phase, when
+    /// the dimensions do not match, no dense row is described, or a map is not finite.
+    fn build_screen(&self, p: &ParametricVectors) -> Option<SlackScreen> {
+        let (n, mi, me) = (self.n, self.mi, self.me);
+        let m = p.m();
+        let eq = self.eq_phase.as_ref()?;
+        let dims_ok = p.q.nrows() == n
+            && p.b_eq.nrows() == me
+            && p.b_eq.ncols() == m
+            && p.b_eq0.len() == me
+            && p.b_ineq.nrows() == p.rows.len()
+            && p.b_ineq.ncols() == m
+            && p.b_ineq0.len() == p.rows.len()
+            && p.rows.iter().all(|&k| k < mi);
+        if !dims_ok || m == 0 {
+            return None;
+        }
+        // x_start = X_q q + X_r rhs_eq with q = Fq theta, rhs_eq = D (Fe theta + e0), D = diag(1/|a_e|):
+        // x_start = T theta + t0, and |x_start| <= T_abs |theta| + t0_abs term by term.
+        let w = n + me;
+        let (mut t, mut t_abs) = (vec![0.0; n * m], vec![0.0; n * m]);
+        let (mut t0, mut t0_abs) = (vec![0.0; n], vec![0.0; n]);
+        for i in 0..n {
+            let row = &eq.x_map[i * w..(i + 1) * w];
+            for j in 0..m {
+                let (mut acc, mut acc_abs) = (0.0, 0.0);
+                for c in 0..n {
+                    acc += row[c] * p.q[(c, j)];
+                    acc_abs += (row[c] * p.q[(c, j)]).abs();
+                }
+                for e in 0..me {
+                    let f = self.inv_norm[mi + e] * p.b_eq[(e, j)];
+                    acc += row[n + e] * f;
+                    acc_abs += (row[n + e] * f).abs();
+                }
+                t[i * m + j] = acc;
+                t_abs[i * m + j] = acc_abs;
+            }
+            for e in 0..me {
+                let f = self.inv_norm[mi + e] * p.b_eq0[e];
+                t0[i] += row[n + e] * f;
+                t0_abs[i] += (row[n + e] * f).abs();
+            }
+        }
+        // s_k = n_k'x - rhs_k, rhs_k = -b_k / |a_k|, b_k = Fi theta + i0.
+        let mut screen = SlackScreen { m, rows: Vec::new(), s: Vec::new(), c: Vec::new(), smax: Vec::new(), cabs: Vec::new() };
+        for (r, &k) in p.rows.iter().enumerate() {
+            if !matches!(self.kinds[k], RowKind::Dense { .. }) {
+                continue;
+            }
+            let nk = self.row(k);
+            let inv = self.inv_norm[k];
+            let mut smax = 0.0f64;
+            for j in 0..m {
+                let (mut acc, mut acc_abs) = (inv * p.b_ineq[(r, j)], (inv * p.b_ineq[(r, j)]).abs());
+                for i in 0..n {
+                    acc += nk[i] * t[i * m + j];
+                    acc_abs += nk[i].abs() * t_abs[i * m + j];
+                }
+                screen.s.push(acc);
+                smax = smax.max(acc_abs);
+            }
+            let (mut c, mut c_abs) = (inv * p.b_ineq0[r], (inv * p.b_ineq0[r]).abs());
+            for i in 0..n {
+                c += nk[i] * t0[i];
+                c_abs += nk[i].abs() * t0_abs[i];
+            }
+            screen.rows.push(k);
+            screen.c.push(c);
+            screen.smax.push(SCREEN_MARGIN * smax);
+            screen.cabs.push(SCREEN_MARGIN * c_abs);
+        }
+        let finite = screen.s.iter().chain(&screen.c).chain(&screen.smax).chain(&screen.cabs).all(|v| v.is_finite());
+        (finite && !screen.rows.is_empty()).then_some(screen)
+    }
+
+    /// Anchor the pruned scan at the start point of this solve: the dense rows of the screen get
+    /// their lower bound from `theta`, every other row is evaluated by the first scan (`-inf`).
+    /// Returns false (nothing changed) when `theta` does not fit or is not finite.
+    fn anchor_at_start(&mut self, theta: &[f64]) -> bool {
+        let Some(sc) = self.screen.as_ref() else { return false };
+        if theta.len() != sc.m || !theta.iter().all(|v| v.is_finite()) {
+            return false;
+        }
+        let theta_l1: f64 = theta.iter().map(|v| v.abs()).sum();
+        self.s_ref.fill(f64::NEG_INFINITY);
+        for (r, &k) in sc.rows.iter().enumerate() {
+            let sk = dot(&sc.s[r * sc.m..(r + 1) * sc.m], theta) + sc.c[r];
+            self.s_ref[k] = sk - (sc.smax[r] * theta_l1 + sc.cabs[r]);
+        }
+        self.rhs_ref.copy_from_slice(&self.rhs[..self.mi]);
+        self.x_ref.copy_from_slice(&self.x);
+        self.ref_valid = true;
+        self.reanchor = false;
+        true
+    }
+
+    /// Rows the violation scans of the last solve evaluated exactly (the others were pruned).
+    pub fn last_evaluated_rows(&self) -> usize {
+        self.evaluated
     }
 
     /// Make `j` / `r` hold the factorisation of the current active set (after the precomputed
@@ -749,14 +913,17 @@ impl DenseActiveSet {
     }
 
     /// The inactive inequality with the most negative normalised slack beyond its tolerance
-    /// (`usize::MAX` when none), and that slack.
+    /// (`usize::MAX` when none), and that slack; of equal slacks the lowest row index, so the
+    /// choice does not depend on the order in which the rows are visited.
     ///
-    /// Pruned: rows are normalised, so `|n_k'(x - x_ref)| <= |x - x_ref|` and
-    /// `s_k >= s_ref_k - (rhs_k - rhs_ref_k) - |x - x_ref|`. A row whose bound is `>= 0` cannot
-    /// be violated (rounding of the bound is ~1e-13, far below the feasibility tolerance) and is
-    /// not evaluated; the others are evaluated exactly. When more than half of the rows had to be
-    /// evaluated, the next scan is a full pass that moves the reference to its `x`. The row chosen is
-    /// the one a full scan would choose, so the iterates do not depend on the pruning.
+    /// The rows are visited by kind ([`RowGroups`]): unit and prefix rows cost O(1) each and are
+    /// always evaluated. Dense rows are pruned: rows are normalised, so
+    /// `|n_k'(x - x_ref)| <= |x - x_ref|` and `s_k >= s_ref_k - (rhs_k - rhs_ref_k) - |x - x_ref|`.
+    /// A row whose bound is `>= 0` cannot be violated (rounding of the bound is ~1e-13, far below
+    /// the feasibility tolerance) and is not evaluated; the others are evaluated exactly. When
+    /// more than half of the dense rows had to be evaluated, the next scan is a full pass that
+    /// moves the reference to its `x`. The row chosen is the one a full scan would choose, so the
+    /// iterates do not depend on the pruning.
     fn most_violated(&mut self) -> Result<(usize, f64), Stop> {
         let mi = self.mi;
         let mut acc = 0.0;
@@ -774,62 +941,53 @@ impl DenseActiveSet {
         } else {
             f64::INFINITY
         };
-        let x = &self.x[..];
-        let prefix = &self.prefix[..];
-        let dense = &self.dense_vals[..];
-        let kinds = &self.kinds[..];
-        let eval = |kind: RowKind| match kind {
-            RowKind::Unit { col, val } => val * x[col],
-            RowKind::Prefix { last, val } => val * prefix[last],
-            RowKind::Dense { lo, len, off } => dot(&dense[off..off + len], &x[lo..lo + len]),
-            RowKind::Zero => f64::INFINITY,
-        };
+        let full = !delta.is_finite() || self.reanchor;
+        let (x, prefix, dense) = (&self.x[..], &self.prefix[..], &self.dense_vals[..]);
+        let (rhs, tol, is_active) = (&self.rhs[..mi], &self.tol[..mi], &self.is_active[..]);
         let mut best = 0.0;
         let mut ip = usize::MAX;
-        if !delta.is_finite() || self.reanchor {
-            // Full pass that also moves the reference to the current point.
-            for (k, &kind) in kinds.iter().enumerate() {
-                if kind == RowKind::Zero {
-                    self.s_ref[k] = f64::INFINITY;
-                    continue;
-                }
-                let sk = eval(kind) - self.rhs[k];
-                self.s_ref[k] = sk;
-                if sk < -self.tol[k] && sk < best && !self.is_active[k] {
-                    best = sk;
-                    ip = k;
-                }
-                if sk.is_nan() {
-                    return Err(Stop::Numerical);
-                }
+        let mut nan = false;
+        let mut consider = |k: usize, sk: f64| {
+            nan |= sk.is_nan();
+            if sk < -tol[k] && (sk < best || (sk == best && k < ip)) && !is_active[k] {
+                best = sk;
+                ip = k;
             }
+        };
+        let g = &self.groups;
+        for &(k, col, val) in &g.unit {
+            consider(k, val * x[col] - rhs[k]);
+        }
+        for &(k, last, val) in &g.prefix {
+            consider(k, val * prefix[last] - rhs[k]);
+        }
+        let mut evaluated = g.unit.len() + g.prefix.len();
+        let mut dense_evaluated = 0usize;
+        for &(k, lo, len, off) in &g.dense {
+            if !full && self.s_ref[k] - (rhs[k] - self.rhs_ref[k]) - delta >= 0.0 {
+                continue;
+            }
+            dense_evaluated += 1;
+            let sk = dot(&dense[off..off + len], &x[lo..lo + len]) - rhs[k];
+            if full {
+                self.s_ref[k] = sk;
+            }
+            consider(k, sk);
+        }
+        evaluated += dense_evaluated;
+        self.evaluated += evaluated;
+        if nan {
+            return Err(Stop::Numerical);
+        }
+        if full {
             self.rhs_ref.copy_from_slice(&self.rhs[..mi]);
             self.x_ref.copy_from_slice(&self.x);
             self.ref_valid = true;
             self.reanchor = false;
-            return Ok((ip, best));
+        } else {
+            // Poor pruning: the next scan is a full pass that re-anchors (no row is evaluated twice).
+            self.reanchor = 2 * dense_evaluated > g.dense.len();
         }
-        let mut evaluated = 0usize;
-        for (k, &kind) in kinds.iter().enumerate() {
-            let rhs = self.rhs[k];
-            if self.s_ref[k] - (rhs - self.rhs_ref[k]) - delta >= 0.0 {
-                continue;
-            }
-            if kind == RowKind::Zero {
-                continue;
-            }
-            evaluated += 1;
-            let sk = eval(kind) - rhs;
-            if sk < -self.tol[k] && sk < best && !self.is_active[k] {
-                best = sk;
-                ip = k;
-            }
-            if sk.is_nan() {
-                return Err(Stop::Numerical);
-            }
-        }
-        // Poor pruning: the next scan is a full pass that re-anchors (no row is evaluated twice).
-        self.reanchor = 2 * evaluated > mi;
         Ok((ip, best))
     }
 
@@ -911,12 +1069,16 @@ impl DenseActiveSet {
     }
 
     /// One complete GI run. On success the optimum is in `self.x` / `self.u` / `self.act`.
-    fn run(&mut self, q: &[f64], warm: bool, ctr: &mut Counter) -> Result<(), Stop> {
+    fn run(&mut self, q: &[f64], theta: Option<&[f64]>, warm: bool, ctr: &mut Counter) -> Result<(), Stop> {
         let n = self.n;
         let mi = self.mi;
         self.is_active.fill(false);
         if self.eq_phase.is_some() {
             self.start_after_equalities(q, ctr)?;
+            // The scan's reference moves to this start point, with the screen's bounds.
+            if let Some(theta) = theta {
+                self.anchor_at_start(theta);
+            }
         } else {
             self.start_generic(q, ctr)?;
         }
@@ -1071,7 +1233,37 @@ impl QpBackend for DenseActiveSet {
     /// `TimeLimit` `z` receives the last (dual-feasible, generally primal-infeasible) iterate;
     /// on `Infeasible` / `NumericalError` it is left unchanged.
     fn solve(&mut self, q: &[f64], b_ineq: &[f64], b_eq: &[f64], _warm: Option<&[f64]>, budget: QpBudget, z: &mut [f64]) -> QpReport {
+        self.solve_with(None, q, b_ineq, b_eq, budget, z)
+    }
+
+    /// Use the parametrisation for a [`SlackScreen`] of the dense rows (when the equality phase
+    /// is precomputed and the parametrisation describes at least one dense row).
+    fn set_parametrisation(&mut self, p: &ParametricVectors) -> bool {
+        self.screen = self.build_screen(p);
+        self.screen.is_some()
+    }
+
+    /// As `solve`, the first violation scan pruned by the screen's bounds at `theta` (the same
+    /// iterates and result, bit for bit; see [`SlackScreen`]).
+    fn solve_parametric(
+        &mut self,
+        theta: &[f64],
+        q: &[f64],
+        b_ineq: &[f64],
+        b_eq: &[f64],
+        _warm: Option<&[f64]>,
+        budget: QpBudget,
+        z: &mut [f64],
+    ) -> QpReport {
+        self.solve_with(Some(theta), q, b_ineq, b_eq, budget, z)
+    }
+}
+
+impl DenseActiveSet {
+    /// The solve behind [`QpBackend::solve`] and [`QpBackend::solve_parametric`].
+    fn solve_with(&mut self, theta: Option<&[f64]>, q: &[f64], b_ineq: &[f64], b_eq: &[f64], budget: QpBudget, z: &mut [f64]) -> QpReport {
         let n = self.n;
+        self.evaluated = 0;
         let mi = self.mi;
         let fail = |status| QpReport { status, iterations: 0, objective: f64::NAN };
         self.clear_results();
@@ -1126,9 +1318,9 @@ impl QpBackend for DenseActiveSet {
             }
         }
         let warm = self.settings.warm_start && self.warm_len > 0;
-        let mut res = self.run(q, warm, &mut ctr);
+        let mut res = self.run(q, theta, warm, &mut ctr);
         if warm && res == Err(Stop::Numerical) {
-            res = self.run(q, false, &mut ctr);
+            res = self.run(q, theta, false, &mut ctr);
         }
         let iterations = ctr.iters;
         match res {

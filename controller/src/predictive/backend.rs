@@ -41,6 +41,42 @@ impl QpStructure {
     }
 }
 
+/// How the per-step vectors depend on a small parameter vector `theta` (docs/method.md §5: `q`,
+/// `b_eq` and the output rows of `b_ineq` are affine in `(r_k, x_k, u0_{k-1})`):
+///
+/// ```text
+/// q = Fq theta,   b_eq = Fe theta + e0,   b_ineq[rows[i]] = Fi[i] theta + i0[i]
+/// ```
+///
+/// exactly in real arithmetic on these stored values; the caller computes its vectors from the
+/// same `theta` in floating point (rounding errors of order `eps` times the sizes of the terms).
+/// Inequality rows not listed in `rows` are not described. A backend may use it to bound work
+/// per solve (the active set: a cheap rigorous lower bound on the slack of every listed row at
+/// its start point, so rows that cannot be violated are not evaluated); the answer must not
+/// depend on it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParametricVectors {
+    /// `Fq`, `n x m`.
+    pub q: DMatrix<f64>,
+    /// `Fe`, `m_eq x m`.
+    pub b_eq: DMatrix<f64>,
+    /// `e0`, length `m_eq`.
+    pub b_eq0: Vec<f64>,
+    /// The inequality rows described, ascending.
+    pub rows: Vec<usize>,
+    /// `Fi`, `rows.len() x m`.
+    pub b_ineq: DMatrix<f64>,
+    /// `i0`, length `rows.len()`.
+    pub b_ineq0: Vec<f64>,
+}
+
+impl ParametricVectors {
+    /// Number of parameters `m`.
+    pub fn m(&self) -> usize {
+        self.q.ncols()
+    }
+}
+
 /// How much work one solve may do. In `sim` and lockstep runs only `max_iter` is set, so runs
 /// are deterministic; in real-time runs `deadline` bounds the wall-clock time too (docs/method.md §5a).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -108,6 +144,26 @@ pub trait QpBackend: Send {
     /// constraint-only warm point of docs/method.md §5a); backends may use or ignore it. On `Optimal` the
     /// solution is written to `z` (length `n`). Must not allocate.
     fn solve(&mut self, q: &[f64], b_ineq: &[f64], b_eq: &[f64], warm: Option<&[f64]>, budget: QpBudget, z: &mut [f64]) -> QpReport;
+    /// Take the parametrisation of the vectors (once, at start-up); returns whether this backend
+    /// uses it. Default: not used.
+    fn set_parametrisation(&mut self, _p: &ParametricVectors) -> bool {
+        false
+    }
+    /// [`QpBackend::solve`] with the parameter `theta` the vectors were computed from (see
+    /// [`ParametricVectors`]); the result is the same as `solve`'s. Must not allocate.
+    #[allow(clippy::too_many_arguments)]
+    fn solve_parametric(
+        &mut self,
+        _theta: &[f64],
+        q: &[f64],
+        b_ineq: &[f64],
+        b_eq: &[f64],
+        warm: Option<&[f64]>,
+        budget: QpBudget,
+        z: &mut [f64],
+    ) -> QpReport {
+        self.solve(q, b_ineq, b_eq, warm, budget, z)
+    }
     /// Name of the solver that produced the last answer. Differs from [`QpBackend::name`] only
     /// for composite backends (e.g. the active set answered by its clarabel fallback).
     fn last_solver(&self) -> &'static str {

@@ -11,7 +11,7 @@
 //! this backend that touches the allocator.
 
 use super::active_set::{ActiveSetSettings, DenseActiveSet};
-use super::backend::{QpBackend, QpBudget, QpReport, QpSetupError, QpStatus, QpStructure};
+use super::backend::{ParametricVectors, QpBackend, QpBudget, QpReport, QpSetupError, QpStatus, QpStructure};
 use super::clarabel_backend::{ClarabelBackend, ClarabelSettings};
 
 /// Active set first, clarabel on numerical failure. (Generic over the primary so that the
@@ -56,6 +56,45 @@ impl<P: QpBackend> QpBackend for ActiveSetWithFallback<P> {
 
     fn solve(&mut self, q: &[f64], b_ineq: &[f64], b_eq: &[f64], warm: Option<&[f64]>, budget: QpBudget, z: &mut [f64]) -> QpReport {
         let rep = self.primary.solve(q, b_ineq, b_eq, warm, budget, z);
+        self.after_primary(rep, q, b_ineq, b_eq, warm, budget, z)
+    }
+
+    fn set_parametrisation(&mut self, p: &ParametricVectors) -> bool {
+        self.primary.set_parametrisation(p)
+    }
+
+    fn solve_parametric(
+        &mut self,
+        theta: &[f64],
+        q: &[f64],
+        b_ineq: &[f64],
+        b_eq: &[f64],
+        warm: Option<&[f64]>,
+        budget: QpBudget,
+        z: &mut [f64],
+    ) -> QpReport {
+        let rep = self.primary.solve_parametric(theta, q, b_ineq, b_eq, warm, budget, z);
+        self.after_primary(rep, q, b_ineq, b_eq, warm, budget, z)
+    }
+
+    fn last_solver(&self) -> &'static str {
+        self.last
+    }
+}
+
+impl<P: QpBackend> ActiveSetWithFallback<P> {
+    /// Hand a numerical failure of the primary to clarabel.
+    #[allow(clippy::too_many_arguments)]
+    fn after_primary(
+        &mut self,
+        rep: QpReport,
+        q: &[f64],
+        b_ineq: &[f64],
+        b_eq: &[f64],
+        warm: Option<&[f64]>,
+        budget: QpBudget,
+        z: &mut [f64],
+    ) -> QpReport {
         if rep.status != QpStatus::NumericalError {
             self.last = self.primary.name();
             return rep;
@@ -66,10 +105,6 @@ impl<P: QpBackend> QpBackend for ActiveSetWithFallback<P> {
         self.last = self.fallback.name();
         let fb = self.fallback.solve(q, b_ineq, b_eq, warm, budget, z);
         QpReport { iterations: rep.iterations + fb.iterations, ..fb }
-    }
-
-    fn last_solver(&self) -> &'static str {
-        self.last
     }
 }
 

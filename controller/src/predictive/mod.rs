@@ -10,7 +10,7 @@ pub mod qp;
 pub mod warm_point;
 
 pub use active_set::{ActiveSetSettings, DenseActiveSet};
-pub use backend::{QpBackend, QpBudget, QpReport, QpSetupError, QpStatus, QpStructure};
+pub use backend::{ParametricVectors, QpBackend, QpBudget, QpReport, QpSetupError, QpStatus, QpStructure};
 pub use clarabel_backend::{ClarabelBackend, ClarabelSettings};
 pub use fallback::ActiveSetWithFallback;
 pub use prediction::PredictionMatrices;

@@ -13,7 +13,7 @@
 use super::prediction::PredictionMatrices;
 use super::qp::free_response;
 use super::warm_point::{admissible_interval, clamp_forward, shift};
-use super::{build_backend, MpcQp, QpBackend, QpBudget, QpStatus, StepVectors, TerminalSlack, Weights};
+use super::{build_backend, MpcQp, QpBackend, QpBudget, QpReport, QpStatus, StepVectors, TerminalSlack, Weights};
 use crate::config::{BackendKind, ConfigError};
 use crate::control::StepPath;
 use shared_types::Limits;
@@ -30,15 +30,37 @@ pub(crate) struct Variant {
     pub b_eq: Vec<f64>,
     pub z: Vec<f64>,
     pub warm: Vec<f64>,
+    /// `theta = (r, x, u_in)` of the step (see [`MpcQp::parametric`]).
+    theta: Vec<f64>,
 }
 
 impl Variant {
     fn new(pred: &PredictionMatrices, w: &Weights, limits: &Limits, slack: TerminalSlack, s: &SolverSettings) -> Result<Self, ConfigError> {
         let qp = MpcQp::new(pred, w, limits, slack);
-        let backend = build_backend(s.backend, &qp.structure, s.max_iter)
+        let mut backend = build_backend(s.backend, &qp.structure, s.max_iter)
             .map_err(|e| ConfigError::new(format!("{}.backend", s.table), s.backend.as_str(), e.to_string()))?;
+        backend.set_parametrisation(qp.parametric());
         let (n, mi, me) = (qp.n(), qp.structure.m_ineq(), qp.structure.m_eq());
-        Ok(Variant { qp, backend, q: vec![0.0; n], b_ineq: vec![0.0; mi], b_eq: vec![0.0; me], z: vec![0.0; n], warm: vec![0.0; n] })
+        let theta = vec![0.0; qp.parametric().m()];
+        Ok(Variant { qp, backend, q: vec![0.0; n], b_ineq: vec![0.0; mi], b_eq: vec![0.0; me], z: vec![0.0; n], warm: vec![0.0; n], theta })
+    }
+
+    /// Fill the vectors of this variant for a step and solve them within the budget (with the
+    /// step's `theta` when the vectors were formed from a known state).
+    fn fill_and_solve(&mut self, sv: &StepVectors<'_>, du0: &[f64], budget: QpBudget) -> QpReport {
+        self.qp.fill_vectors(sv, &mut self.q, &mut self.b_ineq, &mut self.b_eq);
+        // The warm point as a full QP point, only for backends that use one.
+        let warm = if self.backend.uses_warm_point() {
+            self.qp.complete_slacks(du0, &self.b_ineq, &self.b_eq, &mut self.warm);
+            Some(&self.warm[..])
+        } else {
+            None
+        };
+        if self.qp.theta(sv, &mut self.theta) {
+            self.backend.solve_parametric(&self.theta, &self.q, &self.b_ineq, &self.b_eq, warm, budget, &mut self.z)
+        } else {
+            self.backend.solve(&self.q, &self.b_ineq, &self.b_eq, warm, budget, &mut self.z)
+        }
     }
 }
 
@@ -258,17 +280,9 @@ impl MpcCore {
                 state: if has_output_offset { None } else { Some((x, u_in)) },
             };
             let nom = &mut self.nominal;
-            nom.qp.fill_vectors(&sv, &mut nom.q, &mut nom.b_ineq, &mut nom.b_eq);
             let offset = nom.qp.cost_offset(&sv);
-            // The warm point as a full QP point, only for backends that use one.
-            let warm = if nom.backend.uses_warm_point() {
-                nom.qp.complete_slacks(&self.du0, &nom.b_ineq, &nom.b_eq, &mut nom.warm);
-                Some(&nom.warm[..])
-            } else {
-                None
-            };
             // 4. Solve within the budget.
-            let rep = nom.backend.solve(&nom.q, &nom.b_ineq, &nom.b_eq, warm, budget, &mut nom.z);
+            let rep = nom.fill_and_solve(&sv, &self.du0, budget);
             iterations += rep.iterations;
             self.counts.count(rep.status, nom.backend.as_ref());
             let try_fallback = rep.status.is_infeasible() || (rep.status == QpStatus::NumericalError && self.fallback_on_numerical_error);
@@ -279,14 +293,7 @@ impl MpcCore {
             } else if try_fallback {
                 // Slack-variable fallback: one terminal slack per row, always feasible.
                 let fb = &mut self.fallback;
-                fb.qp.fill_vectors(&sv, &mut fb.q, &mut fb.b_ineq, &mut fb.b_eq);
-                let warm = if fb.backend.uses_warm_point() {
-                    fb.qp.complete_slacks(&self.du0, &fb.b_ineq, &fb.b_eq, &mut fb.warm);
-                    Some(&fb.warm[..])
-                } else {
-                    None
-                };
-                let rep = fb.backend.solve(&fb.q, &fb.b_ineq, &fb.b_eq, warm, budget, &mut fb.z);
+                let rep = fb.fill_and_solve(&sv, &self.du0, budget);
                 iterations += rep.iterations;
                 self.counts.count(rep.status, fb.backend.as_ref());
                 if rep.status.has_solution() {

@@ -23,7 +23,7 @@
 //! The comparison OF-MPC (docs/method.md §6) uses the same rows "without compensation": `ur = 0` and
 //! `u0_{k-1} = u_{k-1}`.
 
-use super::backend::QpStructure;
+use super::backend::{ParametricVectors, QpStructure};
 use super::prediction::PredictionMatrices;
 use nalgebra::{DMatrix, DVector};
 use shared_types::Limits;
@@ -99,6 +99,9 @@ pub struct MpcQp {
     neg2_gamma_gt: DMatrix<f64>,
     /// `q_du = M [r; x; u_in]` with `M = -2 gamma G' [1, -P, -V]` (c x (n+2)), precomputed.
     q_map: DMatrix<f64>,
+    /// `q`, `b_eq` and the output rows of `b_ineq` as affine maps of `theta = (r, x, u_in)`
+    /// (the same products `fill_vectors` forms with a known state), for the backends.
+    parametric: ParametricVectors,
     gamma: f64,
 }
 
@@ -187,6 +190,19 @@ impl MpcQp {
                 }
             }
         });
+        let q_map = {
+            let nx = pred.p_mat.ncols();
+            let mut basis = DMatrix::zeros(p, nx + 2);
+            for i in 0..p {
+                basis[(i, 0)] = 1.0;
+                for j in 0..nx {
+                    basis[(i, 1 + j)] = -pred.p_mat[(i, j)];
+                }
+                basis[(i, nx + 1)] = -pred.v[i];
+            }
+            pred.g.transpose() * basis * (-2.0 * w.gamma)
+        };
+        let parametric = Self::parametrisation(pred, &q_map, n, limits, &layout);
         MpcQp {
             structure: QpStructure { h, a_ineq, a_eq },
             slack,
@@ -195,19 +211,63 @@ impl MpcQp {
             limits: *limits,
             layout,
             neg2_gamma_gt: pred.g.transpose() * (-2.0 * w.gamma),
-            q_map: {
-                let nx = pred.p_mat.ncols();
-                let mut basis = DMatrix::zeros(p, nx + 2);
-                for i in 0..p {
-                    basis[(i, 0)] = 1.0;
-                    for j in 0..nx {
-                        basis[(i, 1 + j)] = -pred.p_mat[(i, j)];
-                    }
-                    basis[(i, nx + 1)] = -pred.v[i];
-                }
-                pred.g.transpose() * basis * (-2.0 * w.gamma)
-            },
+            q_map,
+            parametric,
             gamma: w.gamma,
+        }
+    }
+
+    /// The vectors as affine maps of `theta = (r, x_1 .. x_nx, u_in)` (docs/method.md §5):
+    /// `q_du = M theta`, `b_eq = r - Pt x - Vt u_in`, output rows `y_max - P_i x - V_i u_in` and
+    /// `-y_min + P_i x + V_i u_in`. The magnitude and rate rows also depend on `u_{k-1}` and `ur_k`
+    /// and are not described.
+    fn parametrisation(
+        pred: &PredictionMatrices,
+        q_map: &DMatrix<f64>,
+        n: usize,
+        limits: &Limits,
+        layout: &RowLayout,
+    ) -> ParametricVectors {
+        let (p, c, nx) = (pred.p, pred.c, pred.order());
+        let m = nx + 2;
+        let mut q = DMatrix::zeros(n, m);
+        q.view_mut((0, 0), (c, m)).copy_from(q_map);
+        let b_eq = DMatrix::from_fn(pred.n_terminal, m, |i, j| match j {
+            0 => 1.0,
+            j if j == m - 1 => -pred.vt[i],
+            j => -pred.pt[(i, j - 1)],
+        });
+        let (mut rows, mut fi, mut i0) = (Vec::new(), Vec::new(), Vec::new());
+        for (start, bound, sign) in [(layout.y_max, limits.y_max, 1.0), (layout.y_min, limits.y_min.map(|v| -v), -1.0)] {
+            let (Some(r0), Some(bound)) = (start, bound) else { continue };
+            for i in 0..p {
+                rows.push(r0 + i);
+                i0.push(bound);
+                fi.push(0.0);
+                fi.extend((0..nx).map(|j| -sign * pred.p_mat[(i, j)]));
+                fi.push(-sign * pred.v[i]);
+            }
+        }
+        let b_ineq = DMatrix::from_row_slice(rows.len(), m, &fi);
+        ParametricVectors { q, b_eq, b_eq0: vec![0.0; pred.n_terminal], rows, b_ineq, b_ineq0: i0 }
+    }
+
+    /// The parametrisation of the vectors (see [`ParametricVectors`]); `theta` by [`MpcQp::theta`].
+    pub fn parametric(&self) -> &ParametricVectors {
+        &self.parametric
+    }
+
+    /// `theta = (r, x, u_in)` of a step whose vectors are filled from a known state (the form
+    /// [`MpcQp::parametric`] describes); false (and `out` untouched) otherwise.
+    pub fn theta(&self, s: &StepVectors<'_>, out: &mut [f64]) -> bool {
+        match s.state {
+            Some((x, u_in)) if x.len() + 2 == self.q_map.ncols() && out.len() == x.len() + 2 => {
+                out[0] = s.r;
+                out[1..=x.len()].copy_from_slice(x);
+                out[x.len() + 1] = u_in;
+                true
+            }
+            _ => false,
         }
     }
 
@@ -319,13 +379,31 @@ impl MpcQp {
 }
 
 /// `y = P x + V u0_prev` into a preallocated slice, for the free responses (no temporaries).
+///
+/// `P` is column-major, so its columns are contiguous slices and the loop runs without index
+/// checks; every entry is summed in the same order as `((P_i0 x_0 + P_i1 x_1) + ..) + V_i u0_prev`,
+/// so the result is bit for bit the row-by-row formula.
 pub fn free_response(p_mat: &DMatrix<f64>, v: &DVector<f64>, x: &[f64], u0_prev: f64, out: &mut [f64]) {
-    for (i, o) in out.iter_mut().enumerate() {
-        let mut acc = 0.0;
-        for (j, xj) in x.iter().enumerate() {
-            acc += p_mat[(i, j)] * xj;
+    let rows = out.len();
+    let cols = p_mat.as_slice();
+    let v = &v.as_slice()[..rows];
+    match x {
+        // The modified plant (docs/method.md §5): two states, the common case, unrolled.
+        [x0, x1] if p_mat.nrows() == rows && p_mat.ncols() == 2 => {
+            let (c0, c1) = (&cols[..rows], &cols[rows..2 * rows]);
+            for (((o, &p0), &p1), &vi) in out.iter_mut().zip(c0).zip(c1).zip(v) {
+                *o = (0.0 + p0 * x0 + p1 * x1) + vi * u0_prev;
+            }
         }
-        *o = acc + v[i] * u0_prev;
+        _ => {
+            for (i, o) in out.iter_mut().enumerate() {
+                let mut acc = 0.0;
+                for (j, xj) in x.iter().enumerate() {
+                    acc += p_mat[(i, j)] * xj;
+                }
+                *o = acc + v[i] * u0_prev;
+            }
+        }
     }
 }
 
