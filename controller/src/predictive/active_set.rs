@@ -692,9 +692,21 @@ impl DenseActiveSet {
         }
         let theta_l1: f64 = theta.iter().map(|v| v.abs()).sum();
         self.s_ref.fill(f64::NEG_INFINITY);
-        for (r, &k) in sc.rows.iter().enumerate() {
-            let sk = dot(&sc.s[r * sc.m..(r + 1) * sc.m], theta) + sc.c[r];
-            self.s_ref[k] = sk - (sc.smax[r] * theta_l1 + sc.cabs[r]);
+        let rows = sc.rows.iter().zip(sc.s.chunks_exact(sc.m)).zip(&sc.c).zip(sc.smax.iter().zip(&sc.cabs));
+        match theta {
+            // The modified plant (docs/method.md §5): theta = (r, x1, x2, u_in).
+            &[t0, t1, t2, t3] => {
+                for (((&k, s), &c), (&smax, &cabs)) in rows {
+                    let sk = (s[0] * t0 + s[1] * t1) + (s[2] * t2 + s[3] * t3) + c;
+                    self.s_ref[k] = sk - (smax * theta_l1 + cabs);
+                }
+            }
+            _ => {
+                for (((&k, s), &c), (&smax, &cabs)) in rows {
+                    let sk = dot(s, theta) + c;
+                    self.s_ref[k] = sk - (smax * theta_l1 + cabs);
+                }
+            }
         }
         self.rhs_ref.copy_from_slice(&self.rhs[..self.mi]);
         self.x_ref.copy_from_slice(&self.x);
@@ -1270,22 +1282,30 @@ impl DenseActiveSet {
         if q.len() != n || b_ineq.len() != mi || b_eq.len() != self.me || z.len() != n {
             return fail(QpStatus::NumericalError);
         }
-        if q.iter().chain(b_eq).any(|v| !v.is_finite()) || b_ineq.iter().any(|v| v.is_nan()) {
+        if q.iter().chain(b_eq).any(|v| !v.is_finite()) {
+            return fail(QpStatus::NumericalError);
+        }
+        let ft = self.settings.feas_tol;
+        // One pass normalises the right-hand sides and notes NaN and -inf (checked after it).
+        let mut nan = false;
+        let mut neg_inf = false;
+        for (((r, t), &b), &inv) in self.rhs[..mi].iter_mut().zip(&mut self.tol[..mi]).zip(b_ineq).zip(&self.inv_norm[..mi]) {
+            nan |= b.is_nan();
+            neg_inf |= b == f64::NEG_INFINITY;
+            let v = -b * inv;
+            *r = v;
+            *t = ft * (1.0 + v.abs());
+        }
+        if nan {
             return fail(QpStatus::NumericalError);
         }
         // b_ineq = +inf rows are allowed (never active); -inf is infeasible.
-        let ft = self.settings.feas_tol;
-        if b_ineq.contains(&f64::NEG_INFINITY) {
+        if neg_inf {
             for (k, &b) in b_ineq.iter().enumerate() {
                 if b == f64::NEG_INFINITY && self.inv_norm[k] != 0.0 {
                     return fail(QpStatus::Infeasible);
                 }
             }
-        }
-        for (((r, t), &b), &inv) in self.rhs[..mi].iter_mut().zip(&mut self.tol[..mi]).zip(b_ineq).zip(&self.inv_norm[..mi]) {
-            let v = -b * inv;
-            *r = v;
-            *t = ft * (1.0 + v.abs());
         }
         for &k in &self.zero_rows {
             let b = b_ineq[k];

@@ -209,11 +209,16 @@ impl MpcCore {
 
     fn terminal_prediction(&self) -> [f64; 2] {
         let mut yt = [f64::NAN; 2];
-        for (i, y) in yt.iter_mut().enumerate().take(self.pred.n_terminal) {
-            *y = self.yt_free[i];
-            for j in 0..self.pred.c {
-                *y += self.pred.gt[(i, j)] * self.du0[j];
+        let nt = self.pred.n_terminal;
+        // Gt is column-major (n_t x c): column j holds the coefficients of du0_j; the sum runs
+        // over j in order, as yt_free_i + sum_j Gt_ij du0_j.
+        let gt = self.pred.gt.as_slice();
+        for (i, y) in yt.iter_mut().enumerate().take(nt) {
+            let mut acc = self.yt_free[i];
+            for (col, d) in gt.chunks_exact(nt).zip(&self.du0) {
+                acc += col[i] * d;
             }
+            *y = acc;
         }
         yt
     }

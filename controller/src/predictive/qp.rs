@@ -99,6 +99,8 @@ pub struct MpcQp {
     neg2_gamma_gt: DMatrix<f64>,
     /// `q_du = M [r; x; u_in]` with `M = -2 gamma G' [1, -P, -V]` (c x (n+2)), precomputed.
     q_map: DMatrix<f64>,
+    /// `q_map` row-major (the per-step product runs over contiguous rows).
+    q_rows: Vec<f64>,
     /// `q`, `b_eq` and the output rows of `b_ineq` as affine maps of `theta = (r, x, u_in)`
     /// (the same products `fill_vectors` forms with a known state), for the backends.
     parametric: ParametricVectors,
@@ -211,6 +213,7 @@ impl MpcQp {
             limits: *limits,
             layout,
             neg2_gamma_gt: pred.g.transpose() * (-2.0 * w.gamma),
+            q_rows: (0..q_map.nrows()).flat_map(|j| q_map.row(j).iter().copied().collect::<Vec<_>>()).collect(),
             q_map,
             parametric,
             gamma: w.gamma,
@@ -282,11 +285,12 @@ impl MpcQp {
         q.fill(0.0);
         match s.state {
             Some((x, u_in)) if x.len() + 2 == self.q_map.ncols() => {
-                let m = &self.q_map;
-                for (j, qj) in q.iter_mut().enumerate().take(c) {
-                    let mut acc = m[(j, 0)] * s.r + m[(j, x.len() + 1)] * u_in;
-                    for (k, xk) in x.iter().enumerate() {
-                        acc += m[(j, 1 + k)] * xk;
+                let nx = x.len();
+                // Row-major rows of the map: the same sum as M_j0 r + M_j,last u_in + sum_k M_j,1+k x_k.
+                for (qj, m) in q.iter_mut().zip(self.q_rows.chunks_exact(nx + 2)) {
+                    let mut acc = m[0] * s.r + m[nx + 1] * u_in;
+                    for (mk, xk) in m[1..=nx].iter().zip(x) {
+                        acc += mk * xk;
                     }
                     *qj = acc;
                 }
