@@ -938,12 +938,16 @@ impl DenseActiveSet {
     /// iterates do not depend on the pruning.
     fn most_violated(&mut self) -> Result<(usize, f64), Stop> {
         let mi = self.mi;
-        let mut acc = 0.0;
-        for (p, &x) in self.prefix.iter_mut().zip(&self.x) {
-            acc += x;
-            *p = acc;
+        if !self.groups.prefix.is_empty() {
+            let mut acc = 0.0;
+            for (p, &x) in self.prefix.iter_mut().zip(&self.x) {
+                acc += x;
+                *p = acc;
+            }
         }
-        let delta = if self.ref_valid {
+        let delta = if self.groups.dense.is_empty() {
+            0.0 // no row to prune
+        } else if self.ref_valid {
             let mut d2 = 0.0;
             for (a, b) in self.x.iter().zip(&self.x_ref) {
                 d2 += (a - b) * (a - b);
@@ -1084,7 +1088,12 @@ impl DenseActiveSet {
     fn run(&mut self, q: &[f64], theta: Option<&[f64]>, warm: bool, ctr: &mut Counter) -> Result<(), Stop> {
         let n = self.n;
         let mi = self.mi;
-        self.is_active.fill(false);
+        // Only the rows of the last run can be marked active.
+        for &k in &self.act[..self.iq] {
+            if k < mi {
+                self.is_active[k] = false;
+            }
+        }
         if self.eq_phase.is_some() {
             self.start_after_equalities(q, ctr)?;
             // The scan's reference moves to this start point, with the screen's bounds.

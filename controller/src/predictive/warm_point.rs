@@ -11,9 +11,10 @@ use shared_types::Limits;
 /// the magnitude window on the first move; the magnitude limits then win (they are the
 /// actuator's hard limits).
 pub fn clamp_forward(v: &mut [f64], u_applied_prev: f64, limits: &Limits) {
+    let b = limits.bounds();
     let mut prev = u_applied_prev;
     for vi in v.iter_mut() {
-        let (lo, hi) = admissible_interval(prev, limits);
+        let (lo, hi) = interval(prev, &b);
         *vi = vi.clamp(lo, hi);
         prev = *vi;
     }
@@ -21,7 +22,11 @@ pub fn clamp_forward(v: &mut [f64], u_applied_prev: f64, limits: &Limits) {
 
 /// The interval of inputs allowed after `prev` by the magnitude and rate limits.
 pub fn admissible_interval(prev: f64, limits: &Limits) -> (f64, f64) {
-    let b = limits.bounds();
+    interval(prev, &limits.bounds())
+}
+
+#[inline]
+fn interval(prev: f64, b: &shared_types::Bounds) -> (f64, f64) {
     let (u_min, u_max) = (b.u_min, b.u_max);
     let lo = u_min.max(prev + b.du_min);
     let hi = u_max.min(prev + b.du_max);
