@@ -297,6 +297,8 @@ struct SlackScreen {
     /// `margin_k = smax_k |theta|_1 + cabs_k` (both already times [`SCREEN_MARGIN`]).
     smax: Vec<f64>,
     cabs: Vec<f64>,
+    /// For `m = 4`: `[S_k0, S_k1, S_k2, S_k3, c_k, smax_k, cabs_k]` per row, one contiguous stream.
+    packed4: Vec<[f64; 7]>,
 }
 
 /// Dense Goldfarb–Idnani dual active-set solver (see the module docs).
@@ -340,6 +342,11 @@ pub struct DenseActiveSet {
     screen: Option<SlackScreen>,
     /// Rows evaluated exactly by the violation scans of the last solve (for tests of the pruning).
     evaluated: usize,
+    /// Positions in `groups.dense` of the rows the screen could not rule out at the start point
+    /// (`cand[..cand_len]`), valid while `x` has not moved since ([`Self::anchor_at_start`]).
+    cand: Vec<usize>,
+    cand_len: usize,
+    cand_valid: bool,
     /// Whether `j` / `r` currently hold the factorisation of the active set (lazily restored
     /// from the equality phase only when an inequality must be added).
     factor_valid: bool,
@@ -542,6 +549,9 @@ impl DenseActiveSet {
             eq_phase: None,
             screen: None,
             evaluated: 0,
+            cand: Vec::new(),
+            cand_len: 0,
+            cand_valid: false,
             factor_valid: false,
         };
         solver.eq_phase = solver.precompute_equality_phase();
@@ -651,7 +661,8 @@ impl DenseActiveSet {
             }
         }
         // s_k = n_k'x - rhs_k, rhs_k = -b_k / |a_k|, b_k = Fi theta + i0.
-        let mut screen = SlackScreen { m, rows: Vec::new(), s: Vec::new(), c: Vec::new(), smax: Vec::new(), cabs: Vec::new() };
+        let mut screen =
+            SlackScreen { m, rows: Vec::new(), s: Vec::new(), c: Vec::new(), smax: Vec::new(), cabs: Vec::new(), packed4: Vec::new() };
         for (r, &k) in p.rows.iter().enumerate() {
             if !matches!(self.kinds[k], RowKind::Dense { .. }) {
                 continue;
@@ -678,6 +689,14 @@ impl DenseActiveSet {
             screen.smax.push(SCREEN_MARGIN * smax);
             screen.cabs.push(SCREEN_MARGIN * c_abs);
         }
+        if m == 4 {
+            screen.packed4 = (0..screen.rows.len())
+                .map(|r| {
+                    let s = &screen.s[4 * r..4 * r + 4];
+                    [s[0], s[1], s[2], s[3], screen.c[r], screen.smax[r], screen.cabs[r]]
+                })
+                .collect();
+        }
         let finite = screen.s.iter().chain(&screen.c).chain(&screen.smax).chain(&screen.cabs).all(|v| v.is_finite());
         (finite && !screen.rows.is_empty()).then_some(screen)
     }
@@ -692,22 +711,35 @@ impl DenseActiveSet {
         }
         let theta_l1: f64 = theta.iter().map(|v| v.abs()).sum();
         self.s_ref.fill(f64::NEG_INFINITY);
-        let rows = sc.rows.iter().zip(sc.s.chunks_exact(sc.m)).zip(&sc.c).zip(sc.smax.iter().zip(&sc.cabs));
+        // When the screen covers every dense row (the same rows in the same order as
+        // `groups.dense`), the first scan from this point evaluates only the dense rows whose
+        // bound is negative: they are listed here.
+        let list = sc.rows.len() == self.groups.dense.len();
+        let mut cand_len = 0;
+        let mut note = |r: usize, k: usize, bound: f64, s_ref: &mut [f64]| {
+            s_ref[k] = bound;
+            if list && bound < 0.0 {
+                self.cand[cand_len] = r;
+                cand_len += 1;
+            }
+        };
         match theta {
             // The modified plant (docs/method.md §5): theta = (r, x1, x2, u_in).
-            &[t0, t1, t2, t3] => {
-                for (((&k, s), &c), (&smax, &cabs)) in rows {
-                    let sk = (s[0] * t0 + s[1] * t1) + (s[2] * t2 + s[3] * t3) + c;
-                    self.s_ref[k] = sk - (smax * theta_l1 + cabs);
+            &[t0, t1, t2, t3] if sc.packed4.len() == sc.rows.len() => {
+                for (r, (&k, e)) in sc.rows.iter().zip(&sc.packed4).enumerate() {
+                    let sk = (e[0] * t0 + e[1] * t1) + (e[2] * t2 + e[3] * t3) + e[4];
+                    note(r, k, sk - (e[5] * theta_l1 + e[6]), &mut self.s_ref);
                 }
             }
             _ => {
-                for (((&k, s), &c), (&smax, &cabs)) in rows {
-                    let sk = dot(s, theta) + c;
-                    self.s_ref[k] = sk - (smax * theta_l1 + cabs);
+                for (r, &k) in sc.rows.iter().enumerate() {
+                    let sk = dot(&sc.s[r * sc.m..(r + 1) * sc.m], theta) + sc.c[r];
+                    note(r, k, sk - (sc.smax[r] * theta_l1 + sc.cabs[r]), &mut self.s_ref);
                 }
             }
         }
+        self.cand_len = cand_len;
+        self.cand_valid = list;
         self.rhs_ref.copy_from_slice(&self.rhs[..self.mi]);
         self.x_ref.copy_from_slice(&self.x);
         self.ref_valid = true;
@@ -885,6 +917,7 @@ impl DenseActiveSet {
         let iq = self.iq;
         if primal {
             axpy(t, &self.zd, &mut self.x);
+            self.cand_valid = false;
         }
         for p in 0..iq {
             let v = self.u[p] - t * self.rd[p];
@@ -979,16 +1012,26 @@ impl DenseActiveSet {
         }
         let mut evaluated = g.unit.len() + g.prefix.len();
         let mut dense_evaluated = 0usize;
-        for &(k, lo, len, off) in &g.dense {
-            if !full && self.s_ref[k] - (rhs[k] - self.rhs_ref[k]) - delta >= 0.0 {
-                continue;
+        if self.cand_valid && !full {
+            // First scan from the screened start point: only the rows it could not rule out.
+            self.cand_valid = false;
+            for &r in &self.cand[..self.cand_len] {
+                let (k, lo, len, off) = g.dense[r];
+                dense_evaluated += 1;
+                consider(k, dot(&dense[off..off + len], &x[lo..lo + len]) - rhs[k]);
             }
-            dense_evaluated += 1;
-            let sk = dot(&dense[off..off + len], &x[lo..lo + len]) - rhs[k];
-            if full {
-                self.s_ref[k] = sk;
+        } else {
+            for &(k, lo, len, off) in &g.dense {
+                if !full && self.s_ref[k] - (rhs[k] - self.rhs_ref[k]) - delta >= 0.0 {
+                    continue;
+                }
+                dense_evaluated += 1;
+                let sk = dot(&dense[off..off + len], &x[lo..lo + len]) - rhs[k];
+                if full {
+                    self.s_ref[k] = sk;
+                }
+                consider(k, sk);
             }
-            consider(k, sk);
         }
         evaluated += dense_evaluated;
         self.evaluated += evaluated;
@@ -1094,6 +1137,7 @@ impl DenseActiveSet {
                 self.is_active[k] = false;
             }
         }
+        self.cand_valid = false;
         if self.eq_phase.is_some() {
             self.start_after_equalities(q, ctr)?;
             // The scan's reference moves to this start point, with the screen's bounds.
@@ -1261,6 +1305,8 @@ impl QpBackend for DenseActiveSet {
     /// is precomputed and the parametrisation describes at least one dense row).
     fn set_parametrisation(&mut self, p: &ParametricVectors) -> bool {
         self.screen = self.build_screen(p);
+        self.cand = vec![0; self.groups.dense.len()];
+        self.cand_valid = false;
         self.screen.is_some()
     }
 
