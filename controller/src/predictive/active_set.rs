@@ -48,6 +48,12 @@
 //!   The reference (`x_ref`, all slacks there) carries over from solve to solve and moves when
 //!   more than half of the rows had to be evaluated in the previous scan. The row chosen is the one a full scan
 //!   would choose, so the iterates are the same as without pruning.
+//! * **Screened start.** Given the vectors' parametrisation ([`ParametricVectors`]: for the MPC
+//!   QPs `q`, `b_eq` and the output rows are affine in `theta = (r, x_k, u0_{k-1})`,
+//!   docs/method.md §5), the start point and the dense rows' slacks there are affine in `theta`
+//!   too: `solve_parametric` bounds them with `m` products per row and a rigorous rounding
+//!   margin, re-anchors the scan there, and the first scan evaluates only the rows whose bound
+//!   is negative (none, when no output limit is near). Same iterates, bit for bit.
 //! * The objective at the optimum is `1/2 (q'x + sum_A u_p n_p'x)` (from `Hx + q = N_A u`),
 //!   O(n |A|) instead of O(n^2).
 //!
@@ -710,11 +716,13 @@ impl DenseActiveSet {
             return false;
         }
         let theta_l1: f64 = theta.iter().map(|v| v.abs()).sum();
-        self.s_ref.fill(f64::NEG_INFINITY);
         // When the screen covers every dense row (the same rows in the same order as
         // `groups.dense`), the first scan from this point evaluates only the dense rows whose
-        // bound is negative: they are listed here.
+        // bound is negative: they are listed here. (Only dense rows' `s_ref` are read.)
         let list = sc.rows.len() == self.groups.dense.len();
+        if !list {
+            self.s_ref.fill(f64::NEG_INFINITY);
+        }
         let mut cand_len = 0;
         let mut note = |r: usize, k: usize, bound: f64, s_ref: &mut [f64]| {
             s_ref[k] = bound;
@@ -1004,11 +1012,22 @@ impl DenseActiveSet {
             }
         };
         let g = &self.groups;
+        // Unit and prefix rows: a first pass only asks whether any row is violated (or NaN),
+        // `!(s >= -tol)`; the rows are visited again for the choice only then.
+        let mut flagged = false;
         for &(k, col, val) in &g.unit {
-            consider(k, val * x[col] - rhs[k]);
+            flagged |= !(val * x[col] - rhs[k] >= -tol[k]);
         }
         for &(k, last, val) in &g.prefix {
-            consider(k, val * prefix[last] - rhs[k]);
+            flagged |= !(val * prefix[last] - rhs[k] >= -tol[k]);
+        }
+        if flagged {
+            for &(k, col, val) in &g.unit {
+                consider(k, val * x[col] - rhs[k]);
+            }
+            for &(k, last, val) in &g.prefix {
+                consider(k, val * prefix[last] - rhs[k]);
+            }
         }
         let mut evaluated = g.unit.len() + g.prefix.len();
         let mut dense_evaluated = 0usize;
