@@ -624,6 +624,7 @@ impl DenseActiveSet {
 
     /// The [`SlackScreen`] of a parametrisation: `None` without a precomputed equality phase, when
     /// the dimensions do not match, no dense row is described, or a map is not finite.
+    #[allow(clippy::needless_range_loop)] // index loops read like the products they form
     fn build_screen(&self, p: &ParametricVectors) -> Option<SlackScreen> {
         let (n, mi, me) = (self.n, self.mi, self.me);
         let m = p.m();
