@@ -724,30 +724,36 @@ impl DenseActiveSet {
         if !list {
             self.s_ref.fill(f64::NEG_INFINITY);
         }
-        let mut cand_len = 0;
-        let mut note = |r: usize, k: usize, bound: f64, s_ref: &mut [f64]| {
-            s_ref[k] = bound;
-            if list && bound < 0.0 {
-                self.cand[cand_len] = r;
-                cand_len += 1;
-            }
-        };
+        let mut negative = false;
         match theta {
             // The modified plant (docs/method.md §5): theta = (r, x1, x2, u_in).
             &[t0, t1, t2, t3] if sc.packed4.len() == sc.rows.len() => {
-                for (r, (&k, e)) in sc.rows.iter().zip(&sc.packed4).enumerate() {
+                for (&k, e) in sc.rows.iter().zip(&sc.packed4) {
                     let sk = (e[0] * t0 + e[1] * t1) + (e[2] * t2 + e[3] * t3) + e[4];
-                    note(r, k, sk - (e[5] * theta_l1 + e[6]), &mut self.s_ref);
+                    let bound = sk - (e[5] * theta_l1 + e[6]);
+                    self.s_ref[k] = bound;
+                    negative |= bound < 0.0;
                 }
             }
             _ => {
                 for (r, &k) in sc.rows.iter().enumerate() {
                     let sk = dot(&sc.s[r * sc.m..(r + 1) * sc.m], theta) + sc.c[r];
-                    note(r, k, sk - (sc.smax[r] * theta_l1 + sc.cabs[r]), &mut self.s_ref);
+                    let bound = sk - (sc.smax[r] * theta_l1 + sc.cabs[r]);
+                    self.s_ref[k] = bound;
+                    negative |= bound < 0.0;
                 }
             }
         }
-        self.cand_len = cand_len;
+        // Rows the bound could not rule out (usually none): listed for the first scan.
+        self.cand_len = 0;
+        if list && negative {
+            for (r, &k) in sc.rows.iter().enumerate() {
+                if self.s_ref[k] < 0.0 {
+                    self.cand[self.cand_len] = r;
+                    self.cand_len += 1;
+                }
+            }
+        }
         self.cand_valid = list;
         self.rhs_ref.copy_from_slice(&self.rhs[..self.mi]);
         self.x_ref.copy_from_slice(&self.x);
@@ -1362,20 +1368,18 @@ impl DenseActiveSet {
         }
         let ft = self.settings.feas_tol;
         // One pass normalises the right-hand sides and notes NaN and -inf (checked after it).
-        let mut nan = false;
-        let mut neg_inf = false;
+        let mut non_finite = false;
         for (((r, t), &b), &inv) in self.rhs[..mi].iter_mut().zip(&mut self.tol[..mi]).zip(b_ineq).zip(&self.inv_norm[..mi]) {
-            nan |= b.is_nan();
-            neg_inf |= b == f64::NEG_INFINITY;
+            non_finite |= !b.is_finite();
             let v = -b * inv;
             *r = v;
             *t = ft * (1.0 + v.abs());
         }
-        if nan {
+        if non_finite && b_ineq.iter().any(|b| b.is_nan()) {
             return fail(QpStatus::NumericalError);
         }
         // b_ineq = +inf rows are allowed (never active); -inf is infeasible.
-        if neg_inf {
+        if non_finite {
             for (k, &b) in b_ineq.iter().enumerate() {
                 if b == f64::NEG_INFINITY && self.inv_norm[k] != 0.0 {
                     return fail(QpStatus::Infeasible);
