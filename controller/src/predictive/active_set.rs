@@ -48,6 +48,12 @@
 //!   The reference (`x_ref`, all slacks there) carries over from solve to solve and moves when
 //!   more than half of the rows had to be evaluated in the previous scan. The row chosen is the one a full scan
 //!   would choose, so the iterates are the same as without pruning.
+//! * **Screened start.** Given the vectors' parametrisation ([`ParametricVectors`]: for the MPC
+//!   QPs `q`, `b_eq` and the output rows are affine in `theta = (r, x_k, u0_{k-1})`,
+//!   docs/method.md §5), the start point and the dense rows' slacks there are affine in `theta`
+//!   too: `solve_parametric` bounds them with `m` products per row and a rigorous rounding
+//!   margin, re-anchors the scan there, and the first scan evaluates only the rows whose bound
+//!   is negative (none, when no output limit is near). Same iterates, bit for bit.
 //! * The objective at the optimum is `1/2 (q'x + sum_A u_p n_p'x)` (from `Hx + q = N_A u`),
 //!   O(n |A|) instead of O(n^2).
 //!
@@ -80,7 +86,7 @@
 //! * Non-finite `q`/`b_eq`, NaN in `b_ineq`, wrong slice lengths, or non-finite iterates give
 //!   `NumericalError`; nothing in `solve` panics on bad data.
 
-use super::backend::{QpBackend, QpBudget, QpReport, QpSetupError, QpStatus, QpStructure};
+use super::backend::{ParametricVectors, QpBackend, QpBudget, QpReport, QpSetupError, QpStatus, QpStructure};
 use std::time::Instant;
 
 const NAME: &str = "active_set";
@@ -224,6 +230,32 @@ fn classify(row: &[f64], dense: &mut Vec<f64>) -> RowKind {
     }
 }
 
+/// The inequality rows by [`RowKind`], for the violation scan (zero rows are left out).
+#[derive(Debug, Clone, Default)]
+struct RowGroups {
+    /// `(row, col, val)` of the unit rows.
+    unit: Vec<(usize, usize, f64)>,
+    /// `(row, last, val)` of the prefix rows.
+    prefix: Vec<(usize, usize, f64)>,
+    /// `(row, lo, len, off)` of the dense rows.
+    dense: Vec<(usize, usize, usize, usize)>,
+}
+
+impl RowGroups {
+    fn new(kinds: &[RowKind]) -> Self {
+        let mut g = RowGroups::default();
+        for (k, &kind) in kinds.iter().enumerate() {
+            match kind {
+                RowKind::Zero => {}
+                RowKind::Unit { col, val } => g.unit.push((k, col, val)),
+                RowKind::Prefix { last, val } => g.prefix.push((k, last, val)),
+                RowKind::Dense { lo, len, off } => g.dense.push((k, lo, len, off)),
+            }
+        }
+        g
+    }
+}
+
 /// The equality phase of every solve, precomputed at construction. The equalities are always
 /// added first and in the same order, and `J`, `R` after them depend on the (constant) normals
 /// only; the point and the multipliers after them are linear in `(q, rhs_eq)`:
@@ -247,6 +279,34 @@ struct EqualityPhase {
     u_map: Vec<f64>,
 }
 
+/// Relative size of the margin of [`SlackScreen`]: the screened value and the solver's own value
+/// of a slack are both within `k eps` (k = the depth of their sums, at most a few times `n + m`)
+/// of the same real number, scaled by the sum of the absolute values of their terms; `1e-12`
+/// leaves a factor of about 50 over that for the sizes this crate builds (`n + m <= 210`).
+const SCREEN_MARGIN: f64 = 1e-12;
+
+/// Lower bounds on the slacks of the dense inequality rows at the start point of a solve, from
+/// the parameter `theta` of [`ParametricVectors`] (see [`DenseActiveSet::set_parametrisation`]):
+/// the start point `x = X_q q + X_r rhs_eq` and the normalised slack `s_k = n_k'x - rhs_k` are
+/// affine in `theta`, so `s_k = S_k theta + c_k` costs `m` products instead of a dot over the
+/// row's nonzero range. The bound `S_k theta + c_k - margin_k` (margin from the absolute values
+/// of every term, [`SCREEN_MARGIN`]) is rigorous, so a row whose bound is `>= 0` is not
+/// evaluated and the iterates are those of the full scan, bit for bit.
+#[derive(Debug, Clone)]
+struct SlackScreen {
+    m: usize,
+    /// Screened inequality rows (dense rows described by the parametrisation).
+    rows: Vec<usize>,
+    /// `S`, row-major `rows.len() x m`, and `c`.
+    s: Vec<f64>,
+    c: Vec<f64>,
+    /// `margin_k = smax_k |theta|_1 + cabs_k` (both already times [`SCREEN_MARGIN`]).
+    smax: Vec<f64>,
+    cabs: Vec<f64>,
+    /// For `m = 4`: `[S_k0, S_k1, S_k2, S_k3, c_k, smax_k, cabs_k]` per row, one contiguous stream.
+    packed4: Vec<[f64; 7]>,
+}
+
 /// Dense Goldfarb–Idnani dual active-set solver (see the module docs).
 #[derive(Debug, Clone)]
 pub struct DenseActiveSet {
@@ -260,6 +320,8 @@ pub struct DenseActiveSet {
     nrm: Vec<f64>,
     /// How the violation scan evaluates each inequality row (see [`RowKind`]).
     kinds: Vec<RowKind>,
+    /// The same rows grouped by kind (see [`RowGroups`]).
+    groups: RowGroups,
     /// Nonzero ranges of the [`RowKind::Dense`] rows, packed.
     dense_vals: Vec<f64>,
     /// Inequality rows that are all zero (checked once per solve, never active).
@@ -281,6 +343,16 @@ pub struct DenseActiveSet {
     /// The equality phase, precomputed (see [`EqualityPhase`]); `None` when an equality row is
     /// zero or dependent on the others (the generic path then handles them every solve).
     eq_phase: Option<EqualityPhase>,
+    /// Lower bounds on the dense rows' slacks at the start point from the vectors'
+    /// parametrisation (see [`SlackScreen`]); `None` without one.
+    screen: Option<SlackScreen>,
+    /// Rows evaluated exactly by the violation scans of the last solve (for tests of the pruning).
+    evaluated: usize,
+    /// Positions in `groups.dense` of the rows the screen could not rule out at the start point
+    /// (`cand[..cand_len]`), valid while `x` has not moved since ([`Self::anchor_at_start`]).
+    cand: Vec<usize>,
+    cand_len: usize,
+    cand_valid: bool,
     /// Whether `j` / `r` currently hold the factorisation of the active set (lazily restored
     /// from the equality phase only when an inequality must be added).
     factor_valid: bool,
@@ -450,6 +522,7 @@ impl DenseActiveSet {
             lin_dep_tol,
             default_max_iter,
             nrm,
+            groups: RowGroups::new(&kinds),
             kinds,
             dense_vals,
             zero_rows,
@@ -480,6 +553,11 @@ impl DenseActiveSet {
             warm_set: vec![0; n],
             warm_len: 0,
             eq_phase: None,
+            screen: None,
+            evaluated: 0,
+            cand: Vec::new(),
+            cand_len: 0,
+            cand_valid: false,
             factor_valid: false,
         };
         solver.eq_phase = solver.precompute_equality_phase();
@@ -542,6 +620,151 @@ impl DenseActiveSet {
             return None;
         }
         Some(EqualityPhase { j: self.j.clone(), r: self.r.clone(), x_map, u_map })
+    }
+
+    /// The [`SlackScreen`] of a parametrisation: `None` without a precomputed equality phase, when
+    /// the dimensions do not match, no dense row is described, or a map is not finite.
+    #[allow(clippy::needless_range_loop)] // index loops read like the products they form
+    fn build_screen(&self, p: &ParametricVectors) -> Option<SlackScreen> {
+        let (n, mi, me) = (self.n, self.mi, self.me);
+        let m = p.m();
+        let eq = self.eq_phase.as_ref()?;
+        let dims_ok = p.q.nrows() == n
+            && p.b_eq.nrows() == me
+            && p.b_eq.ncols() == m
+            && p.b_eq0.len() == me
+            && p.b_ineq.nrows() == p.rows.len()
+            && p.b_ineq.ncols() == m
+            && p.b_ineq0.len() == p.rows.len()
+            && p.rows.iter().all(|&k| k < mi);
+        if !dims_ok || m == 0 {
+            return None;
+        }
+        // x_start = X_q q + X_r rhs_eq with q = Fq theta, rhs_eq = D (Fe theta + e0), D = diag(1/|a_e|):
+        // x_start = T theta + t0, and |x_start| <= T_abs |theta| + t0_abs term by term.
+        let w = n + me;
+        let (mut t, mut t_abs) = (vec![0.0; n * m], vec![0.0; n * m]);
+        let (mut t0, mut t0_abs) = (vec![0.0; n], vec![0.0; n]);
+        for i in 0..n {
+            let row = &eq.x_map[i * w..(i + 1) * w];
+            for j in 0..m {
+                let (mut acc, mut acc_abs) = (0.0, 0.0);
+                for c in 0..n {
+                    acc += row[c] * p.q[(c, j)];
+                    acc_abs += (row[c] * p.q[(c, j)]).abs();
+                }
+                for e in 0..me {
+                    let f = self.inv_norm[mi + e] * p.b_eq[(e, j)];
+                    acc += row[n + e] * f;
+                    acc_abs += (row[n + e] * f).abs();
+                }
+                t[i * m + j] = acc;
+                t_abs[i * m + j] = acc_abs;
+            }
+            for e in 0..me {
+                let f = self.inv_norm[mi + e] * p.b_eq0[e];
+                t0[i] += row[n + e] * f;
+                t0_abs[i] += (row[n + e] * f).abs();
+            }
+        }
+        // s_k = n_k'x - rhs_k, rhs_k = -b_k / |a_k|, b_k = Fi theta + i0.
+        let mut screen =
+            SlackScreen { m, rows: Vec::new(), s: Vec::new(), c: Vec::new(), smax: Vec::new(), cabs: Vec::new(), packed4: Vec::new() };
+        for (r, &k) in p.rows.iter().enumerate() {
+            if !matches!(self.kinds[k], RowKind::Dense { .. }) {
+                continue;
+            }
+            let nk = self.row(k);
+            let inv = self.inv_norm[k];
+            let mut smax = 0.0f64;
+            for j in 0..m {
+                let (mut acc, mut acc_abs) = (inv * p.b_ineq[(r, j)], (inv * p.b_ineq[(r, j)]).abs());
+                for i in 0..n {
+                    acc += nk[i] * t[i * m + j];
+                    acc_abs += nk[i].abs() * t_abs[i * m + j];
+                }
+                screen.s.push(acc);
+                smax = smax.max(acc_abs);
+            }
+            let (mut c, mut c_abs) = (inv * p.b_ineq0[r], (inv * p.b_ineq0[r]).abs());
+            for i in 0..n {
+                c += nk[i] * t0[i];
+                c_abs += nk[i].abs() * t0_abs[i];
+            }
+            screen.rows.push(k);
+            screen.c.push(c);
+            screen.smax.push(SCREEN_MARGIN * smax);
+            screen.cabs.push(SCREEN_MARGIN * c_abs);
+        }
+        if m == 4 {
+            screen.packed4 = (0..screen.rows.len())
+                .map(|r| {
+                    let s = &screen.s[4 * r..4 * r + 4];
+                    [s[0], s[1], s[2], s[3], screen.c[r], screen.smax[r], screen.cabs[r]]
+                })
+                .collect();
+        }
+        let finite = screen.s.iter().chain(&screen.c).chain(&screen.smax).chain(&screen.cabs).all(|v| v.is_finite());
+        (finite && !screen.rows.is_empty()).then_some(screen)
+    }
+
+    /// Anchor the pruned scan at the start point of this solve: the dense rows of the screen get
+    /// their lower bound from `theta`, every other row is evaluated by the first scan (`-inf`).
+    /// Returns false (nothing changed) when `theta` does not fit or is not finite.
+    fn anchor_at_start(&mut self, theta: &[f64]) -> bool {
+        let Some(sc) = self.screen.as_ref() else { return false };
+        if theta.len() != sc.m || !theta.iter().all(|v| v.is_finite()) {
+            return false;
+        }
+        let theta_l1: f64 = theta.iter().map(|v| v.abs()).sum();
+        // When the screen covers every dense row (the same rows in the same order as
+        // `groups.dense`), the first scan from this point evaluates only the dense rows whose
+        // bound is negative: they are listed here. (Only dense rows' `s_ref` are read.)
+        let list = sc.rows.len() == self.groups.dense.len();
+        if !list {
+            self.s_ref.fill(f64::NEG_INFINITY);
+        }
+        let mut negative = false;
+        match theta {
+            // The modified plant (docs/method.md §5): theta = (r, x1, x2, u_in).
+            &[t0, t1, t2, t3] if sc.packed4.len() == sc.rows.len() => {
+                for (&k, e) in sc.rows.iter().zip(&sc.packed4) {
+                    let sk = (e[0] * t0 + e[1] * t1) + (e[2] * t2 + e[3] * t3) + e[4];
+                    let bound = sk - (e[5] * theta_l1 + e[6]);
+                    self.s_ref[k] = bound;
+                    negative |= bound < 0.0;
+                }
+            }
+            _ => {
+                for (r, &k) in sc.rows.iter().enumerate() {
+                    let sk = dot(&sc.s[r * sc.m..(r + 1) * sc.m], theta) + sc.c[r];
+                    let bound = sk - (sc.smax[r] * theta_l1 + sc.cabs[r]);
+                    self.s_ref[k] = bound;
+                    negative |= bound < 0.0;
+                }
+            }
+        }
+        // Rows the bound could not rule out (usually none): listed for the first scan.
+        self.cand_len = 0;
+        if list && negative {
+            for (r, &k) in sc.rows.iter().enumerate() {
+                if self.s_ref[k] < 0.0 {
+                    self.cand[self.cand_len] = r;
+                    self.cand_len += 1;
+                }
+            }
+        }
+        self.cand_valid = list;
+        self.rhs_ref.copy_from_slice(&self.rhs[..self.mi]);
+        self.x_ref.copy_from_slice(&self.x);
+        self.ref_valid = true;
+        self.reanchor = false;
+        true
+    }
+
+    /// Rows the violation scans of the last solve evaluated exactly (the others were pruned).
+    pub fn last_evaluated_rows(&self) -> usize {
+        self.evaluated
     }
 
     /// Make `j` / `r` hold the factorisation of the current active set (after the precomputed
@@ -709,6 +932,7 @@ impl DenseActiveSet {
         let iq = self.iq;
         if primal {
             axpy(t, &self.zd, &mut self.x);
+            self.cand_valid = false;
         }
         for p in 0..iq {
             let v = self.u[p] - t * self.rd[p];
@@ -749,22 +973,29 @@ impl DenseActiveSet {
     }
 
     /// The inactive inequality with the most negative normalised slack beyond its tolerance
-    /// (`usize::MAX` when none), and that slack.
+    /// (`usize::MAX` when none), and that slack; of equal slacks the lowest row index, so the
+    /// choice does not depend on the order in which the rows are visited.
     ///
-    /// Pruned: rows are normalised, so `|n_k'(x - x_ref)| <= |x - x_ref|` and
-    /// `s_k >= s_ref_k - (rhs_k - rhs_ref_k) - |x - x_ref|`. A row whose bound is `>= 0` cannot
-    /// be violated (rounding of the bound is ~1e-13, far below the feasibility tolerance) and is
-    /// not evaluated; the others are evaluated exactly. When more than half of the rows had to be
-    /// evaluated, the next scan is a full pass that moves the reference to its `x`. The row chosen is
-    /// the one a full scan would choose, so the iterates do not depend on the pruning.
+    /// The rows are visited by kind ([`RowGroups`]): unit and prefix rows cost O(1) each and are
+    /// always evaluated. Dense rows are pruned: rows are normalised, so
+    /// `|n_k'(x - x_ref)| <= |x - x_ref|` and `s_k >= s_ref_k - (rhs_k - rhs_ref_k) - |x - x_ref|`.
+    /// A row whose bound is `>= 0` cannot be violated (rounding of the bound is ~1e-13, far below
+    /// the feasibility tolerance) and is not evaluated; the others are evaluated exactly. When
+    /// more than half of the dense rows had to be evaluated, the next scan is a full pass that
+    /// moves the reference to its `x`. The row chosen is the one a full scan would choose, so the
+    /// iterates do not depend on the pruning.
     fn most_violated(&mut self) -> Result<(usize, f64), Stop> {
         let mi = self.mi;
-        let mut acc = 0.0;
-        for (p, &x) in self.prefix.iter_mut().zip(&self.x) {
-            acc += x;
-            *p = acc;
+        if !self.groups.prefix.is_empty() {
+            let mut acc = 0.0;
+            for (p, &x) in self.prefix.iter_mut().zip(&self.x) {
+                acc += x;
+                *p = acc;
+            }
         }
-        let delta = if self.ref_valid {
+        let delta = if self.groups.dense.is_empty() {
+            0.0 // no row to prune
+        } else if self.ref_valid {
             let mut d2 = 0.0;
             for (a, b) in self.x.iter().zip(&self.x_ref) {
                 d2 += (a - b) * (a - b);
@@ -774,62 +1005,74 @@ impl DenseActiveSet {
         } else {
             f64::INFINITY
         };
-        let x = &self.x[..];
-        let prefix = &self.prefix[..];
-        let dense = &self.dense_vals[..];
-        let kinds = &self.kinds[..];
-        let eval = |kind: RowKind| match kind {
-            RowKind::Unit { col, val } => val * x[col],
-            RowKind::Prefix { last, val } => val * prefix[last],
-            RowKind::Dense { lo, len, off } => dot(&dense[off..off + len], &x[lo..lo + len]),
-            RowKind::Zero => f64::INFINITY,
-        };
+        let full = !delta.is_finite() || self.reanchor;
+        let (x, prefix, dense) = (&self.x[..], &self.prefix[..], &self.dense_vals[..]);
+        let (rhs, tol, is_active) = (&self.rhs[..mi], &self.tol[..mi], &self.is_active[..]);
         let mut best = 0.0;
         let mut ip = usize::MAX;
-        if !delta.is_finite() || self.reanchor {
-            // Full pass that also moves the reference to the current point.
-            for (k, &kind) in kinds.iter().enumerate() {
-                if kind == RowKind::Zero {
-                    self.s_ref[k] = f64::INFINITY;
+        let mut nan = false;
+        let mut consider = |k: usize, sk: f64| {
+            nan |= sk.is_nan();
+            if sk < -tol[k] && (sk < best || (sk == best && k < ip)) && !is_active[k] {
+                best = sk;
+                ip = k;
+            }
+        };
+        let g = &self.groups;
+        // Unit and prefix rows: a first pass only asks whether any row is violated (or NaN),
+        // `!(s >= -tol)`; the rows are visited again for the choice only then.
+        let mut flagged = false;
+        for &(k, col, val) in &g.unit {
+            flagged |= !(val * x[col] - rhs[k] >= -tol[k]);
+        }
+        for &(k, last, val) in &g.prefix {
+            flagged |= !(val * prefix[last] - rhs[k] >= -tol[k]);
+        }
+        if flagged {
+            for &(k, col, val) in &g.unit {
+                consider(k, val * x[col] - rhs[k]);
+            }
+            for &(k, last, val) in &g.prefix {
+                consider(k, val * prefix[last] - rhs[k]);
+            }
+        }
+        let mut evaluated = g.unit.len() + g.prefix.len();
+        let mut dense_evaluated = 0usize;
+        if self.cand_valid && !full {
+            // First scan from the screened start point: only the rows it could not rule out.
+            self.cand_valid = false;
+            for &r in &self.cand[..self.cand_len] {
+                let (k, lo, len, off) = g.dense[r];
+                dense_evaluated += 1;
+                consider(k, dot(&dense[off..off + len], &x[lo..lo + len]) - rhs[k]);
+            }
+        } else {
+            for &(k, lo, len, off) in &g.dense {
+                if !full && self.s_ref[k] - (rhs[k] - self.rhs_ref[k]) - delta >= 0.0 {
                     continue;
                 }
-                let sk = eval(kind) - self.rhs[k];
-                self.s_ref[k] = sk;
-                if sk < -self.tol[k] && sk < best && !self.is_active[k] {
-                    best = sk;
-                    ip = k;
+                dense_evaluated += 1;
+                let sk = dot(&dense[off..off + len], &x[lo..lo + len]) - rhs[k];
+                if full {
+                    self.s_ref[k] = sk;
                 }
-                if sk.is_nan() {
-                    return Err(Stop::Numerical);
-                }
+                consider(k, sk);
             }
+        }
+        evaluated += dense_evaluated;
+        self.evaluated += evaluated;
+        if nan {
+            return Err(Stop::Numerical);
+        }
+        if full {
             self.rhs_ref.copy_from_slice(&self.rhs[..mi]);
             self.x_ref.copy_from_slice(&self.x);
             self.ref_valid = true;
             self.reanchor = false;
-            return Ok((ip, best));
+        } else {
+            // Poor pruning: the next scan is a full pass that re-anchors (no row is evaluated twice).
+            self.reanchor = 2 * dense_evaluated > g.dense.len();
         }
-        let mut evaluated = 0usize;
-        for (k, &kind) in kinds.iter().enumerate() {
-            let rhs = self.rhs[k];
-            if self.s_ref[k] - (rhs - self.rhs_ref[k]) - delta >= 0.0 {
-                continue;
-            }
-            if kind == RowKind::Zero {
-                continue;
-            }
-            evaluated += 1;
-            let sk = eval(kind) - rhs;
-            if sk < -self.tol[k] && sk < best && !self.is_active[k] {
-                best = sk;
-                ip = k;
-            }
-            if sk.is_nan() {
-                return Err(Stop::Numerical);
-            }
-        }
-        // Poor pruning: the next scan is a full pass that re-anchors (no row is evaluated twice).
-        self.reanchor = 2 * evaluated > mi;
         Ok((ip, best))
     }
 
@@ -911,12 +1154,22 @@ impl DenseActiveSet {
     }
 
     /// One complete GI run. On success the optimum is in `self.x` / `self.u` / `self.act`.
-    fn run(&mut self, q: &[f64], warm: bool, ctr: &mut Counter) -> Result<(), Stop> {
+    fn run(&mut self, q: &[f64], theta: Option<&[f64]>, warm: bool, ctr: &mut Counter) -> Result<(), Stop> {
         let n = self.n;
         let mi = self.mi;
-        self.is_active.fill(false);
+        // Only the rows of the last run can be marked active.
+        for &k in &self.act[..self.iq] {
+            if k < mi {
+                self.is_active[k] = false;
+            }
+        }
+        self.cand_valid = false;
         if self.eq_phase.is_some() {
             self.start_after_equalities(q, ctr)?;
+            // The scan's reference moves to this start point, with the screen's bounds.
+            if let Some(theta) = theta {
+                self.anchor_at_start(theta);
+            }
         } else {
             self.start_generic(q, ctr)?;
         }
@@ -1071,29 +1324,67 @@ impl QpBackend for DenseActiveSet {
     /// `TimeLimit` `z` receives the last (dual-feasible, generally primal-infeasible) iterate;
     /// on `Infeasible` / `NumericalError` it is left unchanged.
     fn solve(&mut self, q: &[f64], b_ineq: &[f64], b_eq: &[f64], _warm: Option<&[f64]>, budget: QpBudget, z: &mut [f64]) -> QpReport {
+        self.solve_with(None, q, b_ineq, b_eq, budget, z)
+    }
+
+    /// Use the parametrisation for a [`SlackScreen`] of the dense rows (when the equality phase
+    /// is precomputed and the parametrisation describes at least one dense row).
+    fn set_parametrisation(&mut self, p: &ParametricVectors) -> bool {
+        self.screen = self.build_screen(p);
+        self.cand = vec![0; self.groups.dense.len()];
+        self.cand_valid = false;
+        self.screen.is_some()
+    }
+
+    /// As `solve`, the first violation scan pruned by the screen's bounds at `theta` (the same
+    /// iterates and result, bit for bit; see [`SlackScreen`]).
+    fn solve_parametric(
+        &mut self,
+        theta: &[f64],
+        q: &[f64],
+        b_ineq: &[f64],
+        b_eq: &[f64],
+        _warm: Option<&[f64]>,
+        budget: QpBudget,
+        z: &mut [f64],
+    ) -> QpReport {
+        self.solve_with(Some(theta), q, b_ineq, b_eq, budget, z)
+    }
+}
+
+impl DenseActiveSet {
+    /// The solve behind [`QpBackend::solve`] and [`QpBackend::solve_parametric`].
+    fn solve_with(&mut self, theta: Option<&[f64]>, q: &[f64], b_ineq: &[f64], b_eq: &[f64], budget: QpBudget, z: &mut [f64]) -> QpReport {
         let n = self.n;
+        self.evaluated = 0;
         let mi = self.mi;
         let fail = |status| QpReport { status, iterations: 0, objective: f64::NAN };
         self.clear_results();
         if q.len() != n || b_ineq.len() != mi || b_eq.len() != self.me || z.len() != n {
             return fail(QpStatus::NumericalError);
         }
-        if q.iter().chain(b_eq).any(|v| !v.is_finite()) || b_ineq.iter().any(|v| v.is_nan()) {
+        if q.iter().chain(b_eq).any(|v| !v.is_finite()) {
+            return fail(QpStatus::NumericalError);
+        }
+        let ft = self.settings.feas_tol;
+        // One pass normalises the right-hand sides and notes NaN and -inf (checked after it).
+        let mut non_finite = false;
+        for (((r, t), &b), &inv) in self.rhs[..mi].iter_mut().zip(&mut self.tol[..mi]).zip(b_ineq).zip(&self.inv_norm[..mi]) {
+            non_finite |= !b.is_finite();
+            let v = -b * inv;
+            *r = v;
+            *t = ft * (1.0 + v.abs());
+        }
+        if non_finite && b_ineq.iter().any(|b| b.is_nan()) {
             return fail(QpStatus::NumericalError);
         }
         // b_ineq = +inf rows are allowed (never active); -inf is infeasible.
-        let ft = self.settings.feas_tol;
-        if b_ineq.contains(&f64::NEG_INFINITY) {
+        if non_finite {
             for (k, &b) in b_ineq.iter().enumerate() {
                 if b == f64::NEG_INFINITY && self.inv_norm[k] != 0.0 {
                     return fail(QpStatus::Infeasible);
                 }
             }
-        }
-        for (((r, t), &b), &inv) in self.rhs[..mi].iter_mut().zip(&mut self.tol[..mi]).zip(b_ineq).zip(&self.inv_norm[..mi]) {
-            let v = -b * inv;
-            *r = v;
-            *t = ft * (1.0 + v.abs());
         }
         for &k in &self.zero_rows {
             let b = b_ineq[k];
@@ -1126,9 +1417,9 @@ impl QpBackend for DenseActiveSet {
             }
         }
         let warm = self.settings.warm_start && self.warm_len > 0;
-        let mut res = self.run(q, warm, &mut ctr);
+        let mut res = self.run(q, theta, warm, &mut ctr);
         if warm && res == Err(Stop::Numerical) {
-            res = self.run(q, false, &mut ctr);
+            res = self.run(q, theta, false, &mut ctr);
         }
         let iterations = ctr.iters;
         match res {
