@@ -505,6 +505,7 @@ impl RunArgs {
             out,
             external_plant: self.external_plant,
             take_over: self.take_over,
+            fresh_run_only: false,
             loop_name,
             settings,
             connect_timeout: self.connect_timeout,

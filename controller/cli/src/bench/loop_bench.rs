@@ -176,6 +176,7 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
             mlock: true,
             plot: false,
             take_over: false,
+            fresh_run_only: false,
             unbounded: false,
             stream: crate::runtime::stream::StreamOptions::default(),
         };

@@ -446,6 +446,7 @@ fn run_options(opts: &IdentifyOptions, loop_file: &std::path::Path, sub: &str) -
         out: opts.out.join(sub),
         external_plant: opts.external_plant,
         take_over: false,
+        fresh_run_only: true,
         loop_name: opts.loop_name.clone(),
         settings: Default::default(),
         connect_timeout: opts.connect_timeout,

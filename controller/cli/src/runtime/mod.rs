@@ -43,6 +43,11 @@ pub struct RunOptions {
     pub external_plant: bool,
     /// Take the loop over even from a controller that still runs (docs/protocol.md §5).
     pub take_over: bool,
+    /// Only a plant that starts a run (its first hello, `Announce::Start`) opens a session: no
+    /// state request, never a take-over of a running plant. `madrpc identify` needs each of its
+    /// runs (the experiment, the check) from the plant's initial state; a plant still serving
+    /// the previous run, which that run left early, is not one to continue.
+    pub fresh_run_only: bool,
     pub loop_name: LoopName,
     pub settings: LoopSettings,
     /// How long to wait for a plant to announce itself.
@@ -395,7 +400,13 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
     let mut lost_to: Option<(u32, bool)> = None;
     // A plant already running answers a state request with its state (docs/protocol.md §5); a
     // plant still waiting for its first controller ignores it.
-    let requested_ns = if opts.external_plant { say_hello(&ports, 0, controller_name, opts.wait, false)? } else { mono_ns() };
+    let requested_ns = if opts.fresh_run_only {
+        u64::MAX // no State hello is stamped after this: only a Start opens a session
+    } else if opts.external_plant {
+        say_hello(&ports, 0, controller_name, opts.wait, false)?
+    } else {
+        mono_ns()
+    };
     let end: &'static str;
     loop {
         let own_plant = child.as_ref().map(|c| c.pid());

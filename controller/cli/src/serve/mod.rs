@@ -164,6 +164,7 @@ pub fn run_options(spec: &ServiceSpec, index: usize, out: &Path) -> RunOptions {
         mlock: spec.mlock,
         plot: false,
         take_over: false,
+        fresh_run_only: false,
         unbounded: false,
         // The service prints its own table; per-loop status lines would interleave unlabelled.
         stream: crate::runtime::stream::StreamOptions { quiet: true, ..Default::default() },
