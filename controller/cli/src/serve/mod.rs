@@ -64,7 +64,7 @@ impl LoopFigures {
         LoopFigures {
             end: s.end,
             sessions: s.sessions,
-            samples: s.trace.rows.len(),
+            samples: s.samples as usize,
             ts_wall_ns: s.latency.ts_wall_ns,
             deadline_misses: s.latency.deadline_misses(),
             round_trip_p999_ns: p("round_trip"),
