@@ -460,7 +460,9 @@ impl OnlineMetrics {
                 s.os = s.os.max(dir * (row.y - s.r_to));
                 s.us = s.us.max(-dir * (row.y - s.r_from));
                 s.tv += du;
-                if (row.y - s.r_to).abs() > 0.02 * (s.r_to - s.r_from).abs() || row.y.is_nan() {
+                // outside the band unless provably inside it (a NaN output or band is outside,
+                // as in `compute`'s `<= band`)
+                if !((row.y - s.r_to).abs() <= 0.02 * (s.r_to - s.r_from).abs()) {
                     s.last_out = Some(i);
                 }
             }
