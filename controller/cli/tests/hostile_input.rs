@@ -16,7 +16,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 mod common;
-use common::{json, madrpc_exe, plant_exe};
+use common::{json, plant_exe};
 
 fn tmpdir(tag: &str) -> PathBuf {
     common::tmpdir("hostile", tag)
@@ -27,16 +27,7 @@ fn loop_name(tag: &str) -> String {
 }
 
 fn madrpc_run(args: &[&str], out: &Path) -> Child {
-    Command::new(madrpc_exe())
-        .arg("run")
-        .args(args)
-        .arg("--out")
-        .arg(out)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap()
+    common::spawn_run(args, out)
 }
 
 fn sigterm(child: &Child) {

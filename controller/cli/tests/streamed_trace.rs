@@ -24,16 +24,7 @@ fn two_lags_lasting(dir: &Path, duration: &str) -> PathBuf {
 }
 
 fn run(args: &[&str], out: &Path) -> Child {
-    Command::new(madrpc_exe())
-        .arg("run")
-        .args(args)
-        .arg("--out")
-        .arg(out)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap()
+    common::spawn_run(args, out)
 }
 
 fn sim(scenario: &str, out: &Path) {

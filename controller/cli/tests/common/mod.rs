@@ -34,3 +34,18 @@ pub fn loop_name(prefix: &str, tag: &str) -> String {
 pub fn json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
 }
+
+/// `madrpc run ARGS --out OUT` as a child with piped stdout/stderr (the real-process tests read
+/// its report and its messages).
+pub fn spawn_run(args: &[&str], out: &Path) -> std::process::Child {
+    std::process::Command::new(madrpc_exe())
+        .arg("run")
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap()
+}
