@@ -27,6 +27,9 @@ pub struct Seat {
     pub take_overs: u64,
     /// State requests answered.
     pub state_requests: u64,
+    /// Processes seen subscribing to the measurements while they were not the controller in
+    /// charge (nor this plant), in the order first seen.
+    pub foreign_subscribers: Vec<i32>,
 }
 
 /// The plant's state announced in a re-sent hello.
@@ -41,7 +44,17 @@ pub struct PlantState {
 
 impl Seat {
     pub fn new(hello: ControllerHello, origin: Origin, plant_hello: PlantHello) -> Seat {
-        Seat { node: origin.node, pid: origin.pid, hello, plant_hello, handshakes: 1, refused: 0, take_overs: 0, state_requests: 0 }
+        Seat {
+            node: origin.node,
+            pid: origin.pid,
+            hello,
+            plant_hello,
+            handshakes: 1,
+            refused: 0,
+            take_overs: 0,
+            state_requests: 0,
+            foreign_subscribers: Vec::new(),
+        }
     }
 
     /// Re-send the plant's hello with `state` and the reason.
@@ -56,6 +69,22 @@ impl Seat {
         h.announce = why as u32;
         ports.hello.send(h)?;
         Ok(())
+    }
+
+    /// Record the measurement subscribers that are neither this plant nor the controller in
+    /// charge; returns the ones not seen before. Called at the moments a foreign reader matters
+    /// (start, before a change of controller, the first foreign actuation, end), not per sample:
+    /// a subscriber that came and went between two surveys is not seen.
+    pub fn survey(&mut self, ports: &PlantPorts) -> Vec<i32> {
+        let me = std::process::id() as i32;
+        let mut new = Vec::new();
+        for p in ports.measurement.subscriber_pids() {
+            if p != me && p != self.pid && !self.foreign_subscribers.contains(&p) {
+                self.foreign_subscribers.push(p);
+                new.push(p);
+            }
+        }
+        new
     }
 
     /// Read up to [`HELLOS_PER_LOOK`] ControllerHellos and act on each; `silence` is the
@@ -97,6 +126,10 @@ impl Seat {
                     h.controller_name(),
                     state.k
                 );
+                // Who read the loop under the controller that is leaving (the newcomer among them).
+                for p in self.survey(ports) {
+                    eprintln!("plant-process: warning: a foreign process subscribes to the measurements of loop `{loop_name}`: pid {p}");
+                }
                 self.node = origin.node;
                 self.pid = origin.pid;
                 self.hello = h;

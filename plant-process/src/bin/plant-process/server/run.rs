@@ -335,8 +335,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
     // controller that subscribes later never mistakes it for a plant waiting for its first one.
     seat.borrow_mut().announce(&ports, Announce::Accepted, PlantState { k: 0, y: y0, u_applied: spec.u_ss, consecutive_misses: 0 })?;
     let mut actuations_received = 0u64;
-    let mut foreign_subscribers = foreign(ports.measurement.subscriber_pids(), controller_origin.pid);
-    for p in &foreign_subscribers {
+    for p in seat.borrow_mut().survey(&ports) {
         eprintln!("plant-process: warning: a foreign process subscribes to the measurements of loop `{}`: pid {p}", cfg.loop_name);
     }
 
@@ -405,7 +404,14 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
             }
             if origin.node != seat.borrow().node {
                 rej.foreign += 1;
-                rej.first_foreign_pid.get_or_insert(origin.pid);
+                if rej.first_foreign_pid.is_none() {
+                    rej.first_foreign_pid = Some(origin.pid);
+                    for p in seat.borrow_mut().survey(&ports) {
+                        eprintln!(
+                            "plant-process: warning: a foreign process subscribes to the measurements of loop `{loop_name}`: pid {p}"
+                        );
+                    }
+                }
                 return false;
             }
             if let Err(e) = a.check() {
@@ -538,12 +544,8 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
             eprintln!("plant-process: watchdog released at sample {k}: the controller's actuations are applied again");
         }
     }
-    let seat = seat.into_inner();
-    for p in foreign(foreign(ports.measurement.subscriber_pids(), controller_origin.pid), seat.pid) {
-        if !foreign_subscribers.contains(&p) {
-            foreign_subscribers.push(p);
-        }
-    }
+    let mut seat = seat.into_inner();
+    seat.survey(&ports);
 
     // 4. end of run
     let end_flags = measurement_flags::END_OF_RUN | if stop == StopReason::Completed { 0 } else { measurement_flags::INTERRUPTED };
@@ -585,7 +587,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
         refused_handshakes: seat.refused,
         take_overs: seat.take_overs,
         state_requests: seat.state_requests,
-        foreign_subscribers,
+        foreign_subscribers: seat.foreign_subscribers.clone(),
     };
     Ok(RunOutcome { report })
 }
@@ -628,12 +630,6 @@ impl AnsweredWindow {
         let (w, b) = Self::slot(k);
         self.bits[w] &= !b;
     }
-}
-
-/// Subscriber pids other than ours and the controller's.
-fn foreign(pids: Vec<i32>, controller_pid: i32) -> Vec<i32> {
-    let me = std::process::id() as i32;
-    pids.into_iter().filter(|p| *p != me && *p != controller_pid).collect()
 }
 
 /// Wait until `t_ns` (sleep, then spin the last `margin` ns; `u64::MAX` = pure spin); returns the
