@@ -87,6 +87,18 @@ pub fn fifo_for(wait: crate::transport::WaitStrategy, realtime: bool, requested:
     requested.or((realtime && wait == crate::transport::WaitStrategy::Hybrid).then_some(HYBRID_FIFO_PRIORITY))
 }
 
+/// The wake-up strategy of a loop that does not name one: `hybrid` in real time (its latency
+/// is near busy-polling's at a small share of its CPU, with no more deadline misses than the
+/// event wait: README, "Hybrid wake-up against spin and event"), `event` in lockstep (no
+/// schedule to sleep on: the hybrid wait would only poll 50 µs before blocking).
+pub fn default_wait(realtime: bool) -> crate::transport::WaitStrategy {
+    if realtime {
+        crate::transport::WaitStrategy::Hybrid
+    } else {
+        crate::transport::WaitStrategy::Event
+    }
+}
+
 /// Whether the calling thread and process `peer` (its main thread) may each run on exactly one
 /// CPU, the same one: then a waiter that polls for its peer only keeps it from running (under
 /// SCHED_FIFO it never yields), so the hybrid wait blocks instead (docs/protocol.md §4). `false`
@@ -108,6 +120,48 @@ pub fn shares_single_cpu_with(peer: i32) -> bool {
         (0..libc::CPU_SETSIZE as usize).find(|&c| unsafe { libc::CPU_ISSET(c, &set) })
     }
     peer > 0 && matches!((single_cpu(0), single_cpu(peer)), (Some(a), Some(b)) if a == b)
+}
+
+/// How many CPUs the calling thread may run on (`sched_getaffinity`); `None` when unreadable.
+pub fn allowed_cpus() -> Option<usize> {
+    // SAFETY: a zeroed cpu_set_t is valid; sched_getaffinity writes within it; CPU_COUNT reads it.
+    unsafe {
+        let mut set: libc::cpu_set_t = core::mem::zeroed();
+        if libc::sched_getaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+            return None;
+        }
+        Some(libc::CPU_COUNT(&set) as usize)
+    }
+}
+
+/// Why a loop must not busy-poll on both sides (`None`: it may): with `wait = spin` both
+/// processes poll without ever yielding, so when they are pinned to the same CPU
+/// (`controller_cpu == plant_cpu`), or neither is pinned and only one CPU is allowed
+/// (`allowed_cpus == Some(1)`), each one spins through the other's time slice and (almost)
+/// every sample misses its deadline (measured: 20 000 misses in 20 000 samples at 1 ms;
+/// docs/protocol.md §4, "One CPU for both"). `hybrid` and `event` sleep between samples and
+/// are fine there.
+pub fn spin_on_one_cpu(
+    wait: crate::transport::WaitStrategy,
+    controller_cpu: Option<usize>,
+    plant_cpu: Option<usize>,
+    allowed_cpus: Option<usize>,
+) -> Option<String> {
+    if wait != crate::transport::WaitStrategy::Spin {
+        return None;
+    }
+    match (controller_cpu, plant_cpu) {
+        (Some(c), Some(p)) if c == p => Some(format!(
+            "--wait spin with the controller and the plant both on CPU {c}: two busy-polling processes on one CPU starve \
+             each other (nearly every sample misses its deadline); use --wait hybrid or event, or pin them to different CPUs"
+        )),
+        (None, None) if allowed_cpus == Some(1) => Some(
+            "--wait spin on a machine (or affinity mask) with a single CPU: two busy-polling processes on one CPU starve \
+             each other (nearly every sample misses its deadline); use --wait hybrid or event"
+                .to_owned(),
+        ),
+        _ => None,
+    }
 }
 
 /// Apply what is asked; report what was achieved.
@@ -143,6 +197,29 @@ mod tests {
         assert!(pinned);
         assert!(!unknown, "no such process");
         assert!(!invalid);
+    }
+
+    #[test]
+    fn real_time_loops_default_to_hybrid_and_lockstep_ones_to_event() {
+        use crate::transport::WaitStrategy::*;
+        assert_eq!(default_wait(true), Hybrid);
+        assert_eq!(default_wait(false), Event);
+    }
+
+    #[test]
+    fn busy_polling_is_refused_only_when_both_processes_share_one_cpu() {
+        use crate::transport::WaitStrategy::*;
+        let refused = spin_on_one_cpu(Spin, Some(1), Some(1), Some(2)).expect("same CPU: refused");
+        assert!(refused.contains("--wait spin") && refused.contains("CPU 1") && refused.contains("hybrid"), "{refused}");
+        assert!(spin_on_one_cpu(Spin, None, None, Some(1)).is_some_and(|r| r.contains("single CPU")));
+        assert_eq!(spin_on_one_cpu(Spin, Some(1), Some(0), Some(2)), None, "separate CPUs");
+        assert_eq!(spin_on_one_cpu(Spin, None, None, Some(2)), None, "two CPUs, unpinned");
+        assert_eq!(spin_on_one_cpu(Spin, None, None, None), None, "affinity unknown: not refused");
+        assert_eq!(spin_on_one_cpu(Spin, Some(0), None, Some(1)), None, "only one side pinned: not known to share");
+        for w in [Event, Hybrid] {
+            assert_eq!(spin_on_one_cpu(w, Some(1), Some(1), Some(1)), None, "{w} sleeps between samples");
+        }
+        assert!(allowed_cpus().is_some_and(|n| n >= 1));
     }
 
     #[test]

@@ -484,6 +484,8 @@ pub struct HybridStats {
     pub polled: u64,
     /// Waits whose poll window found nothing: they fell back to the event wait.
     pub fallbacks: u64,
+    /// Waits that ran the caller's warm-up after their sleep ([`Receiver::receive_hybrid_warm_from`]).
+    pub warm_ups: u64,
     /// The peer shares this waiter's only CPU ([`Receiver::set_hybrid_peer`]): the waits block
     /// on the event service at once (polling would only keep the peer from running).
     pub shared_cpu: bool,
@@ -712,6 +714,23 @@ impl<T: Wire> Receiver<T> {
         expected_ns: Option<u64>,
         period_ns: u64,
         deadline_ns: u64,
+        accept: F,
+    ) -> Result<Received<T>, TransportError> {
+        self.receive_hybrid_warm_from(expected_ns, period_ns, deadline_ns, |_| {}, accept)
+    }
+
+    /// [`Receiver::receive_hybrid_from`], calling `warm(expected_ns)` once after the sleep when
+    /// the sample is expected and not yet due (docs/protocol.md §4, "Warm-up"): the caller runs
+    /// the code its answer will run through (a rehearsal step, a loan), so the answer does not
+    /// start on caches that went cold while it slept. `warm` must be bounded and end before the
+    /// expected arrival; what it costs is counted in [`HybridStats::warm_ups`].
+    #[inline]
+    pub fn receive_hybrid_warm_from<W: FnOnce(u64), F: FnMut(&T, u64, Origin) -> bool>(
+        &self,
+        expected_ns: Option<u64>,
+        period_ns: u64,
+        deadline_ns: u64,
+        warm: W,
         mut accept: F,
     ) -> Result<Received<T>, TransportError> {
         let mut stats = self.hybrid.get();
@@ -728,6 +747,10 @@ impl<T: Wire> Receiver<T> {
         if !woke && crate::signal::termination_requested().is_some() {
             self.hybrid.set(stats);
             return Ok(Received::TimedOut);
+        }
+        if let Some(t) = expected_ns.filter(|&t| slept && mono_ns() < t) {
+            stats.warm_ups += 1;
+            warm(t);
         }
         // Poll (after an interrupted sleep too: the window is bounded).
         loop {

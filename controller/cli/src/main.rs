@@ -256,11 +256,12 @@ struct RunArgs {
     /// Real-time sample period, e.g. `1ms`, `100us`, `0.05s` (default: the scenario's Ts).
     #[arg(long, value_parser = shared_types::duration::parse_duration)]
     ts_wall: Option<std::time::Duration>,
-    /// Wake-up strategy: `spin` (busy-poll, lowest latency, burns a core), `event`, or `hybrid`
-    /// (sleep until shortly before each sample's instant, poll, then the event wait; asks for
-    /// SCHED_FIFO 50 in real time unless --fifo is given).
-    #[arg(long, default_value = "event")]
-    wait: shared_types::WaitStrategy,
+    /// Wake-up strategy: `spin` (busy-poll, lowest latency, burns a core; refused when the
+    /// plant child is pinned to the controller's CPU), `event`, or `hybrid` (sleep until shortly
+    /// before each sample's instant, poll, then the event wait; asks for SCHED_FIFO 50 in real
+    /// time unless --fifo is given). Default: `hybrid` in real time, `event` in lockstep.
+    #[arg(long)]
+    wait: Option<shared_types::WaitStrategy>,
     /// Output folder (default: a fresh folder under ./runs/).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -481,6 +482,7 @@ impl RunArgs {
         if self.lost_after == 0 {
             return Err("--lost-after = 0: must be >= 1".into());
         }
+        let wait = self.wait.unwrap_or_else(|| shared_types::rt::default_wait(self.mode == shared_types::Mode::Realtime));
         let out = match self.out {
             Some(d) => d,
             None => report::fresh_run_dir(&format!("run-{}-{}", self.scenario.replace(['/', '.'], "_"), self.controller.as_str()))?,
@@ -501,7 +503,7 @@ impl RunArgs {
             controller: self.controller,
             mode: self.mode,
             ts_wall: self.ts_wall,
-            wait: self.wait,
+            wait,
             out,
             external_plant: self.external_plant,
             take_over: self.take_over,
@@ -513,7 +515,7 @@ impl RunArgs {
             plant_args,
             cpu: self.cpu,
             plant_cpu: self.plant_cpu,
-            fifo: shared_types::rt::fifo_for(self.wait, self.mode == shared_types::Mode::Realtime, self.fifo),
+            fifo: shared_types::rt::fifo_for(wait, self.mode == shared_types::Mode::Realtime, self.fifo),
             mlock: self.mlock,
             plot: self.plot,
             unbounded: self.duration == Some(RunLength::Unbounded),

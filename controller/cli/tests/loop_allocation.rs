@@ -308,6 +308,7 @@ fn session_allocations(strategy: WaitStrategy, realtime: bool, with_commands: bo
         scenario: &s,
         settings: LoopSettings::default(),
         controller: &mut controller,
+        rehearsal: None,
         trace: &mut trace,
         metrics: &mut metrics,
         latency: &mut latency,

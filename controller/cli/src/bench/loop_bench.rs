@@ -85,6 +85,41 @@ pub fn fifo_of(wait: WaitStrategy, fifo: i32, rt_throttled: bool) -> Option<i32>
     (fifo > 0 && (wait != WaitStrategy::Spin || !rt_throttled)).then_some(fifo)
 }
 
+/// Why a configuration is not run (`None`: it is): busy-polling on both sides of one core
+/// ([`shared_types::rt::spin_on_one_cpu`]).
+pub fn skip_reason(placement: Placement, wait: WaitStrategy) -> Option<String> {
+    let (c, p) = placement.cpus();
+    shared_types::rt::spin_on_one_cpu(wait, Some(c), Some(p), None)
+}
+
+/// The diagnostic of where the round trip goes (plant-side cut at the controller's stamps,
+/// docs/protocol.md §4): p50 of each segment per configuration, in µs.
+fn segments_table(outcomes: &[Outcome]) -> String {
+    let mut t = String::from(
+        "Round trip in segments (p50, µs; from the stamps an actuation carries): plant publish → controller takes the sample → \
+         controller stamps its answer just before sending → plant takes the answer. `read` and `compute` split the middle one.\n\n\
+         | Ts_wall | cores | wait | to controller | in controller | (read | compute) | to plant | hybrid warm-ups |\n|---|---|---|---:|---:|---:|---:|---:|---:|\n",
+    );
+    for o in outcomes {
+        let h = &o.summary.latency.histograms;
+        let us = |name: &str| format!("{:.2}", pct(h, name).p50_ns as f64 / 1e3);
+        let warm = o.summary.latency.faults["controller_hybrid"]["warm_ups"].as_u64().map_or(String::new(), |n| n.to_string());
+        let _ = writeln!(
+            t,
+            "| {:?} | {} | {} | {} | {} | {} | {} | {} | {warm} |",
+            o.ts_wall,
+            o.placement.as_str(),
+            o.wait,
+            us("round_trip_to_controller"),
+            us("round_trip_in_controller"),
+            us("read"),
+            us("compute"),
+            us("round_trip_to_plant"),
+        );
+    }
+    t
+}
+
 /// The scenario stretched to `steps` samples, its setpoint pattern repeated, written to `dir`.
 pub(crate) fn bench_scenario(name: &str, steps: usize, dir: &std::path::Path) -> Result<PathBuf, Box<dyn Error>> {
     let mut s = crate::loops::load(name)?;
@@ -144,8 +179,18 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
     std::fs::create_dir_all(&out)?;
     let scenario_path = bench_scenario(&args.scenario, args.steps, &out)?;
     let mut outcomes = Vec::new();
-    let configurations: Vec<(Duration, Placement, WaitStrategy)> =
+    let all: Vec<(Duration, Placement, WaitStrategy)> =
         args.ts_wall.iter().flat_map(|&t| args.placement.iter().flat_map(move |&p| args.wait.iter().map(move |&w| (t, p, w)))).collect();
+    // Busy-polling on both sides of one core is refused (`madrpc run` refuses it too): skipped,
+    // with the reason in the table and the JSON.
+    let (configurations, skipped): (Vec<_>, Vec<_>) = all.into_iter().partition(|c| skip_reason(c.1, c.2).is_none());
+    for &(ts_wall, placement, wait) in &skipped {
+        eprintln!(
+            "bench loop: Ts_wall {ts_wall:?}, {} cores, wait {wait}: skipped ({})",
+            placement.as_str(),
+            skip_reason(placement, wait).unwrap_or_default()
+        );
+    }
     for &(ts_wall, placement, wait) in &configurations {
         let (cpu, plant_cpu) = placement.cpus();
         let label = format!("{}us-{}-{}", ts_wall.as_nanos() as f64 / 1e3, placement.as_str(), wait.as_str());
@@ -307,6 +352,19 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
             "latency": o.summary.latency.to_json(),
         }));
     }
+    for &(ts_wall, placement, wait) in &skipped {
+        let why = skip_reason(placement, wait).unwrap_or_default();
+        let _ = writeln!(md, "| {ts_wall:?} | {} | {wait} | skipped: {why} | | | | | | | | | | | |", placement.as_str());
+        json.push(serde_json::json!({
+            "ts_wall_ns": ts_wall.as_nanos() as u64,
+            "wait": wait.as_str(),
+            "placement": placement.as_str(),
+            "controller_cpu": placement.cpus().0,
+            "plant_cpu": placement.cpus().1,
+            "skipped": why,
+        }));
+    }
+    let _ = writeln!(md, "\n{}", segments_table(&outcomes));
     std::fs::write(out.join("summary.md"), &md)?;
     if let Some(j) = &args.json {
         std::fs::write(j, serde_json::to_string_pretty(&json)? + "\n")?;
@@ -372,5 +430,19 @@ mod tests {
         assert_eq!(fifo_of(WaitStrategy::Spin, 50, true), None);
         assert_eq!(fifo_of(WaitStrategy::Spin, 50, false), Some(50));
         assert_eq!(fifo_of(WaitStrategy::Hybrid, 0, true), None);
+    }
+
+    #[test]
+    fn busy_polling_on_one_core_is_skipped_with_its_reason_and_nothing_else_is() {
+        let why = skip_reason(Placement::Same, WaitStrategy::Spin).expect("spin on one core is skipped");
+        assert!(why.contains("starve") && why.contains("CPU 1"), "{why}");
+        for (p, w) in [
+            (Placement::Separate, WaitStrategy::Spin),
+            (Placement::Same, WaitStrategy::Event),
+            (Placement::Same, WaitStrategy::Hybrid),
+            (Placement::Separate, WaitStrategy::Hybrid),
+        ] {
+            assert_eq!(skip_reason(p, w), None, "{p:?} {w}");
+        }
     }
 }

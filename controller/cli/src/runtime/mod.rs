@@ -102,6 +102,9 @@ pub enum RunError {
     UnboundedOption { option: &'static str, why: &'static str },
     #[error("cannot take over loop `{loop_name}` at sample {k}: controller `{controller}`: {reason}")]
     CannotTakeOver { loop_name: String, k: u64, controller: String, reason: &'static str },
+    /// Busy-polling on both sides of one CPU (`shared_types::rt::spin_on_one_cpu`).
+    #[error("refusing the run: {0}")]
+    SpinOnOneCpu(String),
     #[error("{0}")]
     Io(#[from] std::io::Error),
 }
@@ -286,6 +289,11 @@ pub fn run(opts: &RunOptions) -> Result<RunSummary, RunError> {
 pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> Result<RunSummary, RunError> {
     // Everything that can be refused is refused before any process starts (docs/method.md §2).
     let scenario = crate::loops::load(&opts.scenario_arg)?;
+    if !opts.external_plant {
+        if let Some(why) = shared_types::rt::spin_on_one_cpu(opts.wait, opts.cpu, opts.plant_cpu, shared_types::rt::allowed_cpus()) {
+            return Err(RunError::SpinOnOneCpu(why));
+        }
+    }
     if scenario.is_external() && !opts.external_plant {
         return Err(RunError::ExternalModel { scenario: scenario.name.clone() });
     }
@@ -476,6 +484,16 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             Some(c) => (c.build)(&hello),
             None => build_controller(opts.controller, &scenario, hello.y0)?.0,
         };
+        // Hybrid in real time: a twin for the warm-up's rehearsal (docs/protocol.md §4).
+        let warm_up = opts.wait == WaitStrategy::Hybrid && hello.mode == Mode::Realtime as u32;
+        let mut twin = if warm_up {
+            Some(match custom.as_mut() {
+                Some(c) => (c.build)(&hello),
+                None => build_controller(opts.controller, &scenario, hello.y0)?.0,
+            })
+        } else {
+            None
+        };
         let resume =
             (hello.announce() == Some(Announce::State)).then_some(session::Resume { k: hello.k, y: hello.y, u_applied: hello.u_applied });
         if let Some(r) = resume {
@@ -493,8 +511,19 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
                 shared_types::number::readable(r.u_applied),
                 if opts.take_over { " from a controller that still runs" } else { "" }
             );
+            if let Some(t) = twin.as_mut() {
+                let _ = t.initialise_at(r.y, r.u_applied);
+            }
         }
         let hello_sent_ns = say_hello(&ports, hello.header.session, controller_name, opts.wait, opts.take_over)?;
+        if opts.wait == WaitStrategy::Spin && shared_types::rt::shares_single_cpu_with(plant_origin.pid) {
+            // Only an external plant can get here (an own plant child on our CPU is refused at start).
+            eprintln!(
+                "madrpc: warning: --wait spin, and the plant (pid {}) runs on this process's only CPU: the busy-polling starves it \
+                 and nearly every sample will miss its deadline; use --wait hybrid or event, or pin them to different CPUs",
+                plant_origin.pid
+            );
+        }
         let mut alive = || child.as_mut().is_none_or(|c| c.alive());
         for p in foreign_pids(ports.actuation.subscriber_pids(), &[plant_origin.pid]) {
             if !foreign_subscribers.contains(&p) {
@@ -515,6 +544,7 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             scenario: &scenario,
             settings: opts.settings,
             controller: &mut controller,
+            rehearsal: twin.as_mut(),
             trace: &mut sink,
             metrics: &mut metrics,
             latency: &mut latency,
@@ -618,6 +648,12 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
     if let Some(p) = plant_json.as_ref().and_then(|j| Percentiles::from_plant_json(&j["round_trip_ns"])) {
         histograms.push(("round_trip".to_owned(), p));
     }
+    // The plant's cut of the round trip at the controller's stamps (diagnostic, docs/protocol.md §4).
+    for seg in ["to_controller", "in_controller", "to_plant"] {
+        if let Some(p) = plant_json.as_ref().and_then(|j| Percentiles::from_plant_json(&j["round_trip_segments_ns"][seg])) {
+            histograms.push((format!("round_trip_{seg}"), p));
+        }
+    }
     let path_counts: Vec<(StepPath, u64)> = StepPath::ALL.iter().map(|p| (*p, path_counts_all[*p as usize])).collect();
     let event_lines: Vec<String> = events
         .events
@@ -695,6 +731,7 @@ pub fn hybrid_json(s: &shared_types::transport::HybridStats) -> Value {
         "sleeps": s.sleeps,
         "polled": s.polled,
         "fallbacks": s.fallbacks,
+        "warm_ups": s.warm_ups,
         "shared_cpu": s.shared_cpu,
     })
 }

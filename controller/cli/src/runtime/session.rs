@@ -237,6 +237,10 @@ pub struct Session<'a> {
     pub settings: LoopSettings,
     /// Boxed, so that a live `tune` or `limits` command can swap it between two samples.
     pub controller: &'a mut Box<dyn Controller>,
+    /// A twin of the controller for the hybrid warm-up (docs/protocol.md §4, "Warm-up"): stepped
+    /// once with the last sample's input after each hybrid sleep, before the next sample is
+    /// due, its output discarded, so the real step runs through warm caches. `None`: no warm-up.
+    pub rehearsal: Option<&'a mut Box<dyn Controller>>,
     /// The streamed trace (rows to the writer thread).
     pub trace: &'a mut TraceSink,
     /// The session's metrics, accumulated row by row (docs/method.md §8).
@@ -265,6 +269,15 @@ fn budget(realtime: bool, settings: &LoopSettings, ts_wall_ns: u64, recv_ns: u64
     let now_ns = mono_ns();
     let deadline = Instant::now() + Duration::from_nanos(deadline_ns.saturating_sub(now_ns));
     QpBudget { max_iter: u32::MAX, deadline: Some(deadline) }
+}
+
+/// The warm-up's rehearsal: one step of the twin with `input` (the last sample's), its budget
+/// ending at the next sample's expected arrival `expected_ns` (so it never delays the real
+/// step by more than one iteration), its output discarded.
+fn rehearse(twin: &mut dyn Controller, input: &StepInput, expected_ns: u64) {
+    let now_ns = mono_ns();
+    let deadline = Instant::now() + Duration::from_nanos(expected_ns.saturating_sub(now_ns));
+    let _ = twin.step(&StepInput { budget: QpBudget { max_iter: u32::MAX, deadline: Some(deadline) }, ..*input });
 }
 
 impl Session<'_> {
@@ -303,6 +316,8 @@ impl Session<'_> {
         // The next measurement's instant on the plant's schedule (real time): the deadline of
         // the last one stepped, `t_{k+1}` (docs/protocol.md §7). `None`: not known.
         let mut next_arrival: Option<u64> = None;
+        // The last step's input, for the warm-up's rehearsal (real time only).
+        let mut last_input: Option<StepInput> = None;
         if let Some(o) = self.plant_origin {
             // Hybrid: no polling when the plant shares our only CPU (docs/protocol.md §4).
             self.ports.measurement.set_hybrid_peer(o.pid);
@@ -362,7 +377,13 @@ impl Session<'_> {
                 // poll, then the event wait (docs/protocol.md §4, "Wake-up").
                 let rx = &self.ports.measurement;
                 if rx.strategy() == WaitStrategy::Hybrid {
-                    rx.receive_hybrid_from(next_arrival, ts_wall, mono_ns() + wait_ns, accept)?
+                    let twin = self.rehearsal.as_deref_mut();
+                    let warm = |expected_ns: u64| {
+                        if let (Some(twin), Some(input)) = (twin, last_input) {
+                            rehearse(twin.as_mut(), &input, expected_ns);
+                        }
+                    };
+                    rx.receive_hybrid_warm_from(next_arrival, ts_wall, mono_ns() + wait_ns, warm, accept)?
                 } else {
                     rx.receive_until_from(mono_ns() + wait_ns, false, accept)?
                 }
@@ -491,6 +512,7 @@ impl Session<'_> {
             // `hold` (docs/protocol.md §11): the applied input again, the observer keeps running.
             let mut out = if held { self.controller.hold(&input, u_prev) } else { self.controller.step(&input) };
             let t1 = mono_ns();
+            last_input = realtime.then_some(input);
             if y_ok {
                 consecutive_bad = 0;
                 if lost {

@@ -49,9 +49,9 @@ struct Args {
     /// How to wait for actuations: busy-poll, block on the event service, or `hybrid` (sleep
     /// until shortly before the expected answer, poll, then the event wait; its own schedule
     /// with an adaptive margin instead of --spin-margin; SCHED_FIFO 50 in real time unless
-    /// --fifo is given).
-    #[arg(long, value_enum, default_value = "event")]
-    wait: WaitArg,
+    /// --fifo is given). Default: `hybrid` in real time, `event` in lockstep.
+    #[arg(long, value_enum)]
+    wait: Option<WaitArg>,
     /// Consecutive missing actuations that engage the actuator watchdog (0 = never).
     #[arg(long, default_value_t = 5)]
     watchdog_misses: u32,
@@ -161,9 +161,10 @@ fn main() -> ExitCode {
     let mut cfg = ServerConfig::new(args.loop_name, mode);
     cfg.ts_wall = args.ts_wall;
     cfg.wait = match args.wait {
-        WaitArg::Spin => WaitStrategy::Spin,
-        WaitArg::Event => WaitStrategy::Event,
-        WaitArg::Hybrid => WaitStrategy::Hybrid,
+        Some(WaitArg::Spin) => WaitStrategy::Spin,
+        Some(WaitArg::Event) => WaitStrategy::Event,
+        Some(WaitArg::Hybrid) => WaitStrategy::Hybrid,
+        None => shared_types::rt::default_wait(mode == Mode::Realtime),
     };
     cfg.watchdog_misses = args.watchdog_misses;
     cfg.safe_input = args.safe_input;

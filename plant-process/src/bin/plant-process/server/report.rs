@@ -117,6 +117,10 @@ pub struct RunReport {
     pub round_trip: Histogram<u64>,
     /// Realtime: measurement publish time − its schedule instant, ns.
     pub publish_lateness: Histogram<u64>,
+    /// The round trip of every accepted actuation cut at the controller's stamps (its
+    /// `recv_ns` and its header's `stamp_ns`, same `CLOCK_MONOTONIC`): a diagnostic of where
+    /// the time goes (docs/protocol.md §4, "Wake-up").
+    pub segments: RoundTripSegments,
     /// Dead nodes cleaned up at start-up.
     pub dead_nodes_cleaned: u64,
     pub controller: String,
@@ -142,6 +146,32 @@ impl RunReport {
     pub fn notification_flood(&self) -> bool {
         self.notifications
             > 4 * (self.actuations_received + self.controller_handshakes + self.refused_handshakes + self.state_requests) + 1024
+    }
+}
+
+/// The round trip in three segments, from the stamps an actuation carries: measurement
+/// published → taken by the controller (`recv_ns`), → actuation stamped just before its send
+/// (`header.stamp_ns`), → taken by the plant. The controller's stamps are only recorded (a lying
+/// controller distorts this diagnostic, nothing else).
+#[derive(Debug, Clone)]
+pub struct RoundTripSegments {
+    pub to_controller: Histogram<u64>,
+    pub in_controller: Histogram<u64>,
+    pub to_plant: Histogram<u64>,
+}
+
+impl Default for RoundTripSegments {
+    fn default() -> Self {
+        RoundTripSegments { to_controller: latency_histogram(), in_controller: latency_histogram(), to_plant: latency_histogram() }
+    }
+}
+
+impl RoundTripSegments {
+    /// Record the segments of one answer published at `t_pub`, received at `recv_ns`.
+    pub fn record(&mut self, t_pub: u64, controller_recv_ns: u64, controller_send_ns: u64, recv_ns: u64) {
+        self.to_controller.saturating_record(controller_recv_ns.saturating_sub(t_pub).max(1));
+        self.in_controller.saturating_record(controller_send_ns.saturating_sub(controller_recv_ns).max(1));
+        self.to_plant.saturating_record(recv_ns.saturating_sub(controller_send_ns).max(1));
     }
 }
 
@@ -220,6 +250,11 @@ impl RunReport {
             "plant_late": self.plant_late,
             "round_trip_ns": hist_json(&self.round_trip, self.ts_wall_ns),
             "publish_lateness_ns": hist_json(&self.publish_lateness, self.ts_wall_ns),
+            "round_trip_segments_ns": {
+                "to_controller": hist_json(&self.segments.to_controller, self.ts_wall_ns),
+                "in_controller": hist_json(&self.segments.in_controller, self.ts_wall_ns),
+                "to_plant": hist_json(&self.segments.to_plant, self.ts_wall_ns),
+            },
             "dead_nodes_cleaned": self.dead_nodes_cleaned,
             "actuations_received": self.actuations_received,
             "every_actuation_counted": self.actuations_received == self.actuations_accepted + r.total(),

@@ -15,7 +15,7 @@ use shared_types::{
 
 use super::actuator::Actuator;
 use super::handover::{PlantState, Seat};
-use super::report::{latency_histogram, Rejections, RunReport, StopReason};
+use super::report::{latency_histogram, Rejections, RoundTripSegments, RunReport, StopReason};
 use shared_types::{Limits, Scenario};
 use shared_types::{Plant, PlantError, PlantEvent};
 
@@ -294,6 +294,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
     //    `answered` table are allocated here).
     let mut rtt = latency_histogram();
     let mut lateness = latency_histogram();
+    let mut segments = RoundTripSegments::default();
     let mut rej = Rejections::default();
     let mut answered = AnsweredWindow::default();
     let mut plant_late = 0u64;
@@ -524,6 +525,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
                 answered.insert(k);
                 rtt.saturating_record(recv_ns.saturating_sub(t_pub).max(1));
                 round_trip_low.observe(recv_ns.saturating_sub(t_pub));
+                segments.record(t_pub, a.recv_ns, a.header.stamp_ns, recv_ns);
                 actuator.on_actuation(a.u)
             }
             None => actuator.on_miss(k),
@@ -579,6 +581,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
         plant_late,
         round_trip: rtt,
         publish_lateness: lateness,
+        segments,
         dead_nodes_cleaned: ports.node.cleanup.cleanups,
         controller: seat.hello.controller_name().to_owned(),
         actuations_received,
@@ -686,6 +689,7 @@ fn empty_report(spec: &RunSpec, cfg: &ServerConfig, plant: &dyn Plant, ts_wall_n
         plant_late: 0,
         round_trip: latency_histogram(),
         publish_lateness: latency_histogram(),
+        segments: RoundTripSegments::default(),
         dead_nodes_cleaned: ports.node.cleanup.cleanups,
         controller: String::new(),
         actuations_received: 0,
