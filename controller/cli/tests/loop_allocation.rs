@@ -265,6 +265,9 @@ fn session_allocations(strategy: WaitStrategy, realtime: bool, with_commands: bo
         })
         .unwrap();
     let (mut controller, _) = build_controller(ControllerKind::Madrpc, &s, hello.y0).unwrap();
+    // The hybrid warm-up's twin in real time, as `madrpc run` gives it (docs/protocol.md §4).
+    let mut twin =
+        (strategy == WaitStrategy::Hybrid && realtime).then(|| build_controller(ControllerKind::Madrpc, &s, hello.y0).unwrap().0);
     // Everything the loop needs is allocated here, before it starts.
     let dir = std::env::temp_dir().join(format!("madrpc-alloc-{}-{}", std::process::id(), mono_ns()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -308,7 +311,7 @@ fn session_allocations(strategy: WaitStrategy, realtime: bool, with_commands: bo
         scenario: &s,
         settings: LoopSettings::default(),
         controller: &mut controller,
-        rehearsal: None,
+        rehearsal: twin.as_mut(),
         trace: &mut trace,
         metrics: &mut metrics,
         latency: &mut latency,
@@ -345,6 +348,13 @@ fn session_allocations(strategy: WaitStrategy, realtime: bool, with_commands: bo
     if strategy == WaitStrategy::Hybrid {
         // Every sample stepped came through a hybrid wait: taken by its poll or by its fallback.
         assert!(hybrid.polled + hybrid.fallbacks > n, "{hybrid:?}");
+        // In real time the twin was rehearsed after the sleeps (inside the counted window), in
+        // lockstep never (no schedule: nothing is expected).
+        if realtime {
+            assert!(hybrid.warm_ups > 0 && hybrid.warm_ups <= hybrid.sleeps, "{hybrid:?}");
+        } else {
+            assert_eq!(hybrid.warm_ups, 0, "{hybrid:?}");
+        }
     }
     assert!(
         allocs <= sends + 2 * commands,
