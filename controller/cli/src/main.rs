@@ -326,6 +326,10 @@ struct RunArgs {
     /// (10^6 bytes); default: one file.
     #[arg(long)]
     trace_max_mb: Option<f64>,
+    /// Keep only the newest N trace parts (with --trace-max-mb): the oldest is deleted when a
+    /// new part opens, and the deleted parts and rows are counted in the report.
+    #[arg(long, value_name = "N")]
+    trace_keep: Option<u32>,
     /// Interval of the latency snapshots while the run runs (latency.json, latency.hlog).
     #[arg(long, default_value = "10s", value_parser = shared_types::duration::parse_duration)]
     report_every: std::time::Duration,
@@ -475,6 +479,11 @@ impl RunArgs {
             Some(mb) if mb.is_finite() && mb > 0.0 && mb * 1e6 >= 4096.0 => Some((mb * 1e6) as u64),
             Some(mb) => return Err(format!("--trace-max-mb = {mb}: must be a number >= 0.004096 (4096 bytes)").into()),
         };
+        match (self.trace_keep, max_part_bytes) {
+            (Some(0), _) => return Err("--trace-keep = 0: must be >= 1 (the part being written is kept)".into()),
+            (Some(n), None) => return Err(format!("--trace-keep = {n} needs --trace-max-mb (without rotation there is one part)").into()),
+            _ => {}
+        }
         if !(self.qp_budget > 0.0 && self.qp_budget <= 1.0) {
             return Err(format!("--qp-budget = {}: must be in (0, 1] (a share of Ts_wall)", self.qp_budget).into());
         }
@@ -520,6 +529,7 @@ impl RunArgs {
             stream: madrpc_cli::runtime::stream::StreamOptions {
                 format: self.trace_format,
                 max_part_bytes,
+                keep_parts: self.trace_keep,
                 report_every: self.report_every,
                 status_every: self.report_every.min(madrpc_cli::runtime::stream::STATUS_EVERY),
                 quiet: self.quiet,

@@ -138,6 +138,36 @@ fn rotated_and_binary_traces_hold_the_same_rows() {
         let lat = json(&out.join("latency.json"));
         assert_eq!(lat["faults"]["trace"]["files"].as_array().unwrap().len(), csvs.len());
     }
+    // --trace-keep 2: the newest two parts are left, holding the trace's last rows; what was
+    // deleted is counted, and the counts add up to the whole run.
+    let l = common::loop_name("strm", "keep");
+    let out = dir.join("keep");
+    let mut c = run(&["--mode", "lockstep", "--loop", &l, "--quiet", "--trace-max-mb", "0.008", "--trace-keep", "2"], &out);
+    let (code, o, e) = wait_exit(&mut c, Duration::from_secs(300));
+    assert_eq!(code, 0, "{o}\n{e}");
+    assert!(!out.join("trace.csv").exists(), "the first part was deleted");
+    let left: Vec<PathBuf> = (1..1000).map(|i| out.join(format!("trace.{i}.csv"))).filter(|p| p.exists()).collect();
+    assert_eq!(left.len(), 2, "{left:?}");
+    let lat = json(&out.join("latency.json"));
+    let t = &lat["faults"]["trace"];
+    let rows_left = rows_of(&left);
+    assert!(want.ends_with(&rows_left), "the parts left are the trace's last rows");
+    let deleted = t["rows_deleted"].as_u64().unwrap();
+    assert_eq!(deleted + rows_left.lines().count() as u64, t["rows_written"].as_u64().unwrap(), "{t}");
+    assert_eq!(t["rows_written"].as_u64().unwrap(), want.lines().count() as u64, "{t}");
+    let highest: u64 = left.last().unwrap().to_string_lossy().rsplit('.').nth(1).unwrap().parse().unwrap();
+    assert_eq!(t["parts_deleted"].as_u64().unwrap(), highest + 1 - 2, "{t}");
+    assert!(o.contains("(--trace-keep)"), "{o}");
+    // refused at start, naming the flag and the rule
+    for (args, says) in [
+        (&["--trace-keep", "0", "--trace-max-mb", "1"][..], "--trace-keep = 0: must be >= 1"),
+        (&["--trace-keep", "3"][..], "needs --trace-max-mb"),
+    ] {
+        let mut c = run(&[&["--mode", "lockstep", "--loop", &common::loop_name("strm", "bad")][..], args].concat(), &dir.join("bad-keep"));
+        let (code, _o, e) = wait_exit(&mut c, Duration::from_secs(60));
+        assert_ne!(code, 0);
+        assert!(e.contains(says), "{e}");
+    }
     // A damaged binary trace is refused with what is wrong.
     let bad = dir.join("bad.bin");
     std::fs::write(&bad, b"MADRPCTX-not-a-trace").unwrap();

@@ -51,6 +51,9 @@ pub fn run(opts: RunOptions) -> Result<u8, RunError> {
         files.join(", "),
         s.stream.rows_dropped
     );
+    if s.stream.parts_deleted > 0 {
+        println!("trace: {} older part(s) of {} rows deleted (--trace-keep)", s.stream.parts_deleted, s.stream.rows_deleted);
+    }
     println!("sessions: {} · end: {} · wrote {}", s.sessions, s.end, s.out.display());
     Ok(match s.end {
         "completed" | "signal" | "stopped" => exit::OK,

@@ -657,6 +657,8 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             "trace": {
                 "format": opts.stream.format.ext(),
                 "rows_written": outcome.rows_written,
+                "parts_deleted": outcome.parts_deleted,
+                "rows_deleted": outcome.rows_deleted,
                 "rows_dropped": outcome.rows_dropped,
                 "files": outcome.files.iter().map(|f| f.file_name().map(|n| n.to_string_lossy().into_owned())).collect::<Vec<_>>(),
                 "snapshots": outcome.snapshots,

@@ -7,7 +7,10 @@
 //!
 //! Files (in the run folder): the rows of the current session go to `trace.csv`, then, when
 //! `--trace-max-mb` is reached, `trace.1.csv`, `trace.2.csv`, … in order (each part starts with
-//! the header line; the parts concatenated without their headers are the whole trace). When a
+//! the header line; the parts concatenated without their headers are the whole trace). With
+//! `--trace-keep N` only the newest N parts are kept (the oldest is deleted when a part opens;
+//! the parts and rows deleted are counted in the report), so a run of months keeps bounded disk:
+//! the parts left, concatenated, are the trace's most recent rows. When a
 //! new plant session starts, the parts of the previous one are renamed `trace-session<N>.csv`,
 //! `trace-session<N>.1.csv`, … With `--trace-format bin` the same with `.bin`
 //! (`madrpc::trace_binary`; `madrpc trace-convert` makes the CSV).
@@ -65,6 +68,9 @@ pub struct StreamOptions {
     pub format: TraceFormat,
     /// Start a new part when a part would exceed this many bytes (`--trace-max-mb`).
     pub max_part_bytes: Option<u64>,
+    /// Keep only this many parts of the current session (`--trace-keep`, with
+    /// `--trace-max-mb`): the oldest are deleted at each rotation, counted in the outcome.
+    pub keep_parts: Option<u32>,
     /// Interval of the latency snapshots (`latency.json`, `latency.hlog`), `--report-every`.
     pub report_every: Duration,
     /// Interval of the status line.
@@ -81,6 +87,7 @@ impl Default for StreamOptions {
         StreamOptions {
             format: TraceFormat::Csv,
             max_part_bytes: None,
+            keep_parts: None,
             report_every: Duration::from_secs(10),
             status_every: STATUS_EVERY,
             quiet: true,
@@ -141,6 +148,9 @@ pub struct StreamOutcome {
     pub rows_written: u64,
     /// Rows dropped because the writer could not keep up (ring full).
     pub rows_dropped: u64,
+    /// Parts deleted by `--trace-keep`, and the rows they held (counted in `rows_written`).
+    pub parts_deleted: u64,
+    pub rows_deleted: u64,
     /// The trace files of the last session, in order.
     pub files: Vec<PathBuf>,
     /// The last session's rows, with [`StreamOptions::keep_rows`].

@@ -43,6 +43,11 @@ struct Files {
     session: u32,
     line: String,
     rows_written: u64,
+    /// Rows of the current session's live parts, oldest first (bounded by
+    /// [`StreamOptions::keep_parts`] + 1 with `--trace-keep`).
+    live_parts: std::collections::VecDeque<(u32, u64)>,
+    parts_deleted: u64,
+    rows_deleted: u64,
     kept: Vec<madrpc::trace::TraceRow>,
     error: Option<String>,
 }
@@ -56,6 +61,25 @@ impl Files {
         self.part_bytes = h.len() as u64;
         self.part_rows = 0;
         self.out = Some(w);
+        self.live_parts.push_back((self.part, 0));
+        Ok(())
+    }
+
+    /// With `--trace-keep N`, delete the oldest parts of the session until at most N are left
+    /// (the open one included): a run of months keeps bounded disk; what went is counted.
+    fn prune_parts(&mut self) -> std::io::Result<()> {
+        let Some(keep) = self.opts.keep_parts else { return Ok(()) };
+        while self.live_parts.len() > keep as usize {
+            let (part, rows) = self.live_parts.pop_front().expect("more live parts than kept");
+            match std::fs::remove_file(part_path(&self.dir, "trace", part, self.opts.format)) {
+                Ok(()) => {}
+                // removed by someone else: its rows are gone all the same
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(e),
+            }
+            self.parts_deleted += 1;
+            self.rows_deleted += rows;
+        }
         Ok(())
     }
 
@@ -84,6 +108,7 @@ impl Files {
         }
         self.session = next;
         self.part = 0;
+        self.live_parts.clear();
         self.kept.clear();
         self.open_part()
     }
@@ -118,6 +143,7 @@ impl Files {
                 }
                 self.part += 1;
                 self.open_part()?;
+                self.prune_parts()?;
             }
         }
         let w = self.out.as_mut().expect("a part is open");
@@ -125,6 +151,9 @@ impl Files {
         self.part_bytes += bytes.len() as u64;
         self.part_rows += 1;
         self.rows_written += 1;
+        if let Some(last) = self.live_parts.back_mut() {
+            last.1 += 1;
+        }
         if self.opts.keep_rows {
             self.kept.push(r.row);
         }
@@ -157,6 +186,9 @@ pub(super) fn run(dir: PathBuf, opts: StreamOptions, mut ring: RowConsumer) -> S
         session: 0,
         line: String::with_capacity(512),
         rows_written: 0,
+        live_parts: std::collections::VecDeque::new(),
+        parts_deleted: 0,
+        rows_deleted: 0,
         kept: Vec::new(),
         error: None,
     };
@@ -204,6 +236,8 @@ pub(super) fn run(dir: PathBuf, opts: StreamOptions, mut ring: RowConsumer) -> S
     StreamOutcome {
         rows_written: files.rows_written,
         rows_dropped: ring.dropped(),
+        parts_deleted: files.parts_deleted,
+        rows_deleted: files.rows_deleted,
         files: files.current_files(),
         kept: std::mem::take(&mut files.kept),
         snapshots: watch.snapshots,
