@@ -253,8 +253,9 @@ impl Experiment {
     /// them and `m0, m1, m2, m3` the means of the last four windows of `w` samples (newest
     /// first), and `e = 1 % of the largest deviation + 3 sigma/sqrt(w)` (sigma: the noise of the
     /// baseline): the level is steady when `|m0 - m1| <= e` (self-regulating), the slope when
-    /// the three differences `m0 - m1`, `m1 - m2`, `m2 - m3` agree within `2 % + e` and are
-    /// clearly non-zero (integrating). The test ends when the level has been steady for 5
+    /// the three differences `m0 - m1`, `m1 - m2`, `m2 - m3` agree — `|a - b| + 3 sigma
+    /// sqrt(6/w) <= 2 % of the larger + 1 % of the largest deviation`: the noise band counts
+    /// against a steady slope — and are clearly non-zero (integrating). The test ends when the level has been steady for 5
     /// samples in a row, or the slope for a third of the response so far (an inflection point
     /// passes quickly, an integrator's ramp does not).
     fn settled(&self, from: usize) -> (bool, bool, usize) {
@@ -290,7 +291,13 @@ impl Experiment {
         let (m0, m1, m2, m3) = (mean(0), mean(1), mean(2), mean(3));
         let level = (m0 - m1).abs() <= e;
         let (s0, s1, s2) = (m0 - m1, m1 - m2, m2 - m3);
-        let agree = |a: f64, b: f64| (a - b).abs() <= 0.02 * a.abs().max(b.abs()) + e;
+        // A steady slope is a claim that the response does not bend, so the noise must make it
+        // harder to make, not easier: the difference of two successive differences of window
+        // means has the noise std `sigma sqrt(6/w)`, and three of it count against the
+        // agreement (on a slow S-shaped response the near-straight middle, seen through
+        // noise, passed for an integrator's ramp). Without noise the rule is unchanged.
+        let noise_band = 3.0 * sigma * (6.0 / w as f64).sqrt();
+        let agree = |a: f64, b: f64| (a - b).abs() + noise_band <= 0.02 * a.abs().max(b.abs()) + 0.01 * big;
         (level, s0.abs() > 0.05 * big && agree(s0, s1) && agree(s1, s2), len)
     }
 

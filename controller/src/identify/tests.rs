@@ -453,3 +453,99 @@ fn noise_margin_tightens_the_overshoot_bound() {
     assert_eq!(noisy.os_pct, quiet.os_pct, "the overshoot rule is on the noise-free simulation");
     assert!(!noisy.admissible, "overshoot {} % with a {} % margin", noisy.os_pct, tune::noise_margin_pct(fit.noise_std, step));
 }
+
+/// The two-tank level plant of `plant-process/python/two_tank_plant.py` (two tanks in cascade,
+/// Torricelli outflow, RK4 with 20 sub-steps, the input held), with white measurement noise
+/// from [`model::gaussian`]: a slow, non-linear S-shaped response.
+struct TwoTank {
+    h: [f64; 2],
+    ts: f64,
+    noise: Option<(f64, u64)>,
+    current: f64,
+}
+
+impl TwoTank {
+    const G: f64 = 981.0;
+    const AREA: f64 = 15.0;
+    const A1: f64 = 0.214;
+    const A2: f64 = 0.175;
+    fn new(ts: f64, u_ss: f64, noise: Option<(f64, u64)>) -> TwoTank {
+        let h = |a: f64| (u_ss / a).powi(2) / (2.0 * Self::G);
+        let mut p = TwoTank { h: [h(Self::A1), h(Self::A2)], ts, noise, current: 0.0 };
+        p.draw();
+        p
+    }
+    fn draw(&mut self) {
+        if let Some((std, ref mut s)) = self.noise {
+            self.current = std * model::gaussian(s);
+        }
+    }
+    fn f(h: [f64; 2], q: f64) -> [f64; 2] {
+        let o1 = Self::A1 * (2.0 * Self::G * h[0].max(0.0)).sqrt();
+        let o2 = Self::A2 * (2.0 * Self::G * h[1].max(0.0)).sqrt();
+        [(q - o1) / Self::AREA, (o1 - o2) / Self::AREA]
+    }
+}
+
+impl Plant for TwoTank {
+    fn model(&self) -> &'static str {
+        "two_tank"
+    }
+    fn ts(&self) -> f64 {
+        self.ts
+    }
+    fn state(&self) -> &[f64] {
+        &self.h
+    }
+    fn output(&self) -> f64 {
+        self.h[1] + self.current
+    }
+    fn advance(&mut self, u: f64) {
+        let (q, n) = (u.max(0.0), 20);
+        let dt = self.ts / n as f64;
+        let add = |h: [f64; 2], k: [f64; 2], c: f64| [h[0] + c * k[0], h[1] + c * k[1]];
+        for _ in 0..n {
+            let h = self.h;
+            let k1 = Self::f(h, q);
+            let k2 = Self::f(add(h, k1, dt / 2.0), q);
+            let k3 = Self::f(add(h, k2, dt / 2.0), q);
+            let k4 = Self::f(add(h, k3, dt), q);
+            for i in 0..2 {
+                self.h[i] = (h[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])).max(0.0);
+            }
+        }
+        self.draw();
+    }
+    fn apply(&mut self, _: &shared_types::PlantEvent) -> Result<(), shared_types::PlantError> {
+        Ok(())
+    }
+}
+
+/// A slow S-shaped response under measurement noise (the two-tank plant, noise 0.02 cm as in
+/// the Python plant's test, docs/method.md §10.1 item 4): the near-straight middle of the S,
+/// seen through noise, must not pass for an integrator's ramp. Over 40 noise seeds the step
+/// test ends only once the noise-free response to the same input is within 5 % of its final
+/// value. (The slope rule of the previous version took the middle of the S for a ramp on 6 of
+/// the first 40 seeds of the Python plant: seed 3 ended 20 s into the response.)
+#[test]
+fn noisy_s_shaped_response_is_followed_to_its_end() {
+    let (ts, u_ss, du) = (0.5, 30.0, 5.0);
+    let limits = Limits { u_min: Some(0.0), u_max: Some(50.0), du_min: Some(-1.0), du_max: Some(1.0), ..Default::default() };
+    let h2 = |q: f64| (q / TwoTank::A2).powi(2) / (2.0 * TwoTank::G);
+    let mut failed = Vec::new();
+    for seed in 1..=400u64 {
+        let mut plant = TwoTank::new(ts, u_ss, Some((0.02, seed)));
+        let mut e = experiment(ts, u_ss, limits, du, 800);
+        let rec = experiment::run_in_process(&mut plant, &mut e, 2000);
+        let Some(TestEnd::Settled { k: end }) = e.end() else { panic!("seed {seed}: {:?}", e.end()) };
+        let mut clean = TwoTank::new(ts, u_ss, None);
+        for u in &rec.u[..end] {
+            clean.advance(*u);
+        }
+        let frac = (clean.output() - h2(u_ss)) / (h2(u_ss + du) - h2(u_ss));
+        if frac < 0.95 {
+            failed.push((seed, end, (100.0 * frac).round()));
+        }
+    }
+    assert!(failed.is_empty(), "(seed, end sample, % of the way) of tests ended early: {failed:?}");
+}
