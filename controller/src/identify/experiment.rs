@@ -77,6 +77,9 @@ pub struct ExperimentConfig {
 /// The most stages a staircase plays (its record is preallocated).
 pub const MAX_STAGES: usize = 32;
 
+/// The level band of a staircase's stage, a fraction of its largest deviation.
+pub const STAGE_LEVEL_BAND: f64 = 0.002;
+
 /// One stage of a staircase (or the single stage of a step): the input moved from `u_from`
 /// towards `u_to` at sample `start` and was held there until sample `end` (exclusive).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -287,9 +290,12 @@ impl Experiment {
         }
         let w = len / 4;
         let mean = |j: usize| (n - (j + 1) * w..n - j * w).map(dev).sum::<f64>() / w as f64;
-        let e = 0.01 * big + 3.0 * sigma / (w as f64).sqrt();
+        let noise = 3.0 * sigma / (w as f64).sqrt();
         let (m0, m1, m2, m3) = (mean(0), mean(1), mean(2), mean(3));
-        let level = (m0 - m1).abs() <= e;
+        // A staircase's stage is the start of the next one: its tail must be still, or the
+        // next stage's fit sees it as part of its own response.
+        let level_band = if self.cfg.signal == Signal::Staircase { STAGE_LEVEL_BAND } else { 0.01 } * big;
+        let level = (m0 - m1).abs() <= level_band + noise;
         let (s0, s1, s2) = (m0 - m1, m1 - m2, m2 - m3);
         // A steady slope is a claim that the response does not bend, so the noise must make it
         // harder to make, not easier: the difference of two successive differences of window

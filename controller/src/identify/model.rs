@@ -87,6 +87,16 @@ impl ModelKind {
         matches!(self, ModelKind::Modified { .. } | ModelKind::Ipdt { .. })
     }
 
+    /// The steady-state gain (output per input) of a self-regulating model; `None` for an
+    /// integrating one.
+    pub fn dc_gain(&self) -> Option<f64> {
+        if self.integrating() {
+            None
+        } else {
+            Some(self.split().1)
+        }
+    }
+
     /// The same shape with unit gain, and the gain.
     fn split(&self) -> (ModelKind, f64) {
         match *self {

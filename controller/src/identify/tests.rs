@@ -286,9 +286,12 @@ fn oscillating_segment(sc: &Scenario, trace: &crate::trace::Trace) -> Option<f64
 
 /// The CSTR over its full schedule (docs/method.md §10.5): a staircase across the setpoint
 /// range within the input limits, every stage fitted (near the Hopf point as a lightly damped
-/// model), a tuning chosen over every operating point; on the real, non-linear plant every
-/// setpoint step settles with overshoot <= 5 %, every setpoint segment ends settled (no
-/// sustained oscillation: its last quarter within 2 % of its step), limits kept, offset-free.
+/// model), a tuning admissible at every operating point; on the real, non-linear plant every
+/// setpoint step settles with overshoot <= 5 % and within its predicted time (per operating
+/// point, [`tune::predict_points`]) +-25 %, every setpoint segment ends settled (no sustained
+/// oscillation: its last quarter within 2 % of its step), limits kept, offset-free; and the
+/// loop file's hand tuning, run the same way, is at most 1.25 x faster on the slowest step and
+/// on the mean step.
 #[test]
 fn cstr_staircase_tuning_holds_over_the_full_schedule() {
     let (sc, mut plant) = builtin("cstr");
@@ -353,6 +356,29 @@ fn cstr_staircase_tuning_holds_over_the_full_schedule() {
             _ => None,
         })
         .collect();
+    // The hand tuning of the loop file (docs/method.md §9.8), run the same way.
+    let (_, mut plant) = builtin("cstr");
+    let (mut hand, _) = crate::factory::build_controller(crate::ControllerKind::Madrpc, &sc, y0, None).unwrap();
+    let hand_trace = crate::sim::run_with(&sc, plant.as_mut(), hand.as_mut()).unwrap();
+    let hm = metrics::compute(&sc, "madrpc", &hand_trace);
+    let hand_servo: Vec<Option<f64>> = hm.segments.iter().filter_map(|s| match s { Segment::Servo { t98, .. } => Some(*t98), _ => None }).collect();
+    let pred = tune::predict_points(&points, &cfg_sc, &t.madrpc);
+    assert_eq!(pred.len(), servo.len());
+    assert!(t.predicted.admissible, "a tuning admissible at every operating point exists");
+    for (i, &(t_start, r_to, t98, os_pct)) in servo.iter().enumerate() {
+        eprintln!("step at {t_start:.1} to {r_to}: t98 {t98:?} os {os_pct:.2} | predicted {:?} | hand {:?}", pred[i], hand_servo[i]);
+        // Settles within the predicted time +-25 % (docs/method.md §10.4).
+        let (m, p) = (t98.unwrap(), pred[i].t98.unwrap());
+        assert!((m - p).abs() <= 0.25 * p, "step at {t_start}: measured t98 {m}, predicted {p}");
+    }
+    // As fast as the hand tuning (docs/method.md §10.5): the schedule's slowest step, and its
+    // steps on average, within 1.25 x the hand tuning's.
+    let hand: Vec<f64> = hand_servo.iter().map(|t| t.unwrap()).collect();
+    let ident: Vec<f64> = servo.iter().map(|s| s.2.unwrap()).collect();
+    let max = |v: &[f64]| v.iter().fold(0.0f64, |a, b| a.max(*b));
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    assert!(max(&ident) <= 1.25 * max(&hand), "slowest step {} against the hand tuning's {}", max(&ident), max(&hand));
+    assert!(mean(&ident) <= 1.25 * mean(&hand), "mean step {} against the hand tuning's {}", mean(&ident), mean(&hand));
     for &(t_start, _, t98, os_pct) in &servo {
         assert!(t98.is_some(), "the step at t = {t_start} never settles");
         assert!(os_pct <= 5.0, "overshoot {os_pct} % at t = {t_start}");

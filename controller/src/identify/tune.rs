@@ -184,6 +184,81 @@ pub fn predict(fit: &Fit, scenario: &Scenario, cfg: &MadrpcConfig) -> Result<Met
     Ok(metrics::compute(scenario, "madrpc", &trace))
 }
 
+/// The predicted servo response of one setpoint segment of a loop file.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct SegmentPrediction {
+    /// The segment's start (time units) and its step `r_to - r_from` (output units).
+    pub t_start: f64,
+    /// The segment's step.
+    pub step: f64,
+    /// Predicted settling time to 2 % (`None`: it does not settle within the segment).
+    pub t98: Option<f64>,
+    /// Predicted overshoot, % of the step.
+    pub os_pct: f64,
+    /// Index (into the operating points) of the point whose model gave this prediction.
+    pub point: usize,
+}
+
+/// The servo segments of a loop file's schedule: `(t_start, t_end, r_from, r_to)`, from the
+/// initial output `y0` (as docs/method.md §8's metrics: a setpoint equal to the previous one
+/// opens no servo segment).
+fn servo_segments(scenario: &Scenario, y0: f64) -> Vec<(f64, f64, f64, f64)> {
+    let mut out = Vec::new();
+    let mut r_prev = y0;
+    for (i, s) in scenario.setpoints.iter().enumerate() {
+        let t_end = scenario.setpoints.get(i + 1).map_or(scenario.duration, |n| n.t);
+        if s.r != r_prev {
+            out.push((s.t, t_end, r_prev, s.r));
+        }
+        r_prev = s.r;
+    }
+    out
+}
+
+/// The prediction at several operating points (a staircase, docs/method.md §10.4): each servo
+/// segment of the schedule `r_from -> r_to` is simulated — the same step, for the segment's
+/// length — against the model of the operating point whose stage is centred nearest the
+/// step's middle `(r_from + r_to)/2`, with the step centred on that stage: from `y_c - step/2`
+/// under `u_c - step/(2K)` to `y_c + step/2` (`y_c`, `u_c` the stage's middle output and input,
+/// `K` its model's gain; an integrating model from the stage's rest). A linearisation at the
+/// middle of the step: a non-linear plant's gain and lags change along a step, and the model
+/// fitted where the step spends its middle is the one that describes it best (the stage the
+/// step starts or ends in over- or under-states the input it needs, and may put it past a
+/// limit). With one operating point this is [`predict`]'s segment-by-segment counterpart.
+pub fn predict_points(points: &[OperatingPoint], scenario: &Scenario, cfg: &MadrpcConfig) -> Vec<SegmentPrediction> {
+    let y0 = points.first().map_or(0.0, |p| p.setup.y0);
+    let mid = |p: &OperatingPoint| p.setup.y0 + 0.5 * p.step;
+    servo_segments(scenario, y0)
+        .into_iter()
+        .map(|(t0, t1, from, to)| {
+            let centre = 0.5 * (from + to);
+            let step = to - from;
+            let j = (0..points.len())
+                .fold(None, |b: Option<usize>, j| match b {
+                    Some(b) if (mid(&points[j]) - centre).abs() >= (mid(&points[b]) - centre).abs() => Some(b),
+                    _ => Some(j),
+                })
+                .unwrap_or(0);
+            let p = &points[j];
+            let setup = match p.fit.model.model.dc_gain() {
+                Some(k) if k != 0.0 && k.is_finite() => {
+                    let u_c = p.setup.u_ss + 0.5 * p.fit.du_max.copysign(p.step * k);
+                    LoopSetup { u_ss: u_c - 0.5 * step / k, y0: mid(p) - 0.5 * step, ..p.setup }
+                }
+                _ => p.setup,
+            };
+            let c = check_model(&p.fit.model, &setup, cfg, step, t1 - t0, f64::INFINITY, 0.0, false);
+            SegmentPrediction {
+                t_start: t0,
+                step,
+                t98: c.and_then(|c| c.t98),
+                os_pct: c.map_or(f64::NAN, |c| c.os_pct),
+                point: j,
+            }
+        })
+        .collect()
+}
+
 /// The perturbations of the fitted model every candidate must also survive (docs/method.md
 /// §10.3): gain x 1.3 (the controller's `b0` then is too small, the unsafe side, docs/method.md
 /// §9.9), and one more sample of dead time with the lags x 1.1. A lower gain is the safe side
@@ -217,18 +292,26 @@ const CHECK_NOISE_SEED: u64 = 0x2545_f491_4f6c_dd1d;
 /// the model's output stays on the optimal path without guard clamps, and every perturbed loop
 /// still settles with overshoot <= 3 x the limit and only optimal QP steps.
 pub fn check(fit: &Fit, setup: &LoopSetup, cfg: &MadrpcConfig, step: f64, duration: f64, os_max_pct: f64) -> Option<Check> {
+    check_at(fit, setup, cfg, step, duration, os_max_pct, true)
+}
+
+/// [`check`], with the robustness margins of the perturbed models and the bound on input
+/// activity, or without them (the other operating points of a staircase, docs/method.md §10.3
+/// item 8: the plant's own variation, measured, takes the place of the margins there, and a
+/// lightly damped point may take more input activity to damp than the calm rule allows).
+pub(crate) fn check_at(fit: &Fit, setup: &LoopSetup, cfg: &MadrpcConfig, step: f64, duration: f64, os_max_pct: f64, margins: bool) -> Option<Check> {
     let os_nominal = os_max_pct - noise_margin_pct(fit.noise_std, step);
-    let mut c = check_model(&fit.model, setup, cfg, step, duration, os_nominal, 0.0)?;
+    let mut c = check_model(&fit.model, setup, cfg, step, duration, os_nominal, 0.0, margins)?;
     if c.admissible && fit.noise_std > 0.0 {
-        let n = check_model(&fit.model, setup, cfg, step, duration, os_max_pct, fit.noise_std)?;
+        let n = check_model(&fit.model, setup, cfg, step, duration, os_max_pct, fit.noise_std, margins)?;
         if n.non_optimal > 0 || n.guard_clamps > 0 {
             c.admissible = false;
             c.robust = false;
         }
     }
-    if c.admissible {
+    if c.admissible && margins {
         for m in perturbations(&fit.model).iter() {
-            let p = check_model(m, setup, cfg, step, duration * 1.5, os_max_pct, 0.0)?;
+            let p = check_model(m, setup, cfg, step, duration * 1.5, os_max_pct, 0.0, false)?;
             if !(p.t98.is_some() && p.os_pct <= 3.0 * os_max_pct && p.non_optimal == 0 && p.offset_pct <= 0.5) {
                 c.admissible = false;
                 c.robust = false;
@@ -249,6 +332,7 @@ pub fn check_model(
     duration: f64,
     os_max_pct: f64,
     noise_std: f64,
+    calm_rule: bool,
 ) -> Option<Check> {
     let sc = check_scenario(setup, step, duration, cfg);
     let mut plant = ModelPlant::new(model, setup.ts, setup.u_ss, setup.y0);
@@ -276,7 +360,7 @@ pub fn check_model(
         && m.audit.u_violation_max <= 1e-9
         && m.audit.du_violation_max <= 1e-9
         && y_ok
-        && calm
+        && (calm || !calm_rule)
         && offset_pct <= 0.5;
     Some(Check {
         t98,
@@ -351,6 +435,7 @@ fn evaluate(
 ) -> Option<(Key, Check, bool)> {
     let p = &points[primary];
     let c0 = check(p.fit, &p.setup, cfg, p.step, duration, os_max)?;
+    let margins = points.len() == 1;
     let s0 = score(&c0, target);
     if !c0.admissible {
         return Some(((1, points.len(), s0.1, s0.2), c0, false));
@@ -361,7 +446,7 @@ fn evaluate(
         if j == primary {
             continue;
         }
-        let s = match check(q.fit, &q.setup, cfg, q.step, duration, os_max) {
+        let s = match check_at(q.fit, &q.setup, cfg, q.step, duration, os_max, margins) {
             Some(c) => score(&c, target),
             None => (2, f64::INFINITY, f64::INFINITY),
         };
@@ -394,8 +479,19 @@ pub fn tune_points(points: &[OperatingPoint], opts: &TuneOptions) -> Tuning {
     assert!(!points.is_empty(), "tune_points needs at least one operating point");
     // A stage shortened at the end of the range moves the input little, so its early window
     // is too short to fit b0 from; such points are checked but do not give b0.
+    // An early-response tau below half a sample (its search range starts at Ts/4, docs/method.md
+    // §10.2) is no fit of a lag: the samples of the early window cannot resolve it (a fast
+    // stage, or one that started from a level still settling), and its b0 is no plant gain.
     let full = points.iter().map(|q| q.fit.du_max).fold(0.0f64, f64::max);
-    let eligible = |j: usize| points[j].fit.du_max >= 0.5 * full;
+    let tau_floor = 0.5 * points[0].setup.ts;
+    let shaped = |j: usize| points[j].fit.du_max >= 0.5 * full && points[j].fit.modified.tau > tau_floor;
+    // And a b0 more than twice the median of the others' is an outlier of the same kind (on
+    // the CSTR two stages that began while the previous one still settled gave 0.11 and 0.155
+    // where the others gave 0.039-0.060).
+    let mut b0s: Vec<f64> = (0..points.len()).filter(|&j| shaped(j)).map(|j| points[j].fit.modified.b0).collect();
+    b0s.sort_by(f64::total_cmp);
+    let median = if b0s.is_empty() { f64::INFINITY } else { 0.5 * (b0s[(b0s.len() - 1) / 2] + b0s[b0s.len() / 2]) };
+    let eligible = |j: usize| shaped(j) && points[j].fit.modified.b0 <= 2.0 * median;
     let primary = (0..points.len())
         .filter(|&j| eligible(j))
         .fold(None, |b: Option<usize>, j| match b {
@@ -417,6 +513,7 @@ pub fn tune_points(points: &[OperatingPoint], opts: &TuneOptions) -> Tuning {
     }
     let lag = fit.model.model.lag();
     let slowest = points.iter().map(|q| q.fit.model.model.lag() + q.fit.dead_time).fold(0.0f64, f64::max);
+    let slowest_lag = points.iter().map(|q| q.fit.model.model.lag()).fold(0.0f64, f64::max);
     let (settle_target, settle_source) = match opts.settle {
         Some(s) => (s, "given"),
         None => ((2.0 * slowest).max(10.0 * ts), "default"),
@@ -444,7 +541,7 @@ pub fn tune_points(points: &[OperatingPoint], opts: &TuneOptions) -> Tuning {
     rules.push(if fit.integrating {
         "b0 = the fitted b0 x {1, 1.25, 1.6, 2.5}, tau = the fitted tau (integrating plant: the fit is exact, errors on the high side are the safe ones)".into()
     } else {
-        "b0 = the early-response b0 x {1, 1.5, 2, 3, 4.5, 6, 10, 16, 25, 40, 64} (self-regulating: the fit is a lower bound, docs/method.md §9.4); tau = the early-response tau (kept within [2 Ts, 3 x lag]) or the fitted model's lag".into()
+        "b0 = the early-response b0 x {1, 1.5, 2, 3, 4.5, 6, 10, 16, 25, 40, 64} (self-regulating: the fit is a lower bound, docs/method.md §9.4); tau = the early-response tau (kept within [2 Ts, 3 x lag]) or the fitted model's lag (several points: or the slowest point's lag)".into()
     });
     // gamma/lambda on a natural scale: (input change per output change)^2 of the test.
     let scale = if fit.dy_max > 0.0 && fit.du_max > 0.0 { (fit.du_max / fit.dy_max).powi(2) } else { 1.0 };
@@ -459,11 +556,14 @@ pub fn tune_points(points: &[OperatingPoint], opts: &TuneOptions) -> Tuning {
         vec![fit.modified.tau]
     } else {
         let t0 = fit.modified.tau.min(3.0 * lag).max(2.0 * ts);
-        let mut v = vec![t0];
-        if (lag - t0).abs() > 1e-9 * lag {
-            v.push(lag);
+        let mut v = vec![t0, lag];
+        // Several operating points: also the slowest point's lag, the slowest dynamics the
+        // loop meets (on the CSTR the lightly damped points near the Hopf point).
+        if points.len() > 1 {
+            v.push(slowest_lag);
         }
         v.sort_by(f64::total_cmp);
+        v.dedup_by(|a, b| (*a - *b).abs() <= 1e-9 * b.abs());
         v
     };
     let make = |cell: &Cell, wo: f64| MadrpcConfig {
@@ -579,14 +679,15 @@ pub fn tune_points(points: &[OperatingPoint], opts: &TuneOptions) -> Tuning {
     };
     let point_checks: Vec<PointCheck> = points
         .iter()
-        .map(|q| PointCheck {
+        .enumerate()
+        .map(|(j, q)| PointCheck {
             u_ss: q.setup.u_ss,
             y0: q.setup.y0,
             step: q.step,
             fit_b0: q.fit.modified.b0,
             fit_tau: q.fit.modified.tau,
             model_lag: q.fit.model.model.lag(),
-            check: check(q.fit, &q.setup, &cfg, q.step, duration, opts.os_max_pct),
+            check: check_at(q.fit, &q.setup, &cfg, q.step, duration, opts.os_max_pct, j == primary),
         })
         .collect();
     let mut predicted = point_checks[primary].check.unwrap_or(failed);
@@ -625,10 +726,17 @@ pub fn tune_points(points: &[OperatingPoint], opts: &TuneOptions) -> Tuning {
 /// level (`u_from`, its `y0`) and, as its check step, its own output change with its sign but
 /// at least half the largest stage's (a shortened last stage is checked on a step of the size
 /// of the others, not on a sliver whose final offset is lost in rounding).
+///
+/// A stage shortened at the end of the range (its input moved less than half the largest
+/// stage's) is not an operating point: its record is too short for a model that holds over a
+/// step of the others' size (on the CSTR the 0.6 L/min top stage fitted a model no tuning
+/// passed, and "no candidate met every rule"); the full stage next to it covers that range.
 pub fn operating_points<'a>(stages: &'a [super::fit::StageFit], ts: f64, limits: shared_types::Limits) -> Vec<OperatingPoint<'a>> {
     let largest = stages.iter().map(|s| s.step().abs()).fold(0.0f64, f64::max);
+    let full = stages.iter().map(|s| s.fit.du_max).fold(0.0f64, f64::max);
     stages
         .iter()
+        .filter(|s| s.fit.du_max >= 0.5 * full)
         .map(|s| OperatingPoint {
             fit: &s.fit,
             setup: LoopSetup { ts, limits, u_ss: s.stage.u_from, y0: s.fit.y0 },
