@@ -50,6 +50,9 @@ pub struct IdentifySummary {
     pub fit: Fit,
     pub tuning: Tuning,
     pub predicted: Metrics,
+    /// The predicted `(t_start, t98, overshoot %)` of every servo segment: from [`Self::predicted`],
+    /// or with several operating points per step (`madrpc::identify::tune::predict_points`).
+    pub predicted_servo: Vec<(f64, Option<f64>, f64)>,
     pub measured: Option<Metrics>,
     pub test_end: Option<TestEnd>,
     /// The staircase's stages, each fitted (empty for the other signals).
@@ -300,6 +303,18 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
     let tuned_path = opts.out.join("tuned.toml");
     std::fs::write(&tuned_path, &tuned_text)?;
     let predicted = identify::tune::predict(&fit, &tuned_sc, &tuning.madrpc)?;
+    // Several operating points: each step predicted against the model of the stage at its
+    // middle (docs/method.md §10.4); one: the schedule against the one fitted model.
+    let predicted_servo: Vec<(f64, Option<f64>, f64)> = if stage_fits.len() > 1 {
+        let whole = servo(&predicted);
+        identify::tune::predict_points(&identify::tune::operating_points(&stage_fits, ts, limits), &tuned_sc, &tuning.madrpc)
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (whole.get(i).map_or(p.t_start, |w| w.0), p.t98, p.os_pct))
+            .collect()
+    } else {
+        servo(&predicted)
+    };
 
     // 4. The figure.
     figure::draw(&opts.out.join("identification.png"), &scenario, &record, &fit)?;
@@ -324,7 +339,7 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
     }
 
     let compare: Vec<serde_json::Value> = {
-        let p = servo(&predicted);
+        let p = &predicted_servo;
         let m = measured.as_ref().map(servo);
         p.iter()
             .enumerate()
@@ -371,6 +386,7 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
         fit,
         tuning,
         predicted,
+        predicted_servo,
         measured,
         test_end,
         stages: stage_fits,
@@ -391,7 +407,13 @@ pub fn main(opts: IdentifyOptions) -> Result<(), DynError> {
         s.fit.dead_time,
         s.fit.noise_std
     );
-    let of = if s.stages.len() > 1 { format!("the fit of stage {}", s.tuning.primary_point) } else { "fit".to_owned() };
+    let of = match s.tuning.points.get(s.tuning.primary_point) {
+        Some(pc) if s.stages.len() > 1 => {
+            let stage = s.stages.iter().position(|f| f.stage.u_from == pc.u_ss && f.fit.y0 == pc.y0);
+            format!("the fit of stage {}", stage.map_or("?".into(), |i| i.to_string()))
+        }
+        _ => "fit".to_owned(),
+    };
     println!(
         "tuning: tau {:.6}, b0 {:.6} ({:.2} x {of}), wo {:.4}, p {}, c {}, gamma {}, lambda {:.4e}",
         c.tau, c.b0, s.tuning.b0_factor, c.wo, c.p, c.c, c.gamma, c.lambda
@@ -405,7 +427,7 @@ pub fn main(opts: IdentifyOptions) -> Result<(), DynError> {
         println!("warning: no candidate met every rule; the best one found is written (see identification.json, tuning.tried)");
     }
     println!("servo segment   predicted t98   OS %   measured t98   OS %");
-    let p = servo(&s.predicted);
+    let p = &s.predicted_servo;
     let m = s.measured.as_ref().map(servo);
     for (i, (t0, t98, os)) in p.iter().enumerate() {
         let mm = m.as_ref().and_then(|m| m.get(i));
