@@ -67,6 +67,92 @@ fn dc_motor_identify_then_run_settles_as_predicted() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The servo segments `(t98, os_pct)` of a `metrics.json` (or of the `verification` of
+/// `identification.json`, the same object).
+fn servo_of(m: &Value) -> Vec<(Option<f64>, f64)> {
+    m["segments"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|s| s["kind"] == "servo")
+        .map(|s| (s["t98"].as_f64(), s["os_pct"].as_f64().unwrap()))
+        .collect()
+}
+
+/// The "Done when", for every built-in plant (docs/method.md §10.5): `madrpc identify`
+/// (lockstep, spawned plant; the CSTR with `--signal staircase`, its gain changes 3-fold over
+/// the schedule), then the check run of `DIR/tuned.toml` on the real plant (`madrpc run
+/// --scenario DIR/tuned.toml`): the input limits kept exactly, no slack fallback, every
+/// setpoint segment ends settled and the run ends offset-free, every step settles within the
+/// predicted time +-25 %; the DC motor's `b0`, `tau` are its own `K/T`, `T` within 1 %; on the
+/// CSTR the overshoot stays <= 5 % and the loop file's hand tuning, run the same way, is at
+/// most 1.25 x faster on the slowest step and on the mean step. Deterministic: identifying
+/// `gf` twice writes the same `tuned.toml`.
+#[test]
+fn every_builtin_plant_meets_the_done_when() {
+    let _s = serial();
+    let mut table = Vec::new();
+    for name in ["dcmotor", "dcmotor-uncertain", "gf", "gf-uncertain", "gf-uncertain-plus", "gr", "gr-uncertain", "cstr"] {
+        let (dir, lp) = tmp(name);
+        let mut args = vec!["--scenario", name, "--loop", &lp];
+        if name == "cstr" {
+            args.extend(["--signal", "staircase"]);
+        }
+        let (_, j) = identify(&args, &dir);
+        if name == "dcmotor" {
+            let b0 = j["fit"]["modified"]["b0"].as_f64().unwrap();
+            let tau = j["fit"]["modified"]["tau"].as_f64().unwrap();
+            assert!((b0 / (2.5 / 0.9) - 1.0).abs() < 0.01 && (tau / 0.9 - 1.0).abs() < 0.01, "b0 {b0} tau {tau}");
+        }
+        let v = &j["verification"];
+        assert_eq!(v["audit"]["u_violation_max"].as_f64(), Some(0.0), "{name}");
+        assert!(v["audit"]["du_violation_max"].as_f64().unwrap() <= 1e-9, "{name}");
+        assert_eq!(v["audit"]["slack_fallbacks"].as_u64(), Some(0), "{name}");
+        assert_eq!(j["verification_unsettled_segments"].as_array().map(|a| a.len()), Some(0), "{name}: segments not ending settled");
+        let trace = std::fs::read_to_string(dir.join("verify/trace.csv")).unwrap();
+        let last: Vec<f64> = trace.lines().last().unwrap().split(',').take(3).map(|v| v.parse().unwrap()).collect();
+        let steps: Vec<f64> = v["segments"].as_array().unwrap().iter().filter(|s| s["kind"] == "servo").map(|s| (s["r_to"].as_f64().unwrap() - s["r_from"].as_f64().unwrap()).abs()).collect();
+        let largest = steps.iter().fold(0.0f64, |a, b| a.max(*b));
+        assert!((last[2] - last[1]).abs() <= 0.005 * largest, "{name}: offset at the end: y {} r {}", last[2], last[1]);
+        let cmp = j["servo_predicted_vs_measured"].as_array().unwrap();
+        assert_eq!(cmp.len(), steps.len(), "{name}");
+        for c in cmp {
+            let (p, m) = (c["predicted_t98"].as_f64(), c["measured_t98"].as_f64());
+            let (Some(p), Some(m)) = (p, m) else { panic!("{name}: a step does not settle: {c}") };
+            assert!((m - p).abs() <= 0.25 * p, "{name}: t98 predicted {p}, measured {m}");
+            table.push(format!("{name} {:.3}: predicted {p:.3} / {:.2} %, measured {m:.3} / {:.2} %", c["t_start"].as_f64().unwrap(), c["predicted_os_pct"].as_f64().unwrap(), c["measured_os_pct"].as_f64().unwrap()));
+        }
+        if name == "cstr" {
+            assert!(cmp.iter().all(|c| c["measured_os_pct"].as_f64().unwrap() <= 5.0), "overshoot");
+            let hand_dir = dir.join("hand");
+            let mut run = Command::new(env!("CARGO_BIN_EXE_madrpc"))
+                .args(["run", "--scenario", "cstr", "--mode", "lockstep", "--loop", &lp, "--out"])
+                .arg(&hand_dir)
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap();
+            let (code, out, err) = wait_exit(&mut run, Duration::from_secs(120));
+            assert_eq!(code, 0, "madrpc run cstr: {out}\n{err}");
+            let hand: Vec<f64> = servo_of(&serde_json::from_str(&std::fs::read_to_string(hand_dir.join("metrics.json")).unwrap()).unwrap()).iter().map(|s| s.0.unwrap()).collect();
+            let ident: Vec<f64> = servo_of(v).iter().map(|s| s.0.unwrap()).collect();
+            let max = |x: &[f64]| x.iter().fold(0.0f64, |a, b| a.max(*b));
+            let mean = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
+            table.push(format!("cstr hand tuning t98 {hand:?}; identified {ident:?}"));
+            assert!(max(&ident) <= 1.25 * max(&hand), "slowest step {} against the hand tuning's {}", max(&ident), max(&hand));
+            assert!(mean(&ident) <= 1.25 * mean(&hand), "mean step {} against the hand tuning's {}", mean(&ident), mean(&hand));
+        }
+        if name == "gf" {
+            let (dir2, lp2) = tmp("gf-again");
+            identify(&["--scenario", "gf", "--loop", &lp2, "--no-verify"], &dir2);
+            assert_eq!(std::fs::read(dir.join("tuned.toml")).unwrap(), std::fs::read(dir2.join("tuned.toml")).unwrap(), "deterministic");
+            let _ = std::fs::remove_dir_all(&dir2);
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    eprintln!("{}", table.join("\n"));
+}
+
 /// An external plant (here `plant-process` started by hand) identified over the protocol in
 /// lockstep gives the same fit as the experiment run in process; and the recorded experiment
 /// (`experiment/trace.csv`) fitted with `--from-csv` gives it again.

@@ -747,16 +747,21 @@ pub fn operating_points<'a>(stages: &'a [super::fit::StageFit], ts: f64, limits:
 
 /// No sustained oscillation or drift, measured (docs/method.md §10.4): the start times of the
 /// setpoint segments of `scenario` (from one setpoint change to the next, input disturbances
-/// and parameter events included) during whose last quarter the output leaves the band of
-/// 2 % of the segment's step around its setpoint. Empty when every segment ends settled.
+/// and parameter events included) during whose last quarter — the last quarter of the time
+/// since the segment's last change, its setpoint or a later event — the output leaves the
+/// band of 2 % of the segment's step around its setpoint. Empty when every segment ends
+/// settled. The first step is from the initial output.
 pub fn segments_not_settled_at_end(scenario: &Scenario, trace: &crate::trace::Trace) -> Vec<f64> {
     let mut out = Vec::new();
-    let mut r_prev = trace.rows.first().map(|r| r.r).unwrap_or(0.0);
+    // The first step is from the initial output (a setpoint at t = 0 is already the first
+    // row's `r`, and a zero step would leave no band at all).
+    let mut r_prev = trace.rows.first().map(|r| r.y).unwrap_or(0.0);
     for (i, s) in scenario.setpoints.iter().enumerate() {
         let t_end = scenario.setpoints.get(i + 1).map_or(scenario.duration, |n| n.t);
         let band = 0.02 * (s.r - r_prev).abs().max(1e-12);
         r_prev = s.r;
-        let t_from = t_end - 0.25 * (t_end - s.t);
+        let last_change = scenario.events.iter().map(|e| e.t).filter(|t| *t >= s.t && *t < t_end).fold(s.t, f64::max);
+        let t_from = t_end - 0.25 * (t_end - last_change);
         if trace.rows.iter().filter(|r| r.t >= t_from && r.t < t_end).any(|r| (r.y - s.r).abs() > band) {
             out.push(s.t);
         }
