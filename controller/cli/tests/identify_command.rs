@@ -214,7 +214,8 @@ fn external_plant_in_lockstep_gives_the_in_process_fit() {
 
 /// The plant the team had not seen: the non-linear two-tank level system in Python
 /// (`plant-process/python/two_tank_plant.py`, measurement noise 0.02 cm), identified and checked
-/// over the protocol in lockstep. The tuning it writes tracks every setpoint step with
+/// over the protocol in lockstep, with noise seeds 1 to 5. The open-loop test follows the slow
+/// S-shaped response to its end, and the tuning it writes tracks every setpoint step with
 /// overshoot <= 5 %, settles, keeps the limits and never leaves the optimal path. Skipped
 /// (except in CI) without Python's venv, as the other Python-plant tests.
 #[test]
@@ -230,47 +231,54 @@ fn two_tank_python_plant_is_identified_and_tuned() {
     let out = Command::new("bash").arg(here.join("setup_venv.sh")).stderr(Stdio::inherit()).output().unwrap();
     assert!(out.status.success(), "setup_venv.sh failed");
     let py = PathBuf::from(String::from_utf8(out.stdout).unwrap().lines().last().unwrap().trim());
-    let (dir, lp) = tmp("tank");
     let loop_file = here.join("two_tank.toml");
-    let spawn = |seed: &str| {
-        Command::new(&py)
-            .arg(here.join("two_tank_plant.py"))
-            .args(["--scenario", loop_file.to_str().unwrap(), "--loop", &lp, "--mode", "lockstep", "--give-up", "2s"])
-            .args(["--noise", "0.02", "--seed", seed, "--start-timeout", "60s"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
+    // Five noise seeds: the open-loop test must follow every one of them to its end (with seed
+    // 3 the rule before docs/method.md §10.1 item 4's noise band ended it 20 s into the response).
+    for seed in ["1", "2", "3", "4", "5"] {
+        let (dir, lp) = tmp(&format!("tank{seed}"));
+        let spawn = || {
+            Command::new(&py)
+                .arg(here.join("two_tank_plant.py"))
+                .args(["--scenario", loop_file.to_str().unwrap(), "--loop", &lp, "--mode", "lockstep", "--give-up", "2s"])
+                .args(["--noise", "0.02", "--seed", seed, "--start-timeout", "60s"])
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .unwrap()
+        };
+        // One plant process per session: the test, then the check run.
+        let mut first = spawn();
+        let mut c = Command::new(env!("CARGO_BIN_EXE_madrpc"))
+            .args(["identify", "--scenario", loop_file.to_str().unwrap(), "--external-plant", "--loop", &lp, "--out"])
+            .arg(&dir)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
             .spawn()
-            .unwrap()
-    };
-    // One plant process per session: the test, then the check run.
-    let mut first = spawn("1");
-    let mut c = Command::new(env!("CARGO_BIN_EXE_madrpc"))
-        .args(["identify", "--scenario", loop_file.to_str().unwrap(), "--external-plant", "--loop", &lp, "--out"])
-        .arg(&dir)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let _ = wait_exit(&mut first, Duration::from_secs(120));
-    let mut second = spawn("1");
-    let (code, out, err) = wait_exit(&mut c, Duration::from_secs(300));
-    let _ = wait_exit(&mut second, Duration::from_secs(30));
-    assert_eq!(code, 0, "madrpc identify: {out}\n{err}");
-    let j: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("identification.json")).unwrap()).unwrap();
-    assert_eq!(j["fit"]["integrating"], false);
-    assert!(j["fit"]["noise_std"].as_f64().unwrap() > 0.01 && j["fit"]["noise_std"].as_f64().unwrap() < 0.03);
-    let v = &j["verification"];
-    assert_eq!(v["audit"]["u_violation_max"].as_f64(), Some(0.0));
-    assert!(v["audit"]["du_violation_max"].as_f64().unwrap() <= 1e-9);
-    assert_eq!(v["audit"]["slack_fallbacks"].as_u64(), Some(0));
-    assert_eq!(v["audit"]["warm_point_uses"].as_u64(), Some(0));
-    let cmp = j["servo_predicted_vs_measured"].as_array().unwrap();
-    assert_eq!(cmp.len(), 3);
-    for s in cmp {
-        assert!(s["measured_t98"].as_f64().is_some(), "a step never settles: {s}");
-        assert!(s["measured_os_pct"].as_f64().unwrap() <= 5.0, "overshoot: {s}");
+            .unwrap();
+        let _ = wait_exit(&mut first, Duration::from_secs(120));
+        let mut second = spawn();
+        let (code, out, err) = wait_exit(&mut c, Duration::from_secs(300));
+        let _ = wait_exit(&mut second, Duration::from_secs(30));
+        assert_eq!(code, 0, "seed {seed}: madrpc identify: {out}\n{err}");
+        let j: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("identification.json")).unwrap()).unwrap();
+        assert_eq!(j["fit"]["integrating"], false, "seed {seed}");
+        // The open-loop response (it takes about 150 s to settle) was followed to its end.
+        let Some(end) = j["experiment"]["end"]["k"].as_u64() else { panic!("seed {seed}: {}", j["experiment"]["end"]) };
+        assert!(j["experiment"]["end"]["reason"] == "settled" && end as f64 * 0.5 >= 120.0, "seed {seed}: the test ended at {}", j["experiment"]["end"]);
+        assert!(j["fit"]["noise_std"].as_f64().unwrap() > 0.01 && j["fit"]["noise_std"].as_f64().unwrap() < 0.03);
+        let v = &j["verification"];
+        assert_eq!(v["audit"]["u_violation_max"].as_f64(), Some(0.0));
+        assert!(v["audit"]["du_violation_max"].as_f64().unwrap() <= 1e-9);
+        assert_eq!(v["audit"]["slack_fallbacks"].as_u64(), Some(0));
+        assert_eq!(v["audit"]["warm_point_uses"].as_u64(), Some(0));
+        let cmp = j["servo_predicted_vs_measured"].as_array().unwrap();
+        assert_eq!(cmp.len(), 3);
+        for s in cmp {
+            assert!(s["measured_t98"].as_f64().is_some(), "seed {seed}: a step never settles: {s}");
+            assert!(s["measured_os_pct"].as_f64().unwrap() <= 5.0, "seed {seed}: overshoot: {s}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// Real-time identification (the plant paced by `--ts-wall`): the input within its limits at
