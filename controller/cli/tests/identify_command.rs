@@ -111,7 +111,13 @@ fn every_builtin_plant_meets_the_done_when() {
         assert_eq!(j["verification_unsettled_segments"].as_array().map(|a| a.len()), Some(0), "{name}: segments not ending settled");
         let trace = std::fs::read_to_string(dir.join("verify/trace.csv")).unwrap();
         let last: Vec<f64> = trace.lines().last().unwrap().split(',').take(3).map(|v| v.parse().unwrap()).collect();
-        let steps: Vec<f64> = v["segments"].as_array().unwrap().iter().filter(|s| s["kind"] == "servo").map(|s| (s["r_to"].as_f64().unwrap() - s["r_from"].as_f64().unwrap()).abs()).collect();
+        let steps: Vec<f64> = v["segments"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|s| s["kind"] == "servo")
+            .map(|s| (s["r_to"].as_f64().unwrap() - s["r_from"].as_f64().unwrap()).abs())
+            .collect();
         let largest = steps.iter().fold(0.0f64, |a, b| a.max(*b));
         assert!((last[2] - last[1]).abs() <= 0.005 * largest, "{name}: offset at the end: y {} r {}", last[2], last[1]);
         let cmp = j["servo_predicted_vs_measured"].as_array().unwrap();
@@ -120,7 +126,12 @@ fn every_builtin_plant_meets_the_done_when() {
             let (p, m) = (c["predicted_t98"].as_f64(), c["measured_t98"].as_f64());
             let (Some(p), Some(m)) = (p, m) else { panic!("{name}: a step does not settle: {c}") };
             assert!((m - p).abs() <= 0.25 * p, "{name}: t98 predicted {p}, measured {m}");
-            table.push(format!("{name} {:.3}: predicted {p:.3} / {:.2} %, measured {m:.3} / {:.2} %", c["t_start"].as_f64().unwrap(), c["predicted_os_pct"].as_f64().unwrap(), c["measured_os_pct"].as_f64().unwrap()));
+            table.push(format!(
+                "{name} {:.3}: predicted {p:.3} / {:.2} %, measured {m:.3} / {:.2} %",
+                c["t_start"].as_f64().unwrap(),
+                c["predicted_os_pct"].as_f64().unwrap(),
+                c["measured_os_pct"].as_f64().unwrap()
+            ));
         }
         if name == "cstr" {
             assert!(cmp.iter().all(|c| c["measured_os_pct"].as_f64().unwrap() <= 5.0), "overshoot");
@@ -134,7 +145,10 @@ fn every_builtin_plant_meets_the_done_when() {
                 .unwrap();
             let (code, out, err) = wait_exit(&mut run, Duration::from_secs(120));
             assert_eq!(code, 0, "madrpc run cstr: {out}\n{err}");
-            let hand: Vec<f64> = servo_of(&serde_json::from_str(&std::fs::read_to_string(hand_dir.join("metrics.json")).unwrap()).unwrap()).iter().map(|s| s.0.unwrap()).collect();
+            let hand: Vec<f64> = servo_of(&serde_json::from_str(&std::fs::read_to_string(hand_dir.join("metrics.json")).unwrap()).unwrap())
+                .iter()
+                .map(|s| s.0.unwrap())
+                .collect();
             let ident: Vec<f64> = servo_of(v).iter().map(|s| s.0.unwrap()).collect();
             let max = |x: &[f64]| x.iter().fold(0.0f64, |a, b| a.max(*b));
             let mean = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
@@ -264,7 +278,11 @@ fn two_tank_python_plant_is_identified_and_tuned() {
         assert_eq!(j["fit"]["integrating"], false, "seed {seed}");
         // The open-loop response (it takes about 150 s to settle) was followed to its end.
         let Some(end) = j["experiment"]["end"]["k"].as_u64() else { panic!("seed {seed}: {}", j["experiment"]["end"]) };
-        assert!(j["experiment"]["end"]["reason"] == "settled" && end as f64 * 0.5 >= 120.0, "seed {seed}: the test ended at {}", j["experiment"]["end"]);
+        assert!(
+            j["experiment"]["end"]["reason"] == "settled" && end as f64 * 0.5 >= 120.0,
+            "seed {seed}: the test ended at {}",
+            j["experiment"]["end"]
+        );
         assert!(j["fit"]["noise_std"].as_f64().unwrap() > 0.01 && j["fit"]["noise_std"].as_f64().unwrap() < 0.03);
         let v = &j["verification"];
         assert_eq!(v["audit"]["u_violation_max"].as_f64(), Some(0.0));

@@ -361,7 +361,14 @@ fn cstr_staircase_tuning_holds_over_the_full_schedule() {
     let (mut hand, _) = crate::factory::build_controller(crate::ControllerKind::Madrpc, &sc, y0, None).unwrap();
     let hand_trace = crate::sim::run_with(&sc, plant.as_mut(), hand.as_mut()).unwrap();
     let hm = metrics::compute(&sc, "madrpc", &hand_trace);
-    let hand_servo: Vec<Option<f64>> = hm.segments.iter().filter_map(|s| match s { Segment::Servo { t98, .. } => Some(*t98), _ => None }).collect();
+    let hand_servo: Vec<Option<f64>> = hm
+        .segments
+        .iter()
+        .filter_map(|s| match s {
+            Segment::Servo { t98, .. } => Some(*t98),
+            _ => None,
+        })
+        .collect();
     let pred = tune::predict_points(&points, &cfg_sc, &t.madrpc);
     assert_eq!(pred.len(), servo.len());
     assert!(t.predicted.admissible, "a tuning admissible at every operating point exists");

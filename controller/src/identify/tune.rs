@@ -52,6 +52,10 @@ pub struct Check {
     pub y_violation_max: f64,
     /// Final offset `|y - r|` at the end of the window, in % of the step.
     pub offset_pct: f64,
+    /// Whether the input activity is bounded: total variation at most 3 x the input swing
+    /// (part of [`Check::admissible`] at a single or primary operating point only,
+    /// docs/method.md §10.3 item 8).
+    pub calm: bool,
     /// Whether the loop also survived the perturbed models ([`perturbations`]).
     pub robust: bool,
     /// Whether the candidate passes every rule of docs/method.md §10.3: it settles, overshoot
@@ -247,14 +251,8 @@ pub fn predict_points(points: &[OperatingPoint], scenario: &Scenario, cfg: &Madr
                 }
                 _ => p.setup,
             };
-            let c = check_model(&p.fit.model, &setup, cfg, step, t1 - t0, f64::INFINITY, 0.0, false);
-            SegmentPrediction {
-                t_start: t0,
-                step,
-                t98: c.and_then(|c| c.t98),
-                os_pct: c.map_or(f64::NAN, |c| c.os_pct),
-                point: j,
-            }
+            let c = check_model(&p.fit.model, &setup, cfg, step, t1 - t0, f64::INFINITY, 0.0);
+            SegmentPrediction { t_start: t0, step, t98: c.and_then(|c| c.t98), os_pct: c.map_or(f64::NAN, |c| c.os_pct), point: j }
         })
         .collect()
 }
@@ -299,11 +297,21 @@ pub fn check(fit: &Fit, setup: &LoopSetup, cfg: &MadrpcConfig, step: f64, durati
 /// activity, or without them (the other operating points of a staircase, docs/method.md §10.3
 /// item 8: the plant's own variation, measured, takes the place of the margins there, and a
 /// lightly damped point may take more input activity to damp than the calm rule allows).
-pub(crate) fn check_at(fit: &Fit, setup: &LoopSetup, cfg: &MadrpcConfig, step: f64, duration: f64, os_max_pct: f64, margins: bool) -> Option<Check> {
+pub(crate) fn check_at(
+    fit: &Fit,
+    setup: &LoopSetup,
+    cfg: &MadrpcConfig,
+    step: f64,
+    duration: f64,
+    os_max_pct: f64,
+    margins: bool,
+) -> Option<Check> {
     let os_nominal = os_max_pct - noise_margin_pct(fit.noise_std, step);
-    let mut c = check_model(&fit.model, setup, cfg, step, duration, os_nominal, 0.0, margins)?;
+    let mut c = check_model(&fit.model, setup, cfg, step, duration, os_nominal, 0.0)?;
+    // The bound on input activity holds at a single or the primary operating point only.
+    c.admissible &= c.calm || !margins;
     if c.admissible && fit.noise_std > 0.0 {
-        let n = check_model(&fit.model, setup, cfg, step, duration, os_max_pct, fit.noise_std, margins)?;
+        let n = check_model(&fit.model, setup, cfg, step, duration, os_max_pct, fit.noise_std)?;
         if n.non_optimal > 0 || n.guard_clamps > 0 {
             c.admissible = false;
             c.robust = false;
@@ -311,7 +319,7 @@ pub(crate) fn check_at(fit: &Fit, setup: &LoopSetup, cfg: &MadrpcConfig, step: f
     }
     if c.admissible && margins {
         for m in perturbations(&fit.model).iter() {
-            let p = check_model(m, setup, cfg, step, duration * 1.5, os_max_pct, 0.0, false)?;
+            let p = check_model(m, setup, cfg, step, duration * 1.5, os_max_pct, 0.0)?;
             if !(p.t98.is_some() && p.os_pct <= 3.0 * os_max_pct && p.non_optimal == 0 && p.offset_pct <= 0.5) {
                 c.admissible = false;
                 c.robust = false;
@@ -323,7 +331,9 @@ pub(crate) fn check_at(fit: &Fit, setup: &LoopSetup, cfg: &MadrpcConfig, step: f
 }
 
 /// One candidate against one model, with measurement noise of standard deviation `noise_std`
-/// on its output (0: none; a fixed seed).
+/// on its output (0: none; a fixed seed). Its `admissible` is every rule of docs/method.md
+/// §10.3 item 5 on this model but the bound on input activity, which is [`Check::calm`]
+/// ([`check`] requires both).
 pub fn check_model(
     model: &FittedModel,
     setup: &LoopSetup,
@@ -332,7 +342,6 @@ pub fn check_model(
     duration: f64,
     os_max_pct: f64,
     noise_std: f64,
-    calm_rule: bool,
 ) -> Option<Check> {
     let sc = check_scenario(setup, step, duration, cfg);
     let mut plant = ModelPlant::new(model, setup.ts, setup.u_ss, setup.y0);
@@ -360,7 +369,6 @@ pub fn check_model(
         && m.audit.u_violation_max <= 1e-9
         && m.audit.du_violation_max <= 1e-9
         && y_ok
-        && (calm || !calm_rule)
         && offset_pct <= 0.5;
     Some(Check {
         t98,
@@ -372,6 +380,7 @@ pub fn check_model(
         y_violation_max: m.audit.y_violation_max,
         offset_pct,
         admissible,
+        calm,
         robust: true,
     })
 }
@@ -674,6 +683,7 @@ pub fn tune_points(points: &[OperatingPoint], opts: &TuneOptions) -> Tuning {
         guard_clamps: 0,
         y_violation_max: f64::NAN,
         offset_pct: f64::NAN,
+        calm: false,
         robust: false,
         admissible: false,
     };
