@@ -582,3 +582,69 @@ fn noisy_s_shaped_response_is_followed_to_its_end() {
     }
     assert!(failed.is_empty(), "(seed, end sample, % of the way) of tests ended early: {failed:?}");
 }
+
+/// `segments_not_settled_at_end` (docs/method.md §10.4) on hand-made traces of the `gr-uncertain`
+/// schedule (one step from 0 to 1 at t = 0, a load step at t = 25, the end at 50): a recovery
+/// from the load step that is within 2 % of the step by t = 43.75 (the last quarter since the
+/// load step) ends settled, although at t = 37.5 (the segment's own last quarter) it is still
+/// 4 % off; a sustained oscillation after the load step is listed. The first step is from the
+/// initial output 0 (a band of 0.02), not from the first row's `r` (a zero step, no band).
+#[test]
+fn segments_not_settled_at_end_from_the_initial_output_after_the_last_event() {
+    let (sc, _) = builtin("gr-uncertain");
+    assert_eq!((sc.setpoints.len(), sc.events.len(), sc.events[0].t, sc.duration), (1, 1, 25.0, 50.0));
+    let trace = |f: &dyn Fn(f64) -> f64| crate::trace::Trace {
+        rows: (0..=500)
+            .map(|k| {
+                let t = k as f64 * 0.1;
+                let step = crate::control::StepOutput::law(0.0, crate::control::StepPath::Law, [f64::NAN; 3]);
+                crate::trace::TraceRow { k, t, r: 1.0, y: f(t), step }
+            })
+            .collect(),
+    };
+    let recovery = |t: f64| if t < 25.0 { 1.0 - (-t / 2.0).exp() } else { 1.0 + 0.5 * (-(t - 25.0) / 5.0).exp() };
+    assert!(recovery(37.5) - 1.0 > 0.04 && recovery(43.75) - 1.0 < 0.02);
+    assert!(tune::segments_not_settled_at_end(&sc, &trace(&recovery)).is_empty());
+    let ringing = |t: f64| if t < 25.0 { recovery(t) } else { 1.0 + 0.05 * t.sin() };
+    assert_eq!(tune::segments_not_settled_at_end(&sc, &trace(&ringing)), vec![0.0]);
+}
+
+/// `predict_points` (docs/method.md §10.4) on a linear plant, where the model at the middle of
+/// each step is the plant itself: every step predicted on its own, centred on the operating
+/// point's stage, settles when the whole schedule simulated in one run (`predict`, each step
+/// from the settled end of the one before) says it does, within a sample.
+#[test]
+fn per_point_prediction_of_a_linear_plant_is_the_whole_schedule() {
+    let ts = 0.1;
+    let m = FittedModel { model: ModelKind::Fopdt { k: 2.0, t1: 1.0 }, delay_samples: 2 };
+    let mut plant = ModelPlant::new(&m, ts, 1.0, 3.0);
+    let limits = Limits { u_min: Some(-20.0), u_max: Some(20.0), du_min: Some(-2.0), du_max: Some(2.0), ..Default::default() };
+    let mut e = experiment(ts, 1.0, limits, 1.0, 400);
+    let rec = experiment::run_in_process(&mut plant, &mut e, 2000);
+    let f = fit(&rec).unwrap();
+    let setup = LoopSetup { ts, limits, u_ss: 1.0, y0: f.y0 };
+    let t = tune(&f, &setup, &TuneOptions::default());
+    let (mut sc, _) = builtin("gf");
+    sc.ts = ts;
+    sc.u_ss = 1.0;
+    sc.limits = limits;
+    sc.events.clear();
+    sc.duration = 60.0;
+    sc.setpoints = [(0.0, 4.0), (20.0, 6.0), (40.0, 5.5)].iter().map(|&(t, r)| shared_types::SetpointStep { t, r }).collect();
+    let whole = tune::predict(&f, &sc, &t.madrpc).unwrap();
+    let whole: Vec<Option<f64>> = whole
+        .segments
+        .iter()
+        .filter_map(|s| match s {
+            Segment::Servo { t98, .. } => Some(*t98),
+            _ => None,
+        })
+        .collect();
+    let points = [OperatingPoint { fit: &f, setup, step: f.dy_max }];
+    let each = tune::predict_points(&points, &sc, &t.madrpc);
+    assert_eq!(each.len(), 3);
+    for (a, b) in each.iter().zip(&whole) {
+        let (a, b) = (a.t98.unwrap(), b.unwrap());
+        assert!((a - b).abs() <= ts + 1e-9, "per step {a}, whole schedule {b}");
+    }
+}
