@@ -334,7 +334,8 @@ fn dc_motor_identified_in_real_time() {
 }
 
 /// `--signal staircase` on the CSTR: the stages cover the loop file's setpoint range within the
-/// input limits, every settled stage is fitted and is an operating point of the tuning, and the
+/// input limits, every settled stage is fitted, every full one is an operating point of the
+/// tuning, which is admissible at every one of them, and the
 /// check run over the full schedule keeps the limits exactly, settles every step with
 /// overshoot <= 5 % and ends every setpoint segment settled (docs/method.md §10.5).
 #[test]
@@ -352,7 +353,15 @@ fn cstr_staircase_over_the_protocol() {
         let u = s["stage"]["u_to"].as_f64().unwrap();
         assert!((80.0..=115.0).contains(&u));
     }
-    assert_eq!(j["tuning"]["points"].as_array().unwrap().len(), stages.len());
+    // Every full stage is an operating point (docs/method.md §10.3 item 8: not one shortened at
+    // the end of the range, whose input moved less than half the largest stage's).
+    let moved: Vec<f64> =
+        stages.iter().map(|s| (s["stage"]["u_to"].as_f64().unwrap() - s["stage"]["u_from"].as_f64().unwrap()).abs()).collect();
+    let largest = moved.iter().fold(0.0f64, |a, b| a.max(*b));
+    let full = moved.iter().filter(|m| **m >= 0.5 * largest).count();
+    assert!(full < stages.len(), "the top stage is shortened");
+    assert_eq!(j["tuning"]["points"].as_array().unwrap().len(), full);
+    assert_eq!(j["tuning"]["predicted_check"]["admissible"], true, "a tuning admissible at every operating point");
     let v = &j["verification"];
     assert_eq!(v["audit"]["u_violation_max"].as_f64(), Some(0.0));
     assert!(v["audit"]["du_violation_max"].as_f64().unwrap() <= 1e-9);
