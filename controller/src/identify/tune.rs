@@ -494,9 +494,9 @@ pub fn tune_points(points: &[OperatingPoint], opts: &TuneOptions) -> Tuning {
     let full = points.iter().map(|q| q.fit.du_max).fold(0.0f64, f64::max);
     let tau_floor = 0.5 * points[0].setup.ts;
     let shaped = |j: usize| points[j].fit.du_max >= 0.5 * full && points[j].fit.modified.tau > tau_floor;
-    // And a b0 more than twice the median of the others' is an outlier of the same kind (on
-    // the CSTR two stages that began while the previous one still settled gave 0.11 and 0.155
-    // where the others gave 0.039-0.060).
+    // And a b0 more than twice the median of the others' is an outlier of the same kind (a
+    // stage whose early window caught the tail of the one before: on the CSTR, before the
+    // stages settled to 0.2 %, one gave 0.155 where the others gave 0.039-0.060).
     let mut b0s: Vec<f64> = (0..points.len()).filter(|&j| shaped(j)).map(|j| points[j].fit.modified.b0).collect();
     b0s.sort_by(f64::total_cmp);
     let median = if b0s.is_empty() { f64::INFINITY } else { 0.5 * (b0s[(b0s.len() - 1) / 2] + b0s[b0s.len() / 2]) };
@@ -557,7 +557,7 @@ pub fn tune_points(points: &[OperatingPoint], opts: &TuneOptions) -> Tuning {
     let rhos: Vec<f64> = (-4..=3).map(|e| 10f64.powi(e)).collect();
     rules.push(format!("gamma = 1, lambda = 1/(rho x (du/dy)^2) with (du/dy)^2 = {scale:.4e} of the test, rho in 1e-4 .. 1e3"));
     rules.push(format!(
-        "each candidate simulated (ESO + MPC, the loop's limits) on a setpoint step of {step:.4} against the fitted {} model (and the check step of every other operating point against its own model); admissible: settles, overshoot <= {} % less 3 x the noise std / |step| (and the loop with the noise added stays on the optimal path), only optimal QP steps, no guard clamp, limits kept, total variation <= 3 x the input swing, offset-free, robust to the perturbed models; chosen: the calmest (least total variation) among those meeting the target, else the fastest; at several points the worst point decides",
+        "each candidate simulated (ESO + MPC, the loop's limits) on a setpoint step of {step:.4} against the fitted {} model (and the check step of every other operating point against its own model); admissible: settles, overshoot <= {} % less 3 x the noise std / |step| (and the loop with the noise added stays on the optimal path), only optimal QP steps, no guard clamp, limits kept, total variation <= 3 x the input swing, offset-free, robust to the perturbed models (several points: these two at the primary point only); chosen: the calmest (least total variation) among those meeting the target, else the fastest; at several points the worst point decides",
         fit.model.model.name(),
         opts.os_max_pct
     ));
