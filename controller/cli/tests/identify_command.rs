@@ -67,6 +67,106 @@ fn dc_motor_identify_then_run_settles_as_predicted() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The servo segments `(t98, os_pct)` of a `metrics.json` (or of the `verification` of
+/// `identification.json`, the same object).
+fn servo_of(m: &Value) -> Vec<(Option<f64>, f64)> {
+    m["segments"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|s| s["kind"] == "servo")
+        .map(|s| (s["t98"].as_f64(), s["os_pct"].as_f64().unwrap()))
+        .collect()
+}
+
+/// The "Done when", for every built-in plant (docs/method.md §10.5): `madrpc identify`
+/// (lockstep, spawned plant; the CSTR with `--signal staircase`, its gain changes 3-fold over
+/// the schedule), then the check run of `DIR/tuned.toml` on the real plant (`madrpc run
+/// --scenario DIR/tuned.toml`): the input limits kept exactly, no slack fallback, every
+/// setpoint segment ends settled and the run ends offset-free, every step settles within the
+/// predicted time +-25 %; the DC motor's `b0`, `tau` are its own `K/T`, `T` within 1 %; on the
+/// CSTR the overshoot stays <= 5 % and the loop file's hand tuning, run the same way, is at
+/// most 1.25 x faster on the slowest step and on the mean step. Deterministic: identifying
+/// `gf` twice writes the same `tuned.toml`.
+#[test]
+fn every_builtin_plant_meets_the_done_when() {
+    let _s = serial();
+    let mut table = Vec::new();
+    for name in ["dcmotor", "dcmotor-uncertain", "gf", "gf-uncertain", "gf-uncertain-plus", "gr", "gr-uncertain", "cstr"] {
+        let (dir, lp) = tmp(name);
+        let mut args = vec!["--scenario", name, "--loop", &lp];
+        if name == "cstr" {
+            args.extend(["--signal", "staircase"]);
+        }
+        let (_, j) = identify(&args, &dir);
+        if name == "dcmotor" {
+            let b0 = j["fit"]["modified"]["b0"].as_f64().unwrap();
+            let tau = j["fit"]["modified"]["tau"].as_f64().unwrap();
+            assert!((b0 / (2.5 / 0.9) - 1.0).abs() < 0.01 && (tau / 0.9 - 1.0).abs() < 0.01, "b0 {b0} tau {tau}");
+        }
+        let v = &j["verification"];
+        assert_eq!(v["audit"]["u_violation_max"].as_f64(), Some(0.0), "{name}");
+        assert!(v["audit"]["du_violation_max"].as_f64().unwrap() <= 1e-9, "{name}");
+        assert_eq!(v["audit"]["slack_fallbacks"].as_u64(), Some(0), "{name}");
+        assert_eq!(j["verification_unsettled_segments"].as_array().map(|a| a.len()), Some(0), "{name}: segments not ending settled");
+        let trace = std::fs::read_to_string(dir.join("verify/trace.csv")).unwrap();
+        let last: Vec<f64> = trace.lines().last().unwrap().split(',').take(3).map(|v| v.parse().unwrap()).collect();
+        let steps: Vec<f64> = v["segments"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|s| s["kind"] == "servo")
+            .map(|s| (s["r_to"].as_f64().unwrap() - s["r_from"].as_f64().unwrap()).abs())
+            .collect();
+        let largest = steps.iter().fold(0.0f64, |a, b| a.max(*b));
+        assert!((last[2] - last[1]).abs() <= 0.005 * largest, "{name}: offset at the end: y {} r {}", last[2], last[1]);
+        let cmp = j["servo_predicted_vs_measured"].as_array().unwrap();
+        assert_eq!(cmp.len(), steps.len(), "{name}");
+        for c in cmp {
+            let (p, m) = (c["predicted_t98"].as_f64(), c["measured_t98"].as_f64());
+            let (Some(p), Some(m)) = (p, m) else { panic!("{name}: a step does not settle: {c}") };
+            assert!((m - p).abs() <= 0.25 * p, "{name}: t98 predicted {p}, measured {m}");
+            table.push(format!(
+                "{name} {:.3}: predicted {p:.3} / {:.2} %, measured {m:.3} / {:.2} %",
+                c["t_start"].as_f64().unwrap(),
+                c["predicted_os_pct"].as_f64().unwrap(),
+                c["measured_os_pct"].as_f64().unwrap()
+            ));
+        }
+        if name == "cstr" {
+            assert!(cmp.iter().all(|c| c["measured_os_pct"].as_f64().unwrap() <= 5.0), "overshoot");
+            let hand_dir = dir.join("hand");
+            let mut run = Command::new(env!("CARGO_BIN_EXE_madrpc"))
+                .args(["run", "--scenario", "cstr", "--mode", "lockstep", "--loop", &lp, "--out"])
+                .arg(&hand_dir)
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap();
+            let (code, out, err) = wait_exit(&mut run, Duration::from_secs(120));
+            assert_eq!(code, 0, "madrpc run cstr: {out}\n{err}");
+            let hand: Vec<f64> = servo_of(&serde_json::from_str(&std::fs::read_to_string(hand_dir.join("metrics.json")).unwrap()).unwrap())
+                .iter()
+                .map(|s| s.0.unwrap())
+                .collect();
+            let ident: Vec<f64> = servo_of(v).iter().map(|s| s.0.unwrap()).collect();
+            let max = |x: &[f64]| x.iter().fold(0.0f64, |a, b| a.max(*b));
+            let mean = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
+            table.push(format!("cstr hand tuning t98 {hand:?}; identified {ident:?}"));
+            assert!(max(&ident) <= 1.25 * max(&hand), "slowest step {} against the hand tuning's {}", max(&ident), max(&hand));
+            assert!(mean(&ident) <= 1.25 * mean(&hand), "mean step {} against the hand tuning's {}", mean(&ident), mean(&hand));
+        }
+        if name == "gf" {
+            let (dir2, lp2) = tmp("gf-again");
+            identify(&["--scenario", "gf", "--loop", &lp2, "--no-verify"], &dir2);
+            assert_eq!(std::fs::read(dir.join("tuned.toml")).unwrap(), std::fs::read(dir2.join("tuned.toml")).unwrap(), "deterministic");
+            let _ = std::fs::remove_dir_all(&dir2);
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    eprintln!("{}", table.join("\n"));
+}
+
 /// An external plant (here `plant-process` started by hand) identified over the protocol in
 /// lockstep gives the same fit as the experiment run in process; and the recorded experiment
 /// (`experiment/trace.csv`) fitted with `--from-csv` gives it again.
@@ -128,7 +228,8 @@ fn external_plant_in_lockstep_gives_the_in_process_fit() {
 
 /// The plant the team had not seen: the non-linear two-tank level system in Python
 /// (`plant-process/python/two_tank_plant.py`, measurement noise 0.02 cm), identified and checked
-/// over the protocol in lockstep. The tuning it writes tracks every setpoint step with
+/// over the protocol in lockstep, with noise seeds 1 to 5. The open-loop test follows the slow
+/// S-shaped response to its end, and the tuning it writes tracks every setpoint step with
 /// overshoot <= 5 %, settles, keeps the limits and never leaves the optimal path. Skipped
 /// (except in CI) without Python's venv, as the other Python-plant tests.
 #[test]
@@ -144,47 +245,58 @@ fn two_tank_python_plant_is_identified_and_tuned() {
     let out = Command::new("bash").arg(here.join("setup_venv.sh")).stderr(Stdio::inherit()).output().unwrap();
     assert!(out.status.success(), "setup_venv.sh failed");
     let py = PathBuf::from(String::from_utf8(out.stdout).unwrap().lines().last().unwrap().trim());
-    let (dir, lp) = tmp("tank");
     let loop_file = here.join("two_tank.toml");
-    let spawn = |seed: &str| {
-        Command::new(&py)
-            .arg(here.join("two_tank_plant.py"))
-            .args(["--scenario", loop_file.to_str().unwrap(), "--loop", &lp, "--mode", "lockstep", "--give-up", "2s"])
-            .args(["--noise", "0.02", "--seed", seed, "--start-timeout", "60s"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
+    // Five noise seeds: the open-loop test must follow every one of them to its end (with seed
+    // 3 the rule before docs/method.md §10.1 item 4's noise band ended it 20 s into the response).
+    for seed in ["1", "2", "3", "4", "5"] {
+        let (dir, lp) = tmp(&format!("tank{seed}"));
+        let spawn = || {
+            Command::new(&py)
+                .arg(here.join("two_tank_plant.py"))
+                .args(["--scenario", loop_file.to_str().unwrap(), "--loop", &lp, "--mode", "lockstep", "--give-up", "2s"])
+                .args(["--noise", "0.02", "--seed", seed, "--start-timeout", "60s"])
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .unwrap()
+        };
+        // One plant process per session: the test, then the check run.
+        let mut first = spawn();
+        let mut c = Command::new(env!("CARGO_BIN_EXE_madrpc"))
+            .args(["identify", "--scenario", loop_file.to_str().unwrap(), "--external-plant", "--loop", &lp, "--out"])
+            .arg(&dir)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
             .spawn()
-            .unwrap()
-    };
-    // One plant process per session: the test, then the check run.
-    let mut first = spawn("1");
-    let mut c = Command::new(env!("CARGO_BIN_EXE_madrpc"))
-        .args(["identify", "--scenario", loop_file.to_str().unwrap(), "--external-plant", "--loop", &lp, "--out"])
-        .arg(&dir)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let _ = wait_exit(&mut first, Duration::from_secs(120));
-    let mut second = spawn("1");
-    let (code, out, err) = wait_exit(&mut c, Duration::from_secs(300));
-    let _ = wait_exit(&mut second, Duration::from_secs(30));
-    assert_eq!(code, 0, "madrpc identify: {out}\n{err}");
-    let j: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("identification.json")).unwrap()).unwrap();
-    assert_eq!(j["fit"]["integrating"], false);
-    assert!(j["fit"]["noise_std"].as_f64().unwrap() > 0.01 && j["fit"]["noise_std"].as_f64().unwrap() < 0.03);
-    let v = &j["verification"];
-    assert_eq!(v["audit"]["u_violation_max"].as_f64(), Some(0.0));
-    assert!(v["audit"]["du_violation_max"].as_f64().unwrap() <= 1e-9);
-    assert_eq!(v["audit"]["slack_fallbacks"].as_u64(), Some(0));
-    assert_eq!(v["audit"]["warm_point_uses"].as_u64(), Some(0));
-    let cmp = j["servo_predicted_vs_measured"].as_array().unwrap();
-    assert_eq!(cmp.len(), 3);
-    for s in cmp {
-        assert!(s["measured_t98"].as_f64().is_some(), "a step never settles: {s}");
-        assert!(s["measured_os_pct"].as_f64().unwrap() <= 5.0, "overshoot: {s}");
+            .unwrap();
+        let _ = wait_exit(&mut first, Duration::from_secs(120));
+        let mut second = spawn();
+        let (code, out, err) = wait_exit(&mut c, Duration::from_secs(300));
+        let _ = wait_exit(&mut second, Duration::from_secs(30));
+        assert_eq!(code, 0, "seed {seed}: madrpc identify: {out}\n{err}");
+        let j: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("identification.json")).unwrap()).unwrap();
+        assert_eq!(j["fit"]["integrating"], false, "seed {seed}");
+        // The open-loop response (it takes about 150 s to settle) was followed to its end.
+        let Some(end) = j["experiment"]["end"]["k"].as_u64() else { panic!("seed {seed}: {}", j["experiment"]["end"]) };
+        assert!(
+            j["experiment"]["end"]["reason"] == "settled" && end as f64 * 0.5 >= 120.0,
+            "seed {seed}: the test ended at {}",
+            j["experiment"]["end"]
+        );
+        assert!(j["fit"]["noise_std"].as_f64().unwrap() > 0.01 && j["fit"]["noise_std"].as_f64().unwrap() < 0.03);
+        let v = &j["verification"];
+        assert_eq!(v["audit"]["u_violation_max"].as_f64(), Some(0.0));
+        assert!(v["audit"]["du_violation_max"].as_f64().unwrap() <= 1e-9);
+        assert_eq!(v["audit"]["slack_fallbacks"].as_u64(), Some(0));
+        assert_eq!(v["audit"]["warm_point_uses"].as_u64(), Some(0));
+        let cmp = j["servo_predicted_vs_measured"].as_array().unwrap();
+        assert_eq!(cmp.len(), 3);
+        for s in cmp {
+            assert!(s["measured_t98"].as_f64().is_some(), "seed {seed}: a step never settles: {s}");
+            assert!(s["measured_os_pct"].as_f64().unwrap() <= 5.0, "seed {seed}: overshoot: {s}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// Real-time identification (the plant paced by `--ts-wall`): the input within its limits at
@@ -222,7 +334,8 @@ fn dc_motor_identified_in_real_time() {
 }
 
 /// `--signal staircase` on the CSTR: the stages cover the loop file's setpoint range within the
-/// input limits, every settled stage is fitted and is an operating point of the tuning, and the
+/// input limits, every settled stage is fitted, every full one is an operating point of the
+/// tuning, which is admissible at every one of them, and the
 /// check run over the full schedule keeps the limits exactly, settles every step with
 /// overshoot <= 5 % and ends every setpoint segment settled (docs/method.md §10.5).
 #[test]
@@ -240,7 +353,15 @@ fn cstr_staircase_over_the_protocol() {
         let u = s["stage"]["u_to"].as_f64().unwrap();
         assert!((80.0..=115.0).contains(&u));
     }
-    assert_eq!(j["tuning"]["points"].as_array().unwrap().len(), stages.len());
+    // Every full stage is an operating point (docs/method.md §10.3 item 8: not one shortened at
+    // the end of the range, whose input moved less than half the largest stage's).
+    let moved: Vec<f64> =
+        stages.iter().map(|s| (s["stage"]["u_to"].as_f64().unwrap() - s["stage"]["u_from"].as_f64().unwrap()).abs()).collect();
+    let largest = moved.iter().fold(0.0f64, |a, b| a.max(*b));
+    let full = moved.iter().filter(|m| **m >= 0.5 * largest).count();
+    assert!(full < stages.len(), "the top stage is shortened");
+    assert_eq!(j["tuning"]["points"].as_array().unwrap().len(), full);
+    assert_eq!(j["tuning"]["predicted_check"]["admissible"], true, "a tuning admissible at every operating point");
     let v = &j["verification"];
     assert_eq!(v["audit"]["u_violation_max"].as_f64(), Some(0.0));
     assert!(v["audit"]["du_violation_max"].as_f64().unwrap() <= 1e-9);
