@@ -286,9 +286,12 @@ fn oscillating_segment(sc: &Scenario, trace: &crate::trace::Trace) -> Option<f64
 
 /// The CSTR over its full schedule (docs/method.md §10.5): a staircase across the setpoint
 /// range within the input limits, every stage fitted (near the Hopf point as a lightly damped
-/// model), a tuning chosen over every operating point; on the real, non-linear plant every
-/// setpoint step settles with overshoot <= 5 %, every setpoint segment ends settled (no
-/// sustained oscillation: its last quarter within 2 % of its step), limits kept, offset-free.
+/// model), a tuning admissible at every operating point; on the real, non-linear plant every
+/// setpoint step settles with overshoot <= 5 % and within its predicted time (per operating
+/// point, [`tune::predict_points`]) +-25 %, every setpoint segment ends settled (no sustained
+/// oscillation: its last quarter within 2 % of its step), limits kept, offset-free; and the
+/// loop file's hand tuning, run the same way, is at most 1.25 x faster on the slowest step and
+/// on the mean step.
 #[test]
 fn cstr_staircase_tuning_holds_over_the_full_schedule() {
     let (sc, mut plant) = builtin("cstr");
@@ -353,6 +356,36 @@ fn cstr_staircase_tuning_holds_over_the_full_schedule() {
             _ => None,
         })
         .collect();
+    // The hand tuning of the loop file (docs/method.md §9.8), run the same way.
+    let (_, mut plant) = builtin("cstr");
+    let (mut hand, _) = crate::factory::build_controller(crate::ControllerKind::Madrpc, &sc, y0, None).unwrap();
+    let hand_trace = crate::sim::run_with(&sc, plant.as_mut(), hand.as_mut()).unwrap();
+    let hm = metrics::compute(&sc, "madrpc", &hand_trace);
+    let hand_servo: Vec<Option<f64>> = hm
+        .segments
+        .iter()
+        .filter_map(|s| match s {
+            Segment::Servo { t98, .. } => Some(*t98),
+            _ => None,
+        })
+        .collect();
+    let pred = tune::predict_points(&points, &cfg_sc, &t.madrpc);
+    assert_eq!(pred.len(), servo.len());
+    assert!(t.predicted.admissible, "a tuning admissible at every operating point exists");
+    for (i, &(t_start, r_to, t98, os_pct)) in servo.iter().enumerate() {
+        eprintln!("step at {t_start:.1} to {r_to}: t98 {t98:?} os {os_pct:.2} | predicted {:?} | hand {:?}", pred[i], hand_servo[i]);
+        // Settles within the predicted time +-25 % (docs/method.md §10.4).
+        let (m, p) = (t98.unwrap(), pred[i].t98.unwrap());
+        assert!((m - p).abs() <= 0.25 * p, "step at {t_start}: measured t98 {m}, predicted {p}");
+    }
+    // As fast as the hand tuning (docs/method.md §10.5): the schedule's slowest step, and its
+    // steps on average, within 1.25 x the hand tuning's.
+    let hand: Vec<f64> = hand_servo.iter().map(|t| t.unwrap()).collect();
+    let ident: Vec<f64> = servo.iter().map(|s| s.2.unwrap()).collect();
+    let max = |v: &[f64]| v.iter().fold(0.0f64, |a, b| a.max(*b));
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    assert!(max(&ident) <= 1.25 * max(&hand), "slowest step {} against the hand tuning's {}", max(&ident), max(&hand));
+    assert!(mean(&ident) <= 1.25 * mean(&hand), "mean step {} against the hand tuning's {}", mean(&ident), mean(&hand));
     for &(t_start, _, t98, os_pct) in &servo {
         assert!(t98.is_some(), "the step at t = {t_start} never settles");
         assert!(os_pct <= 5.0, "overshoot {os_pct} % at t = {t_start}");
@@ -452,4 +485,166 @@ fn noise_margin_tightens_the_overshoot_bound() {
     let noisy = tune::check(&fit, &setup, &cfg, step, duration, 5.0).unwrap();
     assert_eq!(noisy.os_pct, quiet.os_pct, "the overshoot rule is on the noise-free simulation");
     assert!(!noisy.admissible, "overshoot {} % with a {} % margin", noisy.os_pct, tune::noise_margin_pct(fit.noise_std, step));
+}
+
+/// The two-tank level plant of `plant-process/python/two_tank_plant.py` (two tanks in cascade,
+/// Torricelli outflow, RK4 with 20 sub-steps, the input held), with white measurement noise
+/// from [`model::gaussian`]: a slow, non-linear S-shaped response.
+struct TwoTank {
+    h: [f64; 2],
+    ts: f64,
+    noise: Option<(f64, u64)>,
+    current: f64,
+}
+
+impl TwoTank {
+    const G: f64 = 981.0;
+    const AREA: f64 = 15.0;
+    const A1: f64 = 0.214;
+    const A2: f64 = 0.175;
+    fn new(ts: f64, u_ss: f64, noise: Option<(f64, u64)>) -> TwoTank {
+        let h = |a: f64| (u_ss / a).powi(2) / (2.0 * Self::G);
+        let mut p = TwoTank { h: [h(Self::A1), h(Self::A2)], ts, noise, current: 0.0 };
+        p.draw();
+        p
+    }
+    fn draw(&mut self) {
+        if let Some((std, ref mut s)) = self.noise {
+            self.current = std * model::gaussian(s);
+        }
+    }
+    fn f(h: [f64; 2], q: f64) -> [f64; 2] {
+        let o1 = Self::A1 * (2.0 * Self::G * h[0].max(0.0)).sqrt();
+        let o2 = Self::A2 * (2.0 * Self::G * h[1].max(0.0)).sqrt();
+        [(q - o1) / Self::AREA, (o1 - o2) / Self::AREA]
+    }
+}
+
+impl Plant for TwoTank {
+    fn model(&self) -> &'static str {
+        "two_tank"
+    }
+    fn ts(&self) -> f64 {
+        self.ts
+    }
+    fn state(&self) -> &[f64] {
+        &self.h
+    }
+    fn output(&self) -> f64 {
+        self.h[1] + self.current
+    }
+    fn advance(&mut self, u: f64) {
+        let (q, n) = (u.max(0.0), 20);
+        let dt = self.ts / n as f64;
+        let add = |h: [f64; 2], k: [f64; 2], c: f64| [h[0] + c * k[0], h[1] + c * k[1]];
+        for _ in 0..n {
+            let h = self.h;
+            let k1 = Self::f(h, q);
+            let k2 = Self::f(add(h, k1, dt / 2.0), q);
+            let k3 = Self::f(add(h, k2, dt / 2.0), q);
+            let k4 = Self::f(add(h, k3, dt), q);
+            for i in 0..2 {
+                self.h[i] = (h[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])).max(0.0);
+            }
+        }
+        self.draw();
+    }
+    fn apply(&mut self, _: &shared_types::PlantEvent) -> Result<(), shared_types::PlantError> {
+        Ok(())
+    }
+}
+
+/// A slow S-shaped response under measurement noise (the two-tank plant, noise 0.02 cm as in
+/// the Python plant's test, docs/method.md §10.1 item 4): the near-straight middle of the S,
+/// seen through noise, must not pass for an integrator's ramp. Over 40 noise seeds the step
+/// test ends only once the noise-free response to the same input is within 5 % of its final
+/// value. (The slope rule of the previous version took the middle of the S for a ramp on 6 of
+/// the first 40 seeds of the Python plant: seed 3 ended 20 s into the response.)
+#[test]
+fn noisy_s_shaped_response_is_followed_to_its_end() {
+    let (ts, u_ss, du) = (0.5, 30.0, 5.0);
+    let limits = Limits { u_min: Some(0.0), u_max: Some(50.0), du_min: Some(-1.0), du_max: Some(1.0), ..Default::default() };
+    let h2 = |q: f64| (q / TwoTank::A2).powi(2) / (2.0 * TwoTank::G);
+    let mut failed = Vec::new();
+    for seed in 1..=400u64 {
+        let mut plant = TwoTank::new(ts, u_ss, Some((0.02, seed)));
+        let mut e = experiment(ts, u_ss, limits, du, 800);
+        let rec = experiment::run_in_process(&mut plant, &mut e, 2000);
+        let Some(TestEnd::Settled { k: end }) = e.end() else { panic!("seed {seed}: {:?}", e.end()) };
+        let mut clean = TwoTank::new(ts, u_ss, None);
+        for u in &rec.u[..end] {
+            clean.advance(*u);
+        }
+        let frac = (clean.output() - h2(u_ss)) / (h2(u_ss + du) - h2(u_ss));
+        if frac < 0.95 {
+            failed.push((seed, end, (100.0 * frac).round()));
+        }
+    }
+    assert!(failed.is_empty(), "(seed, end sample, % of the way) of tests ended early: {failed:?}");
+}
+
+/// `segments_not_settled_at_end` (docs/method.md §10.4) on hand-made traces of the `gr-uncertain`
+/// schedule (one step from 0 to 1 at t = 0, a load step at t = 25, the end at 50): a recovery
+/// from the load step that is within 2 % of the step by t = 43.75 (the last quarter since the
+/// load step) ends settled, although at t = 37.5 (the segment's own last quarter) it is still
+/// 4 % off; a sustained oscillation after the load step is listed. The first step is from the
+/// initial output 0 (a band of 0.02), not from the first row's `r` (a zero step, no band).
+#[test]
+fn segments_not_settled_at_end_from_the_initial_output_after_the_last_event() {
+    let (sc, _) = builtin("gr-uncertain");
+    assert_eq!((sc.setpoints.len(), sc.events.len(), sc.events[0].t, sc.duration), (1, 1, 25.0, 50.0));
+    let trace = |f: &dyn Fn(f64) -> f64| crate::trace::Trace {
+        rows: (0..=500)
+            .map(|k| {
+                let t = k as f64 * 0.1;
+                let step = crate::control::StepOutput::law(0.0, crate::control::StepPath::Law, [f64::NAN; 3]);
+                crate::trace::TraceRow { k, t, r: 1.0, y: f(t), step }
+            })
+            .collect(),
+    };
+    let recovery = |t: f64| if t < 25.0 { 1.0 - (-t / 2.0).exp() } else { 1.0 + 0.5 * (-(t - 25.0) / 5.0).exp() };
+    assert!(recovery(37.5) - 1.0 > 0.04 && recovery(43.75) - 1.0 < 0.02);
+    assert!(tune::segments_not_settled_at_end(&sc, &trace(&recovery)).is_empty());
+    let ringing = |t: f64| if t < 25.0 { recovery(t) } else { 1.0 + 0.05 * t.sin() };
+    assert_eq!(tune::segments_not_settled_at_end(&sc, &trace(&ringing)), vec![0.0]);
+}
+
+/// `predict_points` (docs/method.md §10.4) on a linear plant, where the model at the middle of
+/// each step is the plant itself: every step predicted on its own, centred on the operating
+/// point's stage, settles when the whole schedule simulated in one run (`predict`, each step
+/// from the settled end of the one before) says it does, within a sample.
+#[test]
+fn per_point_prediction_of_a_linear_plant_is_the_whole_schedule() {
+    let ts = 0.1;
+    let m = FittedModel { model: ModelKind::Fopdt { k: 2.0, t1: 1.0 }, delay_samples: 2 };
+    let mut plant = ModelPlant::new(&m, ts, 1.0, 3.0);
+    let limits = Limits { u_min: Some(-20.0), u_max: Some(20.0), du_min: Some(-2.0), du_max: Some(2.0), ..Default::default() };
+    let mut e = experiment(ts, 1.0, limits, 1.0, 400);
+    let rec = experiment::run_in_process(&mut plant, &mut e, 2000);
+    let f = fit(&rec).unwrap();
+    let setup = LoopSetup { ts, limits, u_ss: 1.0, y0: f.y0 };
+    let t = tune(&f, &setup, &TuneOptions::default());
+    let (mut sc, _) = builtin("gf");
+    sc.ts = ts;
+    sc.u_ss = 1.0;
+    sc.limits = limits;
+    sc.events.clear();
+    sc.duration = 60.0;
+    sc.setpoints = [(0.0, 4.0), (20.0, 6.0), (40.0, 5.5)].iter().map(|&(t, r)| shared_types::SetpointStep { t, r }).collect();
+    let whole = tune::predict(&f, &sc, &t.madrpc).unwrap();
+    let whole: Vec<Option<f64>> = whole
+        .segments
+        .iter()
+        .filter_map(|s| match s {
+            Segment::Servo { t98, .. } => Some(*t98),
+            _ => None,
+        })
+        .collect();
+    let points = [OperatingPoint { fit: &f, setup, step: f.dy_max }];
+    let each = tune::predict_points(&points, &sc, &t.madrpc);
+    assert_eq!(each.len(), 3);
+    for (a, b) in each.iter().zip(&whole) {
+        let (a, b) = (a.t98.unwrap(), b.unwrap());
+        assert!((a - b).abs() <= ts + 1e-9, "per step {a}, whole schedule {b}");
+    }
 }
