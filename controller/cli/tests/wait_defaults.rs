@@ -1,4 +1,4 @@
-//! The loop items of issue 12, second round, as a user meets them: busy-polling with both
+//! The choice of wake-up strategy as a user meets it: busy-polling with both
 //! processes on one CPU is refused by `madrpc run` (before anything runs) and skipped with its
 //! reason by `bench loop`; a real-time run that names no wake-up strategy runs `hybrid` (a
 //! lockstep one `event`); the hybrid warm-up is counted and the plant's report cuts every round
