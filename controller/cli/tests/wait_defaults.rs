@@ -21,7 +21,7 @@ fn run(args: &[&str], out: &Path) -> (i32, String, String) {
 
 #[test]
 fn spin_with_the_plant_pinned_to_the_controllers_cpu_is_refused_before_anything_runs() {
-    let dir = common::tmpdir("hybrid2", "refuse");
+    let dir = common::tmpdir("wait", "refuse");
     let l = common::loop_name("h2", "refuse");
     let (code, out, err) = run(
         &[
@@ -53,7 +53,7 @@ fn spin_with_the_plant_pinned_to_the_controllers_cpu_is_refused_before_anything_
 #[test]
 fn a_realtime_run_without_wait_is_hybrid_warms_up_and_reports_the_round_trip_segments() {
     let _s = serial();
-    let dir = common::tmpdir("hybrid2", "default");
+    let dir = common::tmpdir("wait", "default");
     let l = common::loop_name("h2", "default");
     let (code, out, err) = run(&["--scenario", "dcmotor", "--mode", "realtime", "--ts-wall", "2ms", "--loop", &l], &dir);
     assert_eq!(code, 0, "{out}\n{err}");
@@ -79,7 +79,7 @@ fn a_realtime_run_without_wait_is_hybrid_warms_up_and_reports_the_round_trip_seg
 #[test]
 fn a_lockstep_run_without_wait_uses_the_event_wait() {
     let _s = serial();
-    let dir = common::tmpdir("hybrid2", "lockstep");
+    let dir = common::tmpdir("wait", "lockstep");
     let l = common::loop_name("h2", "lockstep");
     let (code, out, err) = run(&["--scenario", "dcmotor", "--mode", "lockstep", "--loop", &l], &dir);
     assert_eq!(code, 0, "{out}\n{err}");
@@ -91,7 +91,7 @@ fn a_lockstep_run_without_wait_uses_the_event_wait() {
 #[test]
 fn bench_loop_skips_spin_on_one_core_with_its_reason_and_runs_the_rest() {
     let _s = serial();
-    let dir = common::tmpdir("hybrid2", "bench");
+    let dir = common::tmpdir("wait", "bench");
     let o = Command::new(madrpc_exe())
         .args([
             "bench",
