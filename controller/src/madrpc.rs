@@ -89,6 +89,16 @@ impl Madrpc {
     pub fn last_free_response(&self) -> &[f64] {
         &self.core.y_free
     }
+    /// Solve every QP from its vectors alone, without their parametrisation `theta` (the
+    /// active set then starts from `X_q q + X_r b_eq` and scans unscreened: the computation
+    /// before the parametric start, bit for bit). For the agreement tests of the two starts;
+    /// the default (`q`, `b_eq` affine in `theta`, docs/method.md §5) is faster and agrees to
+    /// rounding.
+    pub fn without_parametrisation(mut self) -> Self {
+        self.core.nominal.use_theta = false;
+        self.core.fallback.use_theta = false;
+        self
+    }
     /// Name of the nominal QP's backend, as in [`BackendKind::as_str`](crate::config::BackendKind::as_str):
     /// `active_set` or `clarabel`.
     pub fn backend_name(&self) -> &'static str {

@@ -114,11 +114,16 @@ pub struct ActiveSetSettings {
     /// When a deadline is given, `Instant::now()` is read every this many iterations (and at
     /// the start). Default `4`.
     pub time_check_every: u32,
+    /// With a parametrisation ([`QpBackend::set_parametrisation`]), `solve_parametric` starts
+    /// from the affine map of `theta` (`n m` products) instead of `X_q q + X_r b_eq`
+    /// (`n (n + m_eq)`): the same start point in real arithmetic, to rounding in floating point
+    /// (see the module docs). Off: the start of `solve`, bit for bit. Default `true`.
+    pub parametric_start: bool,
 }
 
 impl Default for ActiveSetSettings {
     fn default() -> Self {
-        Self { feas_tol: 1e-9, lin_dep_tol: 1e-10, max_iter: None, warm_start: true, time_check_every: 4 }
+        Self { feas_tol: 1e-9, lin_dep_tol: 1e-10, max_iter: None, warm_start: true, time_check_every: 4, parametric_start: true }
     }
 }
 
@@ -141,6 +146,11 @@ impl ActiveSetSettings {
     /// Set [`ActiveSetSettings::warm_start`].
     pub fn with_warm_start(mut self, on: bool) -> Self {
         self.warm_start = on;
+        self
+    }
+    /// Set [`ActiveSetSettings::parametric_start`].
+    pub fn with_parametric_start(mut self, on: bool) -> Self {
+        self.parametric_start = on;
         self
     }
     /// Set [`ActiveSetSettings::time_check_every`] (values below 1 are treated as 1).
@@ -239,6 +249,35 @@ struct RowGroups {
     prefix: Vec<(usize, usize, f64)>,
     /// `(row, lo, len, off)` of the dense rows.
     dense: Vec<(usize, usize, usize, usize)>,
+    /// The unit rows as runs of consecutive rows on consecutive columns (and the prefix rows as
+    /// runs on consecutive prefix sums), for the flag pass over contiguous slices.
+    unit_runs: Vec<Run>,
+    prefix_runs: Vec<Run>,
+    /// Row values of the runs, `run_vals[off..off + len]`.
+    run_vals: Vec<f64>,
+}
+
+/// Rows `k0 .. k0 + len` reading `x` (unit rows) or the prefix sums (prefix rows) at
+/// `j0 .. j0 + len`, with values `run_vals[off .. off + len]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Run {
+    k0: usize,
+    j0: usize,
+    len: usize,
+    off: usize,
+}
+
+/// Split `(row, index, val)` entries (ascending rows) into [`Run`]s, their values into `vals`.
+fn runs(entries: &[(usize, usize, f64)], vals: &mut Vec<f64>) -> Vec<Run> {
+    let mut out: Vec<Run> = Vec::new();
+    for &(k, j, val) in entries {
+        match out.last_mut() {
+            Some(r) if r.k0 + r.len == k && r.j0 + r.len == j => r.len += 1,
+            _ => out.push(Run { k0: k, j0: j, len: 1, off: vals.len() }),
+        }
+        vals.push(val);
+    }
+    out
 }
 
 impl RowGroups {
@@ -252,7 +291,29 @@ impl RowGroups {
                 RowKind::Dense { lo, len, off } => g.dense.push((k, lo, len, off)),
             }
         }
+        let mut vals = Vec::new();
+        g.unit_runs = runs(&g.unit, &mut vals);
+        g.prefix_runs = runs(&g.prefix, &mut vals);
+        g.run_vals = vals;
         g
+    }
+
+    /// Whether a row of the runs is violated (or NaN) at `x` with prefix sums `prefix`:
+    /// `!(val x_j - rhs_k >= -tol_k)` for some row, the same test as the choice makes.
+    #[inline]
+    fn any_flagged(&self, x: &[f64], prefix: &[f64], rhs: &[f64], tol: &[f64]) -> bool {
+        let mut flagged = false;
+        for (runs, src) in [(&self.unit_runs, x), (&self.prefix_runs, prefix)] {
+            for r in runs {
+                let vals = &self.run_vals[r.off..r.off + r.len];
+                let xs = &src[r.j0..r.j0 + r.len];
+                let (rh, tl) = (&rhs[r.k0..r.k0 + r.len], &tol[r.k0..r.k0 + r.len]);
+                for (((&v, &xj), &rk), &tk) in vals.iter().zip(xs).zip(rh).zip(tl) {
+                    flagged |= !(v * xj - rk >= -tk);
+                }
+            }
+        }
+        flagged
     }
 }
 
@@ -305,6 +366,78 @@ struct SlackScreen {
     cabs: Vec<f64>,
     /// For `m = 4`: `[S_k0, S_k1, S_k2, S_k3, c_k, smax_k, cabs_k]` per row, one contiguous stream.
     packed4: Vec<[f64; 7]>,
+    /// Consecutive screened rows, [`SCREEN_BLOCK`] at a time, bounded together first.
+    blocks: Vec<ScreenBlock>,
+}
+
+/// Screened rows bounded together before one by one.
+const SCREEN_BLOCK: usize = 8;
+
+/// One bound for the screened rows `start..end` (positions in [`SlackScreen::rows`]): with the
+/// rows' `S_k` within `radius` of `centre` entry by entry,
+/// `S_k theta + c_k - margin_k >= centre theta - radius |theta| + c_min - (margin_l1 |theta|_1 + margin_c)`
+/// for every row of the block (`radius` and `margin_c` also cover the rounding of this bound's
+/// own sums, [`SCREEN_MARGIN`] times its terms). When it is non-negative no row of the block can
+/// be violated at the start point and the rows are not bounded one by one. Consecutive rows are
+/// outputs at neighbouring samples: their `S_k` differ little.
+#[derive(Debug, Clone)]
+struct ScreenBlock {
+    start: usize,
+    end: usize,
+    centre: Vec<f64>,
+    radius: Vec<f64>,
+    c_min: f64,
+    margin_l1: f64,
+    margin_c: f64,
+}
+
+impl SlackScreen {
+    /// The [`ScreenBlock`]s of the screen's rows.
+    fn blocks(&self) -> Vec<ScreenBlock> {
+        let m = self.m;
+        let mut out = Vec::new();
+        let mut start = 0;
+        while start < self.rows.len() {
+            let end = (start + SCREEN_BLOCK).min(self.rows.len());
+            let row = |r: usize| &self.s[r * m..(r + 1) * m];
+            let centre: Vec<f64> = (0..m)
+                .map(|j| {
+                    let (lo, hi) =
+                        (start..end).fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), r| (lo.min(row(r)[j]), hi.max(row(r)[j])));
+                    0.5 * (lo + hi)
+                })
+                .collect();
+            let radius = (0..m)
+                .map(|j| {
+                    let spread = (start..end).fold(0.0f64, |a, r| a.max((row(r)[j] - centre[j]).abs()));
+                    spread * (1.0 + SCREEN_MARGIN) + SCREEN_MARGIN * centre[j].abs()
+                })
+                .collect();
+            let c_min = self.c[start..end].iter().fold(f64::INFINITY, |a, &v| a.min(v));
+            let margin_l1 = self.smax[start..end].iter().fold(0.0f64, |a, &v| a.max(v));
+            let margin_c = self.cabs[start..end].iter().fold(0.0f64, |a, &v| a.max(v)) + SCREEN_MARGIN * c_min.abs();
+            out.push(ScreenBlock { start, end, centre, radius, c_min, margin_l1, margin_c });
+            start = end;
+        }
+        out
+    }
+}
+
+/// The start point of a solve and the equality multipliers there as affine maps of the
+/// parametrisation's `theta` ([`ParametricVectors`]): `x = T theta + t0`, `u = U theta + u0`
+/// (row-major `n x m` and `m_eq x m`), the composition of the equality phase's maps with the
+/// vectors' ([`EqualityPhase`]). `n m` products instead of `n (n + m_eq)`; the same point in real
+/// arithmetic, to rounding in floating point. `T_abs`, `t0_abs`: the sums of the absolute values
+/// of the terms (for the screen's margins).
+#[derive(Debug, Clone)]
+struct AffineStart {
+    m: usize,
+    t: Vec<f64>,
+    t_abs: Vec<f64>,
+    t0: Vec<f64>,
+    t0_abs: Vec<f64>,
+    u: Vec<f64>,
+    u0: Vec<f64>,
 }
 
 /// Dense Goldfarb–Idnani dual active-set solver (see the module docs).
@@ -346,6 +479,9 @@ pub struct DenseActiveSet {
     /// Lower bounds on the dense rows' slacks at the start point from the vectors'
     /// parametrisation (see [`SlackScreen`]); `None` without one.
     screen: Option<SlackScreen>,
+    /// The start point from `theta` (see [`AffineStart`]), when [`ActiveSetSettings::parametric_start`]
+    /// is on and a parametrisation was given.
+    affine: Option<AffineStart>,
     /// Rows evaluated exactly by the violation scans of the last solve (for tests of the pruning).
     evaluated: usize,
     /// Positions in `groups.dense` of the rows the screen could not rule out at the start point
@@ -409,6 +545,36 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
         tail += x * y;
     }
     (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+}
+
+/// `a b` as the rounded product and its exact error (`a b = p + e`).
+fn two_product(a: f64, b: f64) -> (f64, f64) {
+    let p = a * b;
+    (p, a.mul_add(b, -p))
+}
+
+/// A sum of products in twice the working precision (Ogita, Rump & Oishi's `Dot2`), for the
+/// maps built at start-up.
+#[derive(Debug, Clone, Copy, Default)]
+struct Dot2 {
+    sum: f64,
+    err: f64,
+}
+
+impl Dot2 {
+    fn add_product(&mut self, a: f64, b: f64) {
+        let (p, pe) = two_product(a, b);
+        // Knuth's TwoSum of sum and p.
+        let s = self.sum + p;
+        let bb = s - self.sum;
+        let se = (self.sum - (s - bb)) + (p - bb);
+        self.sum = s;
+        self.err += pe + se;
+    }
+
+    fn value(self) -> f64 {
+        self.sum + self.err
+    }
 }
 
 #[inline]
@@ -554,6 +720,7 @@ impl DenseActiveSet {
             warm_len: 0,
             eq_phase: None,
             screen: None,
+            affine: None,
             evaluated: 0,
             cand: Vec::new(),
             cand_len: 0,
@@ -622,10 +789,11 @@ impl DenseActiveSet {
         Some(EqualityPhase { j: self.j.clone(), r: self.r.clone(), x_map, u_map })
     }
 
-    /// The [`SlackScreen`] of a parametrisation: `None` without a precomputed equality phase, when
-    /// the dimensions do not match, no dense row is described, or a map is not finite.
+    /// The start point and the equality multipliers of a solve as affine maps of `theta` (see
+    /// [`AffineStart`]): `None` without a precomputed equality phase, when the dimensions of the
+    /// parametrisation do not match, or a map is not finite.
     #[allow(clippy::needless_range_loop)] // index loops read like the products they form
-    fn build_screen(&self, p: &ParametricVectors) -> Option<SlackScreen> {
+    fn affine_start(&self, p: &ParametricVectors) -> Option<AffineStart> {
         let (n, mi, me) = (self.n, self.mi, self.me);
         let m = p.m();
         let eq = self.eq_phase.as_ref()?;
@@ -641,35 +809,66 @@ impl DenseActiveSet {
             return None;
         }
         // x_start = X_q q + X_r rhs_eq with q = Fq theta, rhs_eq = D (Fe theta + e0), D = diag(1/|a_e|):
-        // x_start = T theta + t0, and |x_start| <= T_abs |theta| + t0_abs term by term.
+        // x_start = T theta + t0, and |x_start| <= T_abs |theta| + t0_abs term by term; the same
+        // for the multipliers u_start = U_q q + U_r rhs_eq.
+        // The entries are sums of terms that may cancel: they are summed in twice the working
+        // precision (`Dot2`), so each stored entry is the composition of the stored maps to about
+        // one rounding, and the start point is as accurate as the plain one.
         let w = n + me;
-        let (mut t, mut t_abs) = (vec![0.0; n * m], vec![0.0; n * m]);
-        let (mut t0, mut t0_abs) = (vec![0.0; n], vec![0.0; n]);
-        for i in 0..n {
-            let row = &eq.x_map[i * w..(i + 1) * w];
-            for j in 0..m {
-                let (mut acc, mut acc_abs) = (0.0, 0.0);
-                for c in 0..n {
-                    acc += row[c] * p.q[(c, j)];
-                    acc_abs += (row[c] * p.q[(c, j)]).abs();
+        let map = |rows: usize, src: &[f64]| {
+            let (mut t, mut t_abs) = (vec![0.0; rows * m], vec![0.0; rows * m]);
+            let (mut t0, mut t0_abs) = (vec![0.0; rows], vec![0.0; rows]);
+            for i in 0..rows {
+                let row = &src[i * w..(i + 1) * w];
+                for j in 0..m {
+                    let (mut acc, mut acc_abs) = (Dot2::default(), 0.0);
+                    for c in 0..n {
+                        acc.add_product(row[c], p.q[(c, j)]);
+                        acc_abs += (row[c] * p.q[(c, j)]).abs();
+                    }
+                    for e in 0..me {
+                        let (f, f_err) = two_product(self.inv_norm[mi + e], p.b_eq[(e, j)]);
+                        acc.add_product(row[n + e], f);
+                        acc.add_product(row[n + e], f_err);
+                        acc_abs += (row[n + e] * f).abs();
+                    }
+                    t[i * m + j] = acc.value();
+                    t_abs[i * m + j] = acc_abs;
                 }
+                let mut acc = Dot2::default();
                 for e in 0..me {
-                    let f = self.inv_norm[mi + e] * p.b_eq[(e, j)];
-                    acc += row[n + e] * f;
-                    acc_abs += (row[n + e] * f).abs();
+                    let (f, f_err) = two_product(self.inv_norm[mi + e], p.b_eq0[e]);
+                    acc.add_product(row[n + e], f);
+                    acc.add_product(row[n + e], f_err);
+                    t0_abs[i] += (row[n + e] * f).abs();
                 }
-                t[i * m + j] = acc;
-                t_abs[i * m + j] = acc_abs;
+                t0[i] = acc.value();
             }
-            for e in 0..me {
-                let f = self.inv_norm[mi + e] * p.b_eq0[e];
-                t0[i] += row[n + e] * f;
-                t0_abs[i] += (row[n + e] * f).abs();
-            }
-        }
+            (t, t_abs, t0, t0_abs)
+        };
+        let (t, t_abs, t0, t0_abs) = map(n, &eq.x_map);
+        let (u, _, u0, _) = map(me, &eq.u_map);
+        let finite = t.iter().chain(&t_abs).chain(&t0).chain(&t0_abs).chain(&u).chain(&u0).all(|v| v.is_finite());
+        finite.then_some(AffineStart { m, t, t_abs, t0, t0_abs, u, u0 })
+    }
+
+    /// The [`SlackScreen`] of a parametrisation from its [`AffineStart`]: `None` when no dense
+    /// row is described or a bound is not finite.
+    #[allow(clippy::needless_range_loop)] // index loops read like the products they form
+    fn build_screen(&self, p: &ParametricVectors, start: &AffineStart) -> Option<SlackScreen> {
+        let (n, m) = (self.n, start.m);
+        let (t, t_abs, t0, t0_abs) = (&start.t, &start.t_abs, &start.t0, &start.t0_abs);
         // s_k = n_k'x - rhs_k, rhs_k = -b_k / |a_k|, b_k = Fi theta + i0.
-        let mut screen =
-            SlackScreen { m, rows: Vec::new(), s: Vec::new(), c: Vec::new(), smax: Vec::new(), cabs: Vec::new(), packed4: Vec::new() };
+        let mut screen = SlackScreen {
+            m,
+            rows: Vec::new(),
+            s: Vec::new(),
+            c: Vec::new(),
+            smax: Vec::new(),
+            cabs: Vec::new(),
+            packed4: Vec::new(),
+            blocks: Vec::new(),
+        };
         for (r, &k) in p.rows.iter().enumerate() {
             if !matches!(self.kinds[k], RowKind::Dense { .. }) {
                 continue;
@@ -704,7 +903,12 @@ impl DenseActiveSet {
                 })
                 .collect();
         }
-        let finite = screen.s.iter().chain(&screen.c).chain(&screen.smax).chain(&screen.cabs).all(|v| v.is_finite());
+        screen.blocks = SlackScreen::blocks(&screen);
+        let finite = screen.s.iter().chain(&screen.c).chain(&screen.smax).chain(&screen.cabs).all(|v| v.is_finite())
+            && screen
+                .blocks
+                .iter()
+                .all(|b| b.centre.iter().chain(&b.radius).chain([&b.c_min, &b.margin_l1, &b.margin_c]).all(|v| v.is_finite()));
         (finite && !screen.rows.is_empty()).then_some(screen)
     }
 
@@ -728,11 +932,24 @@ impl DenseActiveSet {
         match theta {
             // The modified plant (docs/method.md §5): theta = (r, x1, x2, u_in).
             &[t0, t1, t2, t3] if sc.packed4.len() == sc.rows.len() => {
-                for (&k, e) in sc.rows.iter().zip(&sc.packed4) {
-                    let sk = (e[0] * t0 + e[1] * t1) + (e[2] * t2 + e[3] * t3) + e[4];
-                    let bound = sk - (e[5] * theta_l1 + e[6]);
-                    self.s_ref[k] = bound;
-                    negative |= bound < 0.0;
+                let a = [t0.abs(), t1.abs(), t2.abs(), t3.abs()];
+                for b in &sc.blocks {
+                    let (ce, ra) = (&b.centre[..4], &b.radius[..4]);
+                    let sk = ((ce[0] * t0 + ce[1] * t1) + (ce[2] * t2 + ce[3] * t3)) + b.c_min;
+                    let w = ((ra[0] * a[0] + ra[1] * a[1]) + (ra[2] * a[2] + ra[3] * a[3])) + (b.margin_l1 * theta_l1 + b.margin_c);
+                    let block_bound = sk - w;
+                    if block_bound >= 0.0 {
+                        for &k in &sc.rows[b.start..b.end] {
+                            self.s_ref[k] = block_bound;
+                        }
+                        continue;
+                    }
+                    for (&k, e) in sc.rows[b.start..b.end].iter().zip(&sc.packed4[b.start..b.end]) {
+                        let sk = (e[0] * t0 + e[1] * t1) + (e[2] * t2 + e[3] * t3) + e[4];
+                        let bound = sk - (e[5] * theta_l1 + e[6]);
+                        self.s_ref[k] = bound;
+                        negative |= bound < 0.0;
+                    }
                 }
             }
             _ => {
@@ -1021,14 +1238,7 @@ impl DenseActiveSet {
         let g = &self.groups;
         // Unit and prefix rows: a first pass only asks whether any row is violated (or NaN),
         // `!(s >= -tol)`; the rows are visited again for the choice only then.
-        let mut flagged = false;
-        for &(k, col, val) in &g.unit {
-            flagged |= !(val * x[col] - rhs[k] >= -tol[k]);
-        }
-        for &(k, last, val) in &g.prefix {
-            flagged |= !(val * prefix[last] - rhs[k] >= -tol[k]);
-        }
-        if flagged {
+        if g.any_flagged(x, prefix, rhs, tol) {
             for &(k, col, val) in &g.unit {
                 consider(k, val * x[col] - rhs[k]);
             }
@@ -1103,6 +1313,50 @@ impl DenseActiveSet {
         Ok(())
     }
 
+    /// Start of a solve from the parameter `theta` ([`AffineStart`]): `x`, `u` of the
+    /// equality-constrained optimum with `n m + m_eq m` products; `J`, `R` restored lazily as
+    /// after [`Self::start_after_equalities`]. `Ok(false)` (nothing done) without the map or when
+    /// `theta` does not fit or is not finite.
+    fn start_from_theta(&mut self, theta: &[f64], ctr: &mut Counter) -> Result<bool, Stop> {
+        let (mi, me) = (self.mi, self.me);
+        let Some(st) = self.affine.as_ref() else { return Ok(false) };
+        if theta.len() != st.m || !theta.iter().all(|v| v.is_finite()) {
+            return Ok(false);
+        }
+        match theta {
+            // The modified plant (docs/method.md §5): theta = (r, x1, x2, u_in).
+            &[a, b, c, d] => {
+                for ((xi, t), &t0) in self.x.iter_mut().zip(st.t.chunks_exact(4)).zip(&st.t0) {
+                    *xi = ((t[0] * a + t[1] * b) + (t[2] * c + t[3] * d)) + t0;
+                }
+                for ((ui, t), &t0) in self.u.iter_mut().zip(st.u.chunks_exact(4)).zip(&st.u0) {
+                    *ui = ((t[0] * a + t[1] * b) + (t[2] * c + t[3] * d)) + t0;
+                }
+            }
+            _ => {
+                for ((xi, t), &t0) in self.x.iter_mut().zip(st.t.chunks_exact(st.m)).zip(&st.t0) {
+                    *xi = dot(t, theta) + t0;
+                }
+                for ((ui, t), &t0) in self.u.iter_mut().zip(st.u.chunks_exact(st.m)).zip(&st.u0) {
+                    *ui = dot(t, theta) + t0;
+                }
+            }
+        }
+        for e in 0..me {
+            self.act[e] = mi + e;
+        }
+        self.iq = me;
+        self.factor_valid = false;
+        if !self.x_finite() || self.u[..me].iter().any(|v| !v.is_finite()) {
+            return Err(Stop::Numerical);
+        }
+        // One iteration per equality, as in the sequential phase.
+        for _ in 0..me {
+            ctr.tick()?;
+        }
+        Ok(true)
+    }
+
     /// Start of a solve without precomputation: unconstrained minimiser, then the equalities one
     /// by one.
     fn start_generic(&mut self, q: &[f64], ctr: &mut Counter) -> Result<(), Stop> {
@@ -1165,7 +1419,13 @@ impl DenseActiveSet {
         }
         self.cand_valid = false;
         if self.eq_phase.is_some() {
-            self.start_after_equalities(q, ctr)?;
+            let from_theta = match theta {
+                Some(theta) => self.start_from_theta(theta, ctr)?,
+                None => false,
+            };
+            if !from_theta {
+                self.start_after_equalities(q, ctr)?;
+            }
             // The scan's reference moves to this start point, with the screen's bounds.
             if let Some(theta) = theta {
                 self.anchor_at_start(theta);
@@ -1330,10 +1590,12 @@ impl QpBackend for DenseActiveSet {
     /// Use the parametrisation for a [`SlackScreen`] of the dense rows (when the equality phase
     /// is precomputed and the parametrisation describes at least one dense row).
     fn set_parametrisation(&mut self, p: &ParametricVectors) -> bool {
-        self.screen = self.build_screen(p);
+        let start = self.affine_start(p);
+        self.screen = start.as_ref().and_then(|st| self.build_screen(p, st));
+        self.affine = start.filter(|_| self.settings.parametric_start);
         self.cand = vec![0; self.groups.dense.len()];
         self.cand_valid = false;
-        self.screen.is_some()
+        self.screen.is_some() || self.affine.is_some()
     }
 
     /// As `solve`, the first violation scan pruned by the screen's bounds at `theta` (the same

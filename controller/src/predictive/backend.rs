@@ -51,9 +51,9 @@ impl QpStructure {
 /// exactly in real arithmetic on these stored values; the caller computes its vectors from the
 /// same `theta` in floating point (rounding errors of order `eps` times the sizes of the terms).
 /// Inequality rows not listed in `rows` are not described. A backend may use it to bound work
-/// per solve (the active set: a cheap rigorous lower bound on the slack of every listed row at
-/// its start point, so rows that cannot be violated are not evaluated); the answer must not
-/// depend on it.
+/// per solve (the active set: its start point from `theta` with `n m` products, and a cheap
+/// rigorous lower bound on the slack of every listed row there, so rows that cannot be violated
+/// are not evaluated); the answer may differ from the plain solve's by rounding only.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ParametricVectors {
     /// `Fq`, `n x m`.
@@ -150,7 +150,7 @@ pub trait QpBackend: Send {
         false
     }
     /// [`QpBackend::solve`] with the parameter `theta` the vectors were computed from (see
-    /// [`ParametricVectors`]); the result is the same as `solve`'s. Must not allocate.
+    /// [`ParametricVectors`]); the result is `solve`'s to rounding. Must not allocate.
     #[allow(clippy::too_many_arguments)]
     fn solve_parametric(
         &mut self,

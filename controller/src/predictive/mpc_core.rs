@@ -32,6 +32,8 @@ pub(crate) struct Variant {
     pub warm: Vec<f64>,
     /// `theta = (r, x, u_in)` of the step (see [`MpcQp::parametric`]).
     theta: Vec<f64>,
+    /// Pass `theta` to the backend (`solve_parametric`); off: `solve` on the vectors alone.
+    pub use_theta: bool,
 }
 
 impl Variant {
@@ -42,7 +44,17 @@ impl Variant {
         backend.set_parametrisation(qp.parametric());
         let (n, mi, me) = (qp.n(), qp.structure.m_ineq(), qp.structure.m_eq());
         let theta = vec![0.0; qp.parametric().m()];
-        Ok(Variant { qp, backend, q: vec![0.0; n], b_ineq: vec![0.0; mi], b_eq: vec![0.0; me], z: vec![0.0; n], warm: vec![0.0; n], theta })
+        Ok(Variant {
+            qp,
+            backend,
+            q: vec![0.0; n],
+            b_ineq: vec![0.0; mi],
+            b_eq: vec![0.0; me],
+            z: vec![0.0; n],
+            warm: vec![0.0; n],
+            theta,
+            use_theta: true,
+        })
     }
 
     /// Fill the vectors of this variant for a step and solve them within the budget (with the
@@ -56,7 +68,7 @@ impl Variant {
         } else {
             None
         };
-        if self.qp.theta(sv, &mut self.theta) {
+        if self.use_theta && self.qp.theta(sv, &mut self.theta) {
             self.backend.solve_parametric(&self.theta, &self.q, &self.b_ineq, &self.b_eq, warm, budget, &mut self.z)
         } else {
             self.backend.solve(&self.q, &self.b_ineq, &self.b_eq, warm, budget, &mut self.z)

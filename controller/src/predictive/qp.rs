@@ -282,8 +282,18 @@ impl MpcQp {
     /// Fill `q` (length n), `b_ineq` (m_ineq) and `b_eq` (`n_t`) for one step. Allocation-free.
     pub fn fill_vectors(&self, s: &StepVectors<'_>, q: &mut [f64], b_ineq: &mut [f64], b_eq: &mut [f64]) {
         let (c, p) = (self.c, self.p);
-        q.fill(0.0);
+        // Only the moves have a linear cost term.
+        q[c..].fill(0.0);
         match s.state {
+            // The modified plant (docs/method.md §5), unrolled: the same sums as the loop below.
+            Some((&[x0, x1], u_in)) if self.q_map.ncols() == 4 => {
+                for (qj, m) in q.iter_mut().zip(self.q_rows.chunks_exact(4)) {
+                    let mut acc = m[0] * s.r + m[3] * u_in;
+                    acc += m[1] * x0;
+                    acc += m[2] * x1;
+                    *qj = acc;
+                }
+            }
             Some((x, u_in)) if x.len() + 2 == self.q_map.ncols() => {
                 let nx = x.len();
                 // Row-major rows of the map: the same sum as M_j0 r + M_j,last u_in + sum_k M_j,1+k x_k.

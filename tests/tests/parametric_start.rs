@@ -1,0 +1,118 @@
+//! The active set's start point from the vectors' parametrisation `theta` (the default) against
+//! the previous computation, `X_q q + X_r b_eq` (`Madrpc::without_parametrisation`), on the
+//! closed loops: every MADRPC trace of the built-in scenarios and of the constrained sequences of
+//! `madrpc bench step` agrees to 5e-12 of each column's size (the terminal predictions to 1e-10,
+//! see [`TOL_TERMINAL`]), sample by sample (the paths and
+//! iteration counts are equal), and the previous computation still gives the traces that
+//! `trace_identity` pinned before the parametric start, bit for bit, so the comparison is
+//! against the old traces themselves.
+
+use madrpc::config::MadrpcConfig;
+use madrpc::factory::{loop_setup, tuning};
+use madrpc::trace::{Trace, TraceRow};
+use madrpc::{sim, Madrpc};
+use plant_process::Scenario;
+
+/// FNV-1a 64 of the MADRPC `trace.csv` of each built-in scenario as pinned by `trace_identity`
+/// before the parametric start (commit 922d2c5).
+const BEFORE: &[(&str, u64)] = &[
+    ("dcmotor", 0x3e5ca66f8493b522),
+    ("dcmotor-uncertain", 0xeb044c0e5ad19203),
+    ("gf", 0x4249af11f5247b94),
+    ("gf-uncertain", 0xbe4fd71127c7ad4d),
+    ("gf-uncertain-plus", 0x44ab334b11f9fa0f),
+    ("gr", 0x7d0134f71b90fad0),
+    ("gr-uncertain", 0xdad0b3040f212668),
+    ("cstr", 0x894cfcd8743930ee),
+];
+
+/// Agreement asked of every numeric column, relative to the column's largest magnitude.
+const TOL: f64 = 5e-12;
+/// ... of the terminal predictions `yt = yt_free + Gt du0` (columns 7, 8, reported, not fed
+/// back): on `gf` (p = 50, the samples 51, 52 of a slow lag) the products `Gt_ij du0_j` are large
+/// beside their sum and carry the rounding of `du0` into `yt` amplified (measured: up to about
+/// 1.2e-11 on the `gf` scenarios, below 1e-12 on the others; the cost, a difference of two
+/// sums, 1.1e-12 on `cstr`; `gf-ymax` 1.9e-12 over all its columns).
+const TOL_TERMINAL: f64 = 1e-10;
+
+fn fnv1a(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+/// The closed loop of `sc` with MADRPC, built as `madrpc sim` builds it, the parametrisation
+/// passed to the backend or not.
+fn closed_loop(sc: &Scenario, parametric: bool) -> Trace {
+    let spec = madrpc_cli::loops::plant_spec(sc).unwrap();
+    let mut plant = spec.build(sc.ts, sc.u_ss).unwrap();
+    let cfg = MadrpcConfig::from_table(tuning(sc, "madrpc").unwrap()).unwrap();
+    let ctl = Madrpc::new(cfg, loop_setup(sc, plant.output())).unwrap();
+    let mut ctl = if parametric { ctl } else { ctl.without_parametrisation() };
+    sim::run_with(sc, plant.as_mut(), &mut ctl).unwrap()
+}
+
+/// The numeric columns of a trace row.
+fn columns(row: &TraceRow) -> [f64; 10] {
+    let s = &row.step;
+    [row.y, s.u, s.u0, s.xh[0], s.xh[1], s.xh[2], s.cost, s.terminal[0], s.terminal[1], s.du0_first]
+}
+
+/// Worst deviation of `a` from `b`, relative to each column's size in `b`: over the columns
+/// other than the terminal predictions, and over those; asserts every sample within the
+/// tolerances.
+fn worst_deviation(name: &str, a: &Trace, b: &Trace) -> [f64; 2] {
+    assert_eq!(a.rows.len(), b.rows.len(), "{name}: sample count");
+    let mut scale = [0.0f64; 10];
+    for row in &b.rows {
+        for (s, v) in scale.iter_mut().zip(columns(row)) {
+            if v.is_finite() {
+                *s = s.max(v.abs());
+            }
+        }
+    }
+    let mut worst = [0.0f64; 2];
+    for (k, (ra, rb)) in a.rows.iter().zip(&b.rows).enumerate() {
+        assert_eq!(ra.step.path, rb.step.path, "{name}: path at sample {k}");
+        assert_eq!(ra.step.qp_iterations, rb.step.qp_iterations, "{name}: iterations at sample {k}");
+        for (i, ((va, vb), s)) in columns(ra).iter().zip(columns(rb)).zip(scale).enumerate() {
+            if va.is_nan() && vb.is_nan() {
+                continue;
+            }
+            let d = (va - vb).abs() / (1.0 + s);
+            let tol = if i == 7 || i == 8 { TOL_TERMINAL } else { TOL };
+            assert!(d <= tol, "{name}: column {i} at sample {k}: {va} vs {vb} ({d:e} of 1 + {s})");
+            if i == 7 || i == 8 {
+                worst[1] = worst[1].max(d);
+            } else {
+                worst[0] = worst[0].max(d);
+            }
+        }
+    }
+    worst
+}
+
+#[test]
+fn parametric_start_traces_agree_with_the_previous_computation() {
+    let mut names: Vec<&str> = plant_process::scenarios::builtin_names().to_vec();
+    names.extend(madrpc_cli::bench::step::CONSTRAINED.iter().map(|c| c.0));
+    let mut moved = 0;
+    for name in names {
+        let sc = madrpc_cli::bench::step::sequence(name).unwrap();
+        if !sc.controller.contains_key("madrpc") {
+            continue;
+        }
+        let before = closed_loop(&sc, false);
+        if let Some(&(_, pinned)) = BEFORE.iter().find(|(n, _)| *n == name) {
+            assert_eq!(fnv1a(before.to_csv().as_bytes()), pinned, "{name}: the previous computation is not the pinned one");
+        }
+        let now = closed_loop(&sc, true);
+        let worst = worst_deviation(name, &now, &before);
+        moved += usize::from(now.to_csv() != before.to_csv());
+        println!("{name}: worst deviation {:.1e} of a column's size ({:.1e} of the terminal predictions)", worst[0], worst[1]);
+    }
+    assert!(moved > 0, "the parametric start changes the last bits somewhere: else this test compares a computation with itself");
+}
