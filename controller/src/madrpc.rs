@@ -43,6 +43,7 @@ impl Madrpc {
             table: "controller.madrpc",
             nominal_slack: TerminalSlack::Shared,
             fallback_on_numerical_error: false,
+            parametric_start: true,
         };
         // docs/method.md §7 conventions: u0_{-1} = 0, u_{-1} = u_ss, and ur_{-1} = -u_ss.
         let core = MpcCore::new(pred, &w, setup.limits, solver, setup.u_ss, 0.0)?;

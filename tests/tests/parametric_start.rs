@@ -1,29 +1,40 @@
 //! The active set's start point from the vectors' parametrisation `theta` (the default) against
-//! the previous computation, `X_q q + X_r b_eq` (`Madrpc::without_parametrisation`), on the
-//! closed loops: every MADRPC trace of the built-in scenarios and of the constrained sequences of
+//! the previous computation, `X_q q + X_r b_eq` (`Madrpc::without_parametrisation`,
+//! `OfMpc::without_parametrisation`), on the closed loops: every MADRPC and OF-MPC trace (OF-MPC
+//! keeps the plain start, `SolverSettings::parametric_start`: its traces are equal) of the built-in scenarios and of the constrained sequences of
 //! `madrpc bench step` agrees to 5e-12 of each column's size (the terminal predictions to 1e-10,
 //! see [`TOL_TERMINAL`]), sample by sample (the paths and
 //! iteration counts are equal), and the previous computation still gives the traces that
 //! `trace_identity` pinned before the parametric start, bit for bit, so the comparison is
 //! against the old traces themselves.
 
+use madrpc::comparison::ofmpc::{OfMpc, OfmpcConfig};
 use madrpc::config::MadrpcConfig;
+use madrpc::control::Controller;
 use madrpc::factory::{loop_setup, tuning};
 use madrpc::trace::{Trace, TraceRow};
 use madrpc::{sim, Madrpc};
 use plant_process::Scenario;
 
-/// FNV-1a 64 of the MADRPC `trace.csv` of each built-in scenario as pinned by `trace_identity`
-/// before the parametric start (commit 922d2c5).
-const BEFORE: &[(&str, u64)] = &[
-    ("dcmotor", 0x3e5ca66f8493b522),
-    ("dcmotor-uncertain", 0xeb044c0e5ad19203),
-    ("gf", 0x4249af11f5247b94),
-    ("gf-uncertain", 0xbe4fd71127c7ad4d),
-    ("gf-uncertain-plus", 0x44ab334b11f9fa0f),
-    ("gr", 0x7d0134f71b90fad0),
-    ("gr-uncertain", 0xdad0b3040f212668),
-    ("cstr", 0x894cfcd8743930ee),
+/// FNV-1a 64 of the MADRPC and OF-MPC `trace.csv` of each built-in scenario as pinned by
+/// `trace_identity` before the parametric start (commit 922d2c5).
+const BEFORE: &[(&str, &str, u64)] = &[
+    ("dcmotor", "madrpc", 0x3e5ca66f8493b522),
+    ("dcmotor", "ofmpc", 0x0a14c9e034799e02),
+    ("dcmotor-uncertain", "madrpc", 0xeb044c0e5ad19203),
+    ("dcmotor-uncertain", "ofmpc", 0x93bff7322705020b),
+    ("gf", "madrpc", 0x4249af11f5247b94),
+    ("gf", "ofmpc", 0x83f63b82a3b2d431),
+    ("gf-uncertain", "madrpc", 0xbe4fd71127c7ad4d),
+    ("gf-uncertain", "ofmpc", 0x5729c342b1acfb00),
+    ("gf-uncertain-plus", "madrpc", 0x44ab334b11f9fa0f),
+    ("gf-uncertain-plus", "ofmpc", 0x8b84082be6f72f1f),
+    ("gr", "madrpc", 0x7d0134f71b90fad0),
+    ("gr", "ofmpc", 0x0373495e6db709f9),
+    ("gr-uncertain", "madrpc", 0xdad0b3040f212668),
+    ("gr-uncertain", "ofmpc", 0x6039064f406d037c),
+    ("cstr", "madrpc", 0x894cfcd8743930ee),
+    ("cstr", "ofmpc", 0xb95f682d73a81cee),
 ];
 
 /// Agreement asked of every numeric column, relative to the column's largest magnitude.
@@ -44,15 +55,22 @@ fn fnv1a(bytes: &[u8]) -> u64 {
     h
 }
 
-/// The closed loop of `sc` with MADRPC, built as `madrpc sim` builds it, the parametrisation
-/// passed to the backend or not.
-fn closed_loop(sc: &Scenario, parametric: bool) -> Trace {
+/// The closed loop of `sc` with MADRPC or OF-MPC, built as `madrpc sim` builds them, the
+/// parametrisation passed to the backend or not.
+fn closed_loop(sc: &Scenario, controller: &str, parametric: bool) -> Trace {
     let spec = madrpc_cli::loops::plant_spec(sc).unwrap();
     let mut plant = spec.build(sc.ts, sc.u_ss).unwrap();
-    let cfg = MadrpcConfig::from_table(tuning(sc, "madrpc").unwrap()).unwrap();
-    let ctl = Madrpc::new(cfg, loop_setup(sc, plant.output())).unwrap();
-    let mut ctl = if parametric { ctl } else { ctl.without_parametrisation() };
-    sim::run_with(sc, plant.as_mut(), &mut ctl).unwrap()
+    let setup = loop_setup(sc, plant.output());
+    let mut ctl: Box<dyn Controller> = if controller == "madrpc" {
+        let ctl = Madrpc::new(MadrpcConfig::from_table(tuning(sc, "madrpc").unwrap()).unwrap(), setup).unwrap();
+        Box::new(if parametric { ctl } else { ctl.without_parametrisation() })
+    } else {
+        let cfg = OfmpcConfig::from_table(tuning(sc, "ofmpc").unwrap()).unwrap();
+        let model = madrpc_cli::loops::ofmpc_model(sc, &cfg).unwrap();
+        let ctl = OfMpc::new(cfg, model, setup).unwrap();
+        Box::new(if parametric { ctl } else { ctl.without_parametrisation() })
+    };
+    sim::run_with(sc, plant.as_mut(), ctl.as_mut()).unwrap()
 }
 
 /// The numeric columns of a trace row.
@@ -100,19 +118,24 @@ fn parametric_start_traces_agree_with_the_previous_computation() {
     let mut names: Vec<&str> = plant_process::scenarios::builtin_names().to_vec();
     names.extend(madrpc_cli::bench::step::CONSTRAINED.iter().map(|c| c.0));
     let mut moved = 0;
-    for name in names {
+    let mut pinned_seen = 0;
+    for (name, controller) in names.iter().flat_map(|n| [(*n, "madrpc"), (*n, "ofmpc")]) {
         let sc = madrpc_cli::bench::step::sequence(name).unwrap();
-        if !sc.controller.contains_key("madrpc") {
+        if !sc.controller.contains_key(controller) {
             continue;
         }
-        let before = closed_loop(&sc, false);
-        if let Some(&(_, pinned)) = BEFORE.iter().find(|(n, _)| *n == name) {
-            assert_eq!(fnv1a(before.to_csv().as_bytes()), pinned, "{name}: the previous computation is not the pinned one");
+        let before = closed_loop(&sc, controller, false);
+        if let Some(&(_, _, pinned)) = BEFORE.iter().find(|(n, c, _)| *n == name && *c == controller) {
+            assert_eq!(fnv1a(before.to_csv().as_bytes()), pinned, "{name}/{controller}: the previous computation is not the pinned one");
+            pinned_seen += 1;
         }
-        let now = closed_loop(&sc, true);
+        let now = closed_loop(&sc, controller, true);
+        let name = format!("{name}/{controller}");
+        let name = name.as_str();
         let worst = worst_deviation(name, &now, &before);
         moved += usize::from(now.to_csv() != before.to_csv());
         println!("{name}: worst deviation {:.1e} of a column's size ({:.1e} of the terminal predictions)", worst[0], worst[1]);
     }
+    assert_eq!(pinned_seen, BEFORE.len(), "every pinned trace compared");
     assert!(moved > 0, "the parametric start changes the last bits somewhere: else this test compares a computation with itself");
 }

@@ -401,6 +401,14 @@ fn shift_limits(l: &Limits, u_op: f64, y_op: f64) -> Limits {
 }
 
 impl OfMpc {
+    /// Solve every QP without the vectors' parametrisation (the computation before the active
+    /// set's parametric start, bit for bit), as [`Madrpc::without_parametrisation`](crate::Madrpc::without_parametrisation).
+    pub fn without_parametrisation(mut self) -> Self {
+        self.core.nominal.use_theta = false;
+        self.core.fallback.use_theta = false;
+        self
+    }
+
     /// Validate the table and build observer and QP on `model`, the discrete linear model of
     /// the nominal plant at the loop's `Ts` around its operating point (supplied by the plant
     /// side: `plant_process::nominal::linear_model`).
@@ -443,6 +451,9 @@ impl OfMpc {
                 TerminalSlackChoice::Auto => TerminalSlack::PerRow,
             },
             fallback_on_numerical_error: true,
+            // The map of the model's state to the start point is not well conditioned for every
+            // model: the plain start (results unchanged bit for bit), the screen still prunes.
+            parametric_start: false,
         };
         let limits = shift_limits(&setup.limits, model.u_op, model.y_op);
         let u0 = setup.u_ss - model.u_op;

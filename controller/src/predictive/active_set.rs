@@ -423,10 +423,9 @@ impl SlackScreen {
     }
 }
 
-/// The start point of a solve and the equality multipliers there as affine maps of the
-/// parametrisation's `theta` ([`ParametricVectors`]): `x = T theta + t0`, `u = U theta + u0`
-/// (row-major `n x m` and `m_eq x m`), the composition of the equality phase's maps with the
-/// vectors' ([`EqualityPhase`]). `n m` products instead of `n (n + m_eq)`; the same point in real
+/// The start point of a solve as an affine map of the parametrisation's `theta`
+/// ([`ParametricVectors`]): `x = T theta + t0` (row-major `n x m`), the composition of the
+/// equality phase's map with the vectors' ([`EqualityPhase`]). `n m` products instead of `n (n + m_eq)`; the same point in real
 /// arithmetic, to rounding in floating point. `T_abs`, `t0_abs`: the sums of the absolute values
 /// of the terms (for the screen's margins).
 #[derive(Debug, Clone)]
@@ -436,8 +435,6 @@ struct AffineStart {
     t_abs: Vec<f64>,
     t0: Vec<f64>,
     t0_abs: Vec<f64>,
-    u: Vec<f64>,
-    u0: Vec<f64>,
 }
 
 /// Dense Goldfarb–Idnani dual active-set solver (see the module docs).
@@ -789,8 +786,7 @@ impl DenseActiveSet {
         Some(EqualityPhase { j: self.j.clone(), r: self.r.clone(), x_map, u_map })
     }
 
-    /// The start point and the equality multipliers of a solve as affine maps of `theta` (see
-    /// [`AffineStart`]): `None` without a precomputed equality phase, when the dimensions of the
+    /// The start point of a solve as an affine map of `theta` (see [`AffineStart`]): `None` without a precomputed equality phase, when the dimensions of the
     /// parametrisation do not match, or a map is not finite.
     #[allow(clippy::needless_range_loop)] // index loops read like the products they form
     fn affine_start(&self, p: &ParametricVectors) -> Option<AffineStart> {
@@ -809,8 +805,7 @@ impl DenseActiveSet {
             return None;
         }
         // x_start = X_q q + X_r rhs_eq with q = Fq theta, rhs_eq = D (Fe theta + e0), D = diag(1/|a_e|):
-        // x_start = T theta + t0, and |x_start| <= T_abs |theta| + t0_abs term by term; the same
-        // for the multipliers u_start = U_q q + U_r rhs_eq.
+        // x_start = T theta + t0, and |x_start| <= T_abs |theta| + t0_abs term by term.
         // The entries are sums of terms that may cancel: they are summed in twice the working
         // precision (`Dot2`), so each stored entry is the composition of the stored maps to about
         // one rounding, and the start point is as accurate as the plain one.
@@ -847,9 +842,8 @@ impl DenseActiveSet {
             (t, t_abs, t0, t0_abs)
         };
         let (t, t_abs, t0, t0_abs) = map(n, &eq.x_map);
-        let (u, _, u0, _) = map(me, &eq.u_map);
-        let finite = t.iter().chain(&t_abs).chain(&t0).chain(&t0_abs).chain(&u).chain(&u0).all(|v| v.is_finite());
-        finite.then_some(AffineStart { m, t, t_abs, t0, t0_abs, u, u0 })
+        let finite = t.iter().chain(&t_abs).chain(&t0).chain(&t0_abs).all(|v| v.is_finite());
+        finite.then_some(AffineStart { m, t, t_abs, t0, t0_abs })
     }
 
     /// The [`SlackScreen`] of a parametrisation from its [`AffineStart`]: `None` when no dense
@@ -1313,11 +1307,11 @@ impl DenseActiveSet {
         Ok(())
     }
 
-    /// Start of a solve from the parameter `theta` ([`AffineStart`]): `x`, `u` of the
-    /// equality-constrained optimum with `n m + m_eq m` products; `J`, `R` restored lazily as
+    /// Start of a solve from the parameter `theta` ([`AffineStart`]): `x` of the
+    /// equality-constrained optimum with `n m` products, its multipliers `u` from `q`, `b_eq`; `J`, `R` restored lazily as
     /// after [`Self::start_after_equalities`]. `Ok(false)` (nothing done) without the map or when
     /// `theta` does not fit or is not finite.
-    fn start_from_theta(&mut self, theta: &[f64], ctr: &mut Counter) -> Result<bool, Stop> {
+    fn start_from_theta(&mut self, theta: &[f64], q: &[f64], ctr: &mut Counter) -> Result<bool, Stop> {
         let (mi, me) = (self.mi, self.me);
         let Some(st) = self.affine.as_ref() else { return Ok(false) };
         if theta.len() != st.m || !theta.iter().all(|v| v.is_finite()) {
@@ -1329,18 +1323,21 @@ impl DenseActiveSet {
                 for ((xi, t), &t0) in self.x.iter_mut().zip(st.t.chunks_exact(4)).zip(&st.t0) {
                     *xi = ((t[0] * a + t[1] * b) + (t[2] * c + t[3] * d)) + t0;
                 }
-                for ((ui, t), &t0) in self.u.iter_mut().zip(st.u.chunks_exact(4)).zip(&st.u0) {
-                    *ui = ((t[0] * a + t[1] * b) + (t[2] * c + t[3] * d)) + t0;
-                }
             }
             _ => {
                 for ((xi, t), &t0) in self.x.iter_mut().zip(st.t.chunks_exact(st.m)).zip(&st.t0) {
                     *xi = dot(t, theta) + t0;
                 }
-                for ((ui, t), &t0) in self.u.iter_mut().zip(st.u.chunks_exact(st.m)).zip(&st.u0) {
-                    *ui = dot(t, theta) + t0;
-                }
             }
+        }
+        // The multipliers as in the plain start (m_eq rows): with large slack weights their map
+        // of theta has large entries that cancel, while q and b_eq are formed at their own scale.
+        let n = self.n;
+        let eq = self.eq_phase.as_ref().expect("equality phase");
+        let w = n + me;
+        let rhs_eq = &self.rhs[mi..mi + me];
+        for (e, row) in eq.u_map.chunks_exact(w).enumerate() {
+            self.u[e] = dot(&row[..n], q) + dot(&row[n..], rhs_eq);
         }
         for e in 0..me {
             self.act[e] = mi + e;
@@ -1420,7 +1417,7 @@ impl DenseActiveSet {
         self.cand_valid = false;
         if self.eq_phase.is_some() {
             let from_theta = match theta {
-                Some(theta) => self.start_from_theta(theta, ctr)?,
+                Some(theta) => self.start_from_theta(theta, q, ctr)?,
                 None => false,
             };
             if !from_theta {
@@ -1585,6 +1582,10 @@ impl QpBackend for DenseActiveSet {
     /// on `Infeasible` / `NumericalError` it is left unchanged.
     fn solve(&mut self, q: &[f64], b_ineq: &[f64], b_eq: &[f64], _warm: Option<&[f64]>, budget: QpBudget, z: &mut [f64]) -> QpReport {
         self.solve_with(None, q, b_ineq, b_eq, budget, z)
+    }
+
+    fn set_parametric_start(&mut self, on: bool) {
+        self.settings.parametric_start = on;
     }
 
     /// Use the parametrisation for a [`SlackScreen`] of the dense rows (when the equality phase

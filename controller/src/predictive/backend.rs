@@ -144,6 +144,10 @@ pub trait QpBackend: Send {
     /// constraint-only warm point of docs/method.md §5a); backends may use or ignore it. On `Optimal` the
     /// solution is written to `z` (length `n`). Must not allocate.
     fn solve(&mut self, q: &[f64], b_ineq: &[f64], b_eq: &[f64], warm: Option<&[f64]>, budget: QpBudget, z: &mut [f64]) -> QpReport;
+    /// Whether a parametrisation given afterwards may also form the start point of a solve
+    /// (the active set: [`ActiveSetSettings::parametric_start`](super::ActiveSetSettings::parametric_start);
+    /// off: only work bounds, the plain solve's answer bit for bit). Default: ignored.
+    fn set_parametric_start(&mut self, _on: bool) {}
     /// Take the parametrisation of the vectors (once, at start-up); returns whether this backend
     /// uses it. Default: not used.
     fn set_parametrisation(&mut self, _p: &ParametricVectors) -> bool {

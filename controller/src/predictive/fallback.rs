@@ -59,6 +59,10 @@ impl<P: QpBackend> QpBackend for ActiveSetWithFallback<P> {
         self.after_primary(rep, q, b_ineq, b_eq, warm, budget, z)
     }
 
+    fn set_parametric_start(&mut self, on: bool) {
+        self.primary.set_parametric_start(on);
+    }
+
     fn set_parametrisation(&mut self, p: &ParametricVectors) -> bool {
         self.primary.set_parametrisation(p)
     }

@@ -41,6 +41,7 @@ impl Variant {
         let qp = MpcQp::new(pred, w, limits, slack);
         let mut backend = build_backend(s.backend, &qp.structure, s.max_iter)
             .map_err(|e| ConfigError::new(format!("{}.backend", s.table), s.backend.as_str(), e.to_string()))?;
+        backend.set_parametric_start(s.parametric_start);
         backend.set_parametrisation(qp.parametric());
         let (n, mi, me) = (qp.n(), qp.structure.m_ineq(), qp.structure.m_eq());
         let theta = vec![0.0; qp.parametric().m()];
@@ -88,6 +89,12 @@ pub(crate) struct SolverSettings {
     /// Also try the per-row QP when the nominal solve fails numerically (not only when it is
     /// infeasible). MADRPC: false (docs/method.md §5a: numerical failure gives the warm point).
     pub fallback_on_numerical_error: bool,
+    /// Let the backend form its start point from `theta` ([`QpBackend::set_parametric_start`]).
+    /// MADRPC: true (its two-state map is well conditioned: the closed loops agree with the
+    /// plain start to 5e-12, `tests/tests/parametric_start.rs`); OF-MPC: false (the map of a
+    /// higher-order model's state has large entries that cancel; its results stay the plain
+    /// start's, bit for bit).
+    pub parametric_start: bool,
 }
 
 /// Solver outcomes the step paths do not show (counted over a run, reported in the audit):
