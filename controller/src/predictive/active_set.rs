@@ -51,9 +51,17 @@
 //! * **Screened start.** Given the vectors' parametrisation ([`ParametricVectors`]: for the MPC
 //!   QPs `q`, `b_eq` and the output rows are affine in `theta = (r, x_k, u0_{k-1})`,
 //!   docs/method.md §5), the start point and the dense rows' slacks there are affine in `theta`
-//!   too: `solve_parametric` bounds them with `m` products per row and a rigorous rounding
-//!   margin, re-anchors the scan there, and the first scan evaluates only the rows whose bound
-//!   is negative (none, when no output limit is near). Same iterates, bit for bit.
+//!   too: `solve_parametric` bounds them with a rigorous rounding margin — a block of
+//!   [`SCREEN_BLOCK`] consecutive rows at once, then row by row (`m` products each) where the
+//!   block's bound is negative — re-anchors the scan there, and the first scan evaluates only
+//!   the rows whose bound is negative (none, when no output limit is near). The screen alone
+//!   keeps the iterates bit for bit.
+//! * **Parametric start** ([`ActiveSetSettings::parametric_start`], on by default). The start
+//!   point itself is formed from `theta`: `x = T theta + t0` (`n m` products; `T` composed at
+//!   start-up in twice the working precision) instead of `X_q q + X_r b_eq` (`n (n + m_eq)`);
+//!   the equality multipliers still come from `q`, `b_eq`. The same point in real arithmetic;
+//!   in floating point the iterates move in the last bits (the MADRPC closed loops agree with
+//!   the plain start to 2e-12 of each quantity's size, `tests/tests/parametric_start.rs`).
 //! * The objective at the optimum is `1/2 (q'x + sum_A u_p n_p'x)` (from `Hx + q = N_A u`),
 //!   O(n |A|) instead of O(n^2).
 //!
