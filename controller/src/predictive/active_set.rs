@@ -51,9 +51,9 @@
 //! * **Screened start.** Given the vectors' parametrisation ([`ParametricVectors`]: for the MPC
 //!   QPs `q`, `b_eq` and the output rows are affine in `theta = (r, x_k, u0_{k-1})`,
 //!   docs/method.md §5), the start point and the dense rows' slacks there are affine in `theta`
-//!   too: `solve_parametric` bounds them with a rigorous rounding margin — a block of
-//!   [`SCREEN_BLOCK`] consecutive rows at once, then row by row (`m` products each) where the
-//!   block's bound is negative — re-anchors the scan there, and the first scan evaluates only
+//!   too: `solve_parametric` bounds them with a rigorous rounding margin — a block of eight
+//!   consecutive rows at once, then row by row (`m` products each) where the block's bound is
+//!   negative — re-anchors the scan there, and the first scan evaluates only
 //!   the rows whose bound is negative (none, when no output limit is near). The screen alone
 //!   keeps the iterates bit for bit.
 //! * **Parametric start** ([`ActiveSetSettings::parametric_start`], on by default). The start
@@ -1596,8 +1596,9 @@ impl QpBackend for DenseActiveSet {
         self.settings.parametric_start = on;
     }
 
-    /// Use the parametrisation for a [`SlackScreen`] of the dense rows (when the equality phase
-    /// is precomputed and the parametrisation describes at least one dense row).
+    /// Use the parametrisation (when the equality phase is precomputed) for a screen of the
+    /// dense rows' slacks (when it describes at least one dense row) and, with
+    /// [`ActiveSetSettings::parametric_start`], for the start point (see the module docs).
     fn set_parametrisation(&mut self, p: &ParametricVectors) -> bool {
         let start = self.affine_start(p);
         self.screen = start.as_ref().and_then(|st| self.build_screen(p, st));
@@ -1608,7 +1609,8 @@ impl QpBackend for DenseActiveSet {
     }
 
     /// As `solve`, the first violation scan pruned by the screen's bounds at `theta` (the same
-    /// iterates and result, bit for bit; see [`SlackScreen`]).
+    /// iterates, bit for bit), the start point formed from `theta` with
+    /// [`ActiveSetSettings::parametric_start`] (the same iterates to rounding; module docs).
     fn solve_parametric(
         &mut self,
         theta: &[f64],
