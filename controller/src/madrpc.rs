@@ -43,6 +43,7 @@ impl Madrpc {
             table: "controller.madrpc",
             nominal_slack: TerminalSlack::Shared,
             fallback_on_numerical_error: false,
+            parametric_start: true,
         };
         // docs/method.md §7 conventions: u0_{-1} = 0, u_{-1} = u_ss, and ur_{-1} = -u_ss.
         let core = MpcCore::new(pred, &w, setup.limits, solver, setup.u_ss, 0.0)?;
@@ -88,6 +89,16 @@ impl Madrpc {
     /// Free response of the last step (length p).
     pub fn last_free_response(&self) -> &[f64] {
         &self.core.y_free
+    }
+    /// Solve every QP from its vectors alone, without their parametrisation `theta` (the
+    /// active set then starts from `X_q q + X_r b_eq` and scans unscreened: the computation
+    /// before the parametric start, bit for bit). For the agreement tests of the two starts;
+    /// the default (`q`, `b_eq` affine in `theta`, docs/method.md §5) is faster and agrees to
+    /// rounding.
+    pub fn without_parametrisation(mut self) -> Self {
+        self.core.nominal.use_theta = false;
+        self.core.fallback.use_theta = false;
+        self
     }
     /// Name of the nominal QP's backend, as in [`BackendKind::as_str`](crate::config::BackendKind::as_str):
     /// `active_set` or `clarabel`.

@@ -51,9 +51,9 @@ impl QpStructure {
 /// exactly in real arithmetic on these stored values; the caller computes its vectors from the
 /// same `theta` in floating point (rounding errors of order `eps` times the sizes of the terms).
 /// Inequality rows not listed in `rows` are not described. A backend may use it to bound work
-/// per solve (the active set: a cheap rigorous lower bound on the slack of every listed row at
-/// its start point, so rows that cannot be violated are not evaluated); the answer must not
-/// depend on it.
+/// per solve (the active set: its start point from `theta` with `n m` products, and a cheap
+/// rigorous lower bound on the slack of every listed row there, so rows that cannot be violated
+/// are not evaluated); the answer may differ from the plain solve's by rounding only.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ParametricVectors {
     /// `Fq`, `n x m`.
@@ -144,13 +144,17 @@ pub trait QpBackend: Send {
     /// constraint-only warm point of docs/method.md §5a); backends may use or ignore it. On `Optimal` the
     /// solution is written to `z` (length `n`). Must not allocate.
     fn solve(&mut self, q: &[f64], b_ineq: &[f64], b_eq: &[f64], warm: Option<&[f64]>, budget: QpBudget, z: &mut [f64]) -> QpReport;
+    /// Whether a parametrisation given afterwards may also form the start point of a solve
+    /// (the active set: [`ActiveSetSettings::parametric_start`](super::ActiveSetSettings::parametric_start);
+    /// off: only work bounds, the plain solve's answer bit for bit). Default: ignored.
+    fn set_parametric_start(&mut self, _on: bool) {}
     /// Take the parametrisation of the vectors (once, at start-up); returns whether this backend
     /// uses it. Default: not used.
     fn set_parametrisation(&mut self, _p: &ParametricVectors) -> bool {
         false
     }
     /// [`QpBackend::solve`] with the parameter `theta` the vectors were computed from (see
-    /// [`ParametricVectors`]); the result is the same as `solve`'s. Must not allocate.
+    /// [`ParametricVectors`]); the result is `solve`'s to rounding. Must not allocate.
     #[allow(clippy::too_many_arguments)]
     fn solve_parametric(
         &mut self,
