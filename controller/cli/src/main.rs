@@ -194,9 +194,11 @@ struct IdentifyArgs {
     #[arg(long, default_value = "event")]
     wait: shared_types::WaitStrategy,
     /// Test signal: `step`, `doublet`, `prbs` or `staircase` (across the setpoint range; a
-    /// plant whose gain or dynamics change with the operating point).
-    #[arg(long, default_value = "step")]
-    signal: madrpc::identify::Signal,
+    /// plant whose gain or dynamics change with the operating point). Default: a step, and a
+    /// staircase after it when the closed-loop check shows the plant changes over the setpoint
+    /// range (a step's prediction off by more than 25 %, or a segment that does not settle).
+    #[arg(long)]
+    signal: Option<madrpc::identify::Signal>,
     /// Test amplitude (input units; default 10 % of the input range).
     #[arg(long, allow_hyphen_values = true)]
     du: Option<f64>,
@@ -415,7 +417,8 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
                 mode: a.mode,
                 ts_wall: a.ts_wall,
                 wait: a.wait,
-                signal: a.signal,
+                signal: a.signal.unwrap_or(madrpc::identify::Signal::Step),
+                staircase_if_needed: a.signal.is_none(),
                 du: a.du,
                 y_guard: a.y_guard.as_deref().map(parse_guard).transpose()?.unwrap_or((None, None)),
                 max_duration: a.max_duration,

@@ -41,6 +41,7 @@ fn dc_motor_identify_then_run_settles_as_predicted() {
     let _s = serial();
     let (dir, lp) = tmp("dc");
     let (_, j) = identify(&["--scenario", "dcmotor", "--loop", &lp], &dir);
+    assert!(!dir.join("step-test").exists(), "a plant the step test describes is identified once");
     let b0 = j["fit"]["modified"]["b0"].as_f64().unwrap();
     let tau = j["fit"]["modified"]["tau"].as_f64().unwrap();
     assert!((b0 / (2.5 / 0.9) - 1.0).abs() < 0.01 && (tau / 0.9 - 1.0).abs() < 0.01, "b0 {b0} tau {tau}");
@@ -333,7 +334,10 @@ fn dc_motor_identified_in_real_time() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// `--signal staircase` on the CSTR: the stages cover the loop file's setpoint range within the
+/// The CSTR identified without `--signal`: the step test's check run departs from its
+/// prediction (the gain changes threefold over the setpoint range), so identify keeps that
+/// result in `step-test/` and identifies again with a staircase (docs/method.md §10.1). The
+/// staircase's stages cover the loop file's setpoint range within the
 /// input limits, every settled stage is fitted, every full one is an operating point of the
 /// tuning, which is admissible at every one of them, and the
 /// check run over the full schedule keeps the limits exactly, settles every step with
@@ -342,7 +346,11 @@ fn dc_motor_identified_in_real_time() {
 fn cstr_staircase_over_the_protocol() {
     let _s = serial();
     let (dir, lp) = tmp("stair");
-    let (_, j) = identify(&["--scenario", "cstr", "--signal", "staircase", "--loop", &lp], &dir);
+    let (out, j) = identify(&["--scenario", "cstr", "--loop", &lp], &dir);
+    assert!(out.contains("the step test's result is kept in"), "{out}");
+    let step: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("step-test/identification.json")).unwrap()).unwrap();
+    assert_eq!(step["experiment"]["config"]["signal"], "step");
+    assert_eq!(j["experiment"]["config"]["signal"], "staircase");
     let stages = j["experiment"]["stages"].as_array().unwrap();
     assert!(stages.len() >= 4, "{} stages", stages.len());
     let ends: Vec<f64> = stages.iter().map(|s| s["y_end"].as_f64().unwrap()).collect();

@@ -29,6 +29,9 @@ pub struct IdentifyOptions {
     pub ts_wall: Option<Duration>,
     pub wait: WaitStrategy,
     pub signal: Signal,
+    /// No signal was asked for: after a step test whose closed-loop check departs from its
+    /// prediction ([`departs_from_prediction`]), identify again with a staircase.
+    pub staircase_if_needed: bool,
     /// Test amplitude (default: 10 % of the input range).
     pub du: Option<f64>,
     /// Output guard (default: the loop file's `y_min`, `y_max`).
@@ -394,9 +397,55 @@ pub fn run(opts: &IdentifyOptions) -> Result<IdentifySummary, DynError> {
     })
 }
 
+/// Largest relative departure of a measured settling time from its prediction that a
+/// single-point model is trusted with (the issue's ±25 %, docs/method.md §10.4).
+pub const PREDICTION_TOLERANCE: f64 = 0.25;
+
+/// Why a step test's tuning does not describe the plant over its setpoint range: the check
+/// run's settling time of some segment departs from the prediction by more than
+/// [`PREDICTION_TOLERANCE`], or a segment does not end settled. `None` without a check run.
+pub fn departs_from_prediction(s: &IdentifySummary) -> Option<String> {
+    let m = servo(s.measured.as_ref()?);
+    if let Some(u) = s.unsettled_segments.as_ref().filter(|u| !u.is_empty()) {
+        return Some(format!("the setpoint segments starting at {u:?} do not end settled"));
+    }
+    for ((t0, p, _), (_, mm, _)) in s.predicted_servo.iter().zip(&m) {
+        match (p, mm) {
+            (Some(p), Some(mm)) if (mm - p).abs() > PREDICTION_TOLERANCE * p => {
+                return Some(format!("the segment at t = {t0} settles in {mm:.4} against a predicted {p:.4}"));
+            }
+            (Some(_), None) => return Some(format!("the segment at t = {t0} does not settle")),
+            _ => {}
+        }
+    }
+    None
+}
+
 /// The terminal side: run and print the result.
 pub fn main(opts: IdentifyOptions) -> Result<(), DynError> {
-    let s = run(&opts)?;
+    let mut s = run(&opts)?;
+    let span = opts.staircase_if_needed && opts.signal == Signal::Step && opts.from_csv.is_none();
+    if let Some(why) = departs_from_prediction(&s).filter(|_| span) {
+        if opts.external_plant {
+            println!(
+                "warning: the closed-loop check departs from the step test's prediction ({why}): the plant changes over its setpoint range; identify again with --signal staircase"
+            );
+        } else {
+            eprintln!(
+                "identify: the closed-loop check departs from the step test's prediction ({why}): the plant changes over its setpoint range; identifying again with a staircase across it"
+            );
+            let first = s.out.join("step-test");
+            let _ = std::fs::remove_dir_all(&first);
+            std::fs::create_dir_all(&first)?;
+            for f in ["tuned.toml", "identification.json", "identification.png", "experiment", "verify"] {
+                if s.out.join(f).exists() {
+                    std::fs::rename(s.out.join(f), first.join(f))?;
+                }
+            }
+            println!("identify: the step test's result is kept in {} ({why})", first.display());
+            s = run(&IdentifyOptions { signal: Signal::Staircase, staircase_if_needed: false, ..opts.clone() })?;
+        }
+    }
     let c = &s.tuning.madrpc;
     println!(
         "identified: {} plant, b0 = {:.6}, tau = {:.6} (fit), model {} (dead time {}), noise std {:.3e}",
