@@ -2,33 +2,20 @@
 //! and JSON records they promise. Nothing here looks at a timing value (speed is measured by the
 //! benchmarks, never asserted in a test).
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+mod common;
 
-fn tmpdir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("madrpc-bench-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn json(path: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+fn tmpdir(tag: &str) -> std::path::PathBuf {
+    common::tmpdir("bench", tag)
 }
 
 #[test]
 fn bench_step_writes_summary_histograms_plot_and_json_records() {
     let dir = tmpdir("step");
-    let o = Command::new(env!("CARGO_BIN_EXE_madrpc"))
-        .args(["bench", "step", "--steps", "300", "--clarabel-steps", "30", "--scenario", "gf", "--scenario", "dcmotor-steps", "--out"])
-        .arg(dir.join("out"))
-        .arg("--json")
-        .arg(dir.join("step.json"))
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let records = json(&dir.join("step.json"));
-    let records = records.as_array().unwrap();
+    let records = common::bench_records(
+        &["step", "--steps", "300", "--clarabel-steps", "30", "--scenario", "gf", "--scenario", "dcmotor-steps"],
+        &dir,
+        "step.json",
+    );
     for scenario in ["gf", "dcmotor-steps"] {
         for backend in ["clarabel", "active_set", "unconstrained"] {
             let r = records.iter().find(|r| r["scenario"] == scenario && r["backend"] == backend);
@@ -58,30 +45,11 @@ fn bench_loop_runs_both_wake_up_strategies_over_iceoryx2_and_reports_them() {
     // Two busy processes: serialised with the other real-process tests.
     let lock = shared_types::testing::process_test_lock();
     let dir = tmpdir("loop");
-    let o = Command::new(env!("CARGO_BIN_EXE_madrpc"))
-        .args([
-            "bench",
-            "loop",
-            "--steps",
-            "300",
-            "--ts-wall",
-            "2ms",
-            "--wait",
-            "spin,event",
-            "--placement",
-            "separate",
-            "--fifo",
-            "0",
-            "--out",
-        ])
-        .arg(dir.join("out"))
-        .arg("--json")
-        .arg(dir.join("loop.json"))
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let records = json(&dir.join("loop.json"));
-    let records = records.as_array().unwrap();
+    let records = common::bench_records(
+        &["loop", "--steps", "300", "--ts-wall", "2ms", "--wait", "spin,event", "--placement", "separate", "--fifo", "0"],
+        &dir,
+        "loop.json",
+    );
     assert_eq!(records.len(), 2);
     for (r, wait) in records.iter().zip(["spin", "event"]) {
         assert_eq!(r["wait"], wait);
@@ -120,16 +88,11 @@ fn bench_loop_runs_both_wake_up_strategies_over_iceoryx2_and_reports_them() {
 fn bench_loop_records_the_placement_and_runs_hybrid_on_both() {
     let lock = shared_types::testing::process_test_lock();
     let dir = tmpdir("placement");
-    let o = Command::new(env!("CARGO_BIN_EXE_madrpc"))
-        .args(["bench", "loop", "--steps", "200", "--ts-wall", "2ms", "--wait", "hybrid", "--placement", "separate,same", "--out"])
-        .arg(dir.join("out"))
-        .arg("--json")
-        .arg(dir.join("loop.json"))
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let records = json(&dir.join("loop.json"));
-    let records = records.as_array().unwrap();
+    let records = common::bench_records(
+        &["loop", "--steps", "200", "--ts-wall", "2ms", "--wait", "hybrid", "--placement", "separate,same"],
+        &dir,
+        "loop.json",
+    );
     assert_eq!(records.len(), 2);
     for (r, (placement, cpus)) in records.iter().zip([("separate", [1, 0]), ("same", [1, 1])]) {
         assert_eq!(r["wait"], "hybrid");

@@ -92,30 +92,11 @@ fn a_lockstep_run_without_wait_uses_the_event_wait() {
 fn bench_loop_skips_spin_on_one_core_with_its_reason_and_runs_the_rest() {
     let _s = serial();
     let dir = common::tmpdir("wait", "bench");
-    let o = Command::new(madrpc_exe())
-        .args([
-            "bench",
-            "loop",
-            "--steps",
-            "100",
-            "--ts-wall",
-            "2ms",
-            "--wait",
-            "spin,hybrid",
-            "--placement",
-            "same",
-            "--floor-share",
-            "0.1",
-            "--out",
-        ])
-        .arg(dir.join("out"))
-        .arg("--json")
-        .arg(dir.join("loop.json"))
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let records = json(&dir.join("loop.json"));
-    let records = records.as_array().unwrap();
+    let records = common::bench_records(
+        &["loop", "--steps", "100", "--ts-wall", "2ms", "--wait", "spin,hybrid", "--placement", "same", "--floor-share", "0.1"],
+        &dir,
+        "loop.json",
+    );
     assert_eq!(records.len(), 2, "{records:?}");
     let spin = records.iter().find(|r| r["wait"] == "spin").expect("a record for the skipped configuration");
     assert_eq!(spin["placement"], "same");

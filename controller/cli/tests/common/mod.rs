@@ -35,6 +35,21 @@ pub fn json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
 }
 
+/// `madrpc bench ARGS --out DIR/out --json DIR/NAME`, which must succeed; its JSON records.
+pub fn bench_records(args: &[&str], dir: &Path, name: &str) -> Vec<serde_json::Value> {
+    let o = std::process::Command::new(madrpc_exe())
+        .arg("bench")
+        .args(args)
+        .arg("--out")
+        .arg(dir.join("out"))
+        .arg("--json")
+        .arg(dir.join(name))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    json(&dir.join(name)).as_array().expect("the records are an array").clone()
+}
+
 /// `madrpc run ARGS --out OUT` as a child with piped stdout/stderr (the real-process tests read
 /// its report and its messages).
 pub fn spawn_run(args: &[&str], out: &Path) -> std::process::Child {
