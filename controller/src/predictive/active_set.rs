@@ -1298,6 +1298,19 @@ impl DenseActiveSet {
         for (xi, row) in self.x.iter_mut().zip(eq.x_map.chunks_exact(w)) {
             *xi = dot(&row[..n], q) + dot(&row[n..], rhs_eq);
         }
+        self.finish_equality_start(q, ctr)
+    }
+
+    /// The rest of both starts once `x` is set: the equality multipliers `u` from `q`, `b_eq`
+    /// (with large slack weights their map of theta has large entries that cancel, while q and
+    /// b_eq are formed at their own scale), the equalities active, `J`, `R` to be restored
+    /// lazily, and one iteration per equality as in the sequential phase (`x` is already this
+    /// solve's dual-feasible iterate if the budget stops here).
+    fn finish_equality_start(&mut self, q: &[f64], ctr: &mut Counter) -> Result<(), Stop> {
+        let (n, mi, me) = (self.n, self.mi, self.me);
+        let eq = self.eq_phase.as_ref().expect("equality phase");
+        let w = n + me;
+        let rhs_eq = &self.rhs[mi..mi + me];
         for (e, row) in eq.u_map.chunks_exact(w).enumerate() {
             self.u[e] = dot(&row[..n], q) + dot(&row[n..], rhs_eq);
             self.act[e] = mi + e;
@@ -1307,8 +1320,6 @@ impl DenseActiveSet {
         if !self.x_finite() || self.u[..me].iter().any(|v| !v.is_finite()) {
             return Err(Stop::Numerical);
         }
-        // One iteration per equality, as in the sequential phase; `x` is already this solve's
-        // (dual-feasible) iterate if the budget stops here.
         for _ in 0..me {
             ctr.tick()?;
         }
@@ -1320,7 +1331,6 @@ impl DenseActiveSet {
     /// after [`Self::start_after_equalities`]. `Ok(false)` (nothing done) without the map or when
     /// `theta` does not fit or is not finite.
     fn start_from_theta(&mut self, theta: &[f64], q: &[f64], ctr: &mut Counter) -> Result<bool, Stop> {
-        let (mi, me) = (self.mi, self.me);
         let Some(st) = self.affine.as_ref() else { return Ok(false) };
         if theta.len() != st.m || !theta.iter().all(|v| v.is_finite()) {
             return Ok(false);
@@ -1338,27 +1348,8 @@ impl DenseActiveSet {
                 }
             }
         }
-        // The multipliers as in the plain start (m_eq rows): with large slack weights their map
-        // of theta has large entries that cancel, while q and b_eq are formed at their own scale.
-        let n = self.n;
-        let eq = self.eq_phase.as_ref().expect("equality phase");
-        let w = n + me;
-        let rhs_eq = &self.rhs[mi..mi + me];
-        for (e, row) in eq.u_map.chunks_exact(w).enumerate() {
-            self.u[e] = dot(&row[..n], q) + dot(&row[n..], rhs_eq);
-        }
-        for e in 0..me {
-            self.act[e] = mi + e;
-        }
-        self.iq = me;
-        self.factor_valid = false;
-        if !self.x_finite() || self.u[..me].iter().any(|v| !v.is_finite()) {
-            return Err(Stop::Numerical);
-        }
-        // One iteration per equality, as in the sequential phase.
-        for _ in 0..me {
-            ctr.tick()?;
-        }
+        // The multipliers as in the plain start.
+        self.finish_equality_start(q, ctr)?;
         Ok(true)
     }
 
