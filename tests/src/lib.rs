@@ -1,1 +1,7 @@
-//! Integration tests live in tests/tests/.
+//! Integration tests live in tests/tests/. This library holds their test-only harness (not in the
+//! product): network namespaces joined by a veth pair ([`netns`]) and a fault-injecting UDP
+//! forwarder between them ([`fault_forwarder`]), for the network-fault tests of the Zenoh
+//! transport.
+
+pub mod fault_forwarder;
+pub mod netns;
