@@ -44,6 +44,8 @@ pub mod transport;
 pub mod wake;
 #[cfg(feature = "ipc")]
 pub mod wire;
+#[cfg(feature = "zenoh-tls")]
+pub mod zenoh_secure;
 
 #[cfg(feature = "ipc")]
 pub use error::{ProtocolError, WireStruct};
