@@ -103,7 +103,11 @@ fn only_the_named_controller_can_publish_actuations() {
     let port = free_port();
     let endpoint = vec![format!("tls/localhost:{port}")];
 
-    let plant = open(zenoh_secure_config(base(&endpoint, &[]), &tls(&dir.0, "plant"), &acl).expect("plant config"));
+    // the plant's configuration goes through a file, as `--zenoh-config FILE` takes it
+    let plant_config = zenoh_secure_config(base(&endpoint, &[]), &tls(&dir.0, "plant"), &acl).expect("plant config");
+    let file = dir.0.join("plant-zenoh.json5");
+    std::fs::write(&file, plant_config.to_string()).unwrap();
+    let plant = open(zenoh::Config::from_file(&file).expect("the written configuration loads"));
     let sub = plant.declare_subscriber(&key).wait().expect("subscriber");
 
     // the named controller gets through
