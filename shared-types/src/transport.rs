@@ -1,5 +1,9 @@
-//! The iceoryx2 transport of a MADRPC loop: node set-up with stale-resource cleanup, the services
-//! with their QoS, typed senders and receivers, and the three wake-up strategies.
+//! The transport of a MADRPC loop: node set-up with stale-resource cleanup, the services
+//! with their QoS, typed senders and receivers, and the three wake-up strategies. Two
+//! implementations behind the same [`Sender`] and [`Receiver`]: iceoryx2 (local, zero-copy) and,
+//! with the `zenoh` feature, Zenoh ([`zenoh`], docs/protocol.md §12). Each port holds an enum of
+//! the two; the wait logic above it is shared (one predictable branch per call on the iceoryx2
+//! path, no dynamic dispatch).
 //!
 //! Everything that allocates happens in the `open` functions. The per-sample calls
 //! ([`Sender::send`], [`Receiver::try_receive`], [`Receiver::receive_until`],
@@ -26,8 +30,106 @@ use crate::wire::{Actuation, ControllerHello, Measurement, PlantHello};
 pub type Ipc = ipc::Service;
 
 /// A type that can travel on a MADRPC service.
-pub trait Wire: Debug + Copy + ZeroCopySend + 'static {}
-impl<T: Debug + Copy + ZeroCopySend + 'static> Wire for T {}
+pub trait Wire: Debug + Copy + ZeroCopySend + PlainBytes + 'static {}
+impl<T: Debug + Copy + ZeroCopySend + PlainBytes + 'static> Wire for T {}
+
+/// A value that is its bytes: sent over a byte transport (Zenoh) as they are, read back by
+/// copying them into an aligned value.
+///
+/// # Safety
+/// `#[repr(C)]`, no implicit padding (every byte initialised), and every bit pattern a valid
+/// value: the wire structs of [`crate::wire`], whose layouts are checked at compile time there.
+pub unsafe trait PlainBytes: Copy {}
+// SAFETY: integers, floats and byte arrays only, no padding (crate::wire's layout checks).
+unsafe impl PlainBytes for crate::wire::Measurement {}
+// SAFETY: as above.
+unsafe impl PlainBytes for crate::wire::Actuation {}
+// SAFETY: as above.
+unsafe impl PlainBytes for crate::wire::PlantHello {}
+// SAFETY: as above.
+unsafe impl PlainBytes for crate::wire::ControllerHello {}
+// SAFETY: as above.
+unsafe impl PlainBytes for crate::wire::CommandRequest {}
+// SAFETY: as above.
+unsafe impl PlainBytes for crate::wire::CommandReply {}
+
+/// The bytes of `value` (docs/protocol.md: little-endian layout; this crate refuses to build for
+/// a big-endian target with the `zenoh` feature).
+#[inline]
+pub fn bytes_of<T: PlainBytes>(value: &T) -> &[u8] {
+    // SAFETY: `T: PlainBytes` has no padding, so all `size_of::<T>()` bytes are initialised.
+    unsafe { core::slice::from_raw_parts((value as *const T).cast::<u8>(), core::mem::size_of::<T>()) }
+}
+
+/// The value whose bytes are `bytes`, or `None` when their length is not `size_of::<T>()`. The
+/// bytes are copied into an aligned value (a received buffer has no alignment guarantee).
+#[inline]
+pub fn value_of<T: PlainBytes>(bytes: &[u8]) -> Option<T> {
+    if bytes.len() != core::mem::size_of::<T>() {
+        return None;
+    }
+    // SAFETY: the length is checked, `read_unaligned` needs no alignment, and every bit pattern
+    // is a valid `T` (`PlainBytes`).
+    Some(unsafe { core::ptr::read_unaligned(bytes.as_ptr().cast::<T>()) })
+}
+
+#[cfg(feature = "zenoh")]
+pub mod zenoh;
+
+#[cfg(all(feature = "zenoh", target_endian = "big"))]
+compile_error!("the Zenoh transport sends the wire structs' native bytes, which docs/protocol.md defines as little-endian");
+
+/// Which transport a process's ports use (`--transport`).
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum TransportKind {
+    /// iceoryx2 shared memory: the processes share this machine.
+    #[default]
+    Iceoryx2,
+    /// Zenoh over the network (needs the `zenoh` feature; docs/protocol.md §12).
+    Zenoh(ZenohEndpoints),
+}
+
+impl TransportKind {
+    /// The transport of the command-line options `--transport NAME` (`iceoryx2` or `zenoh`),
+    /// `--listen`, `--connect` and `--zenoh-config` (Zenoh only: refused with iceoryx2).
+    pub fn from_flags(
+        name: &str,
+        listen: Vec<String>,
+        connect: Vec<String>,
+        config_file: Option<std::path::PathBuf>,
+    ) -> Result<TransportKind, String> {
+        match name {
+            "iceoryx2" => {
+                let zenoh_only = [(!listen.is_empty(), "--listen"), (!connect.is_empty(), "--connect"), (config_file.is_some(), "--zenoh-config")];
+                match zenoh_only.iter().find(|(given, _)| *given) {
+                    Some((_, flag)) => Err(format!("{flag} needs --transport zenoh (iceoryx2 has no endpoints: it stays on this machine)")),
+                    None => Ok(TransportKind::Iceoryx2),
+                }
+            }
+            "zenoh" => Ok(TransportKind::Zenoh(ZenohEndpoints { listen, connect, config_file })),
+            other => Err(format!("--transport {other:?}: expected `iceoryx2` or `zenoh`")),
+        }
+    }
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            TransportKind::Iceoryx2 => "iceoryx2",
+            TransportKind::Zenoh(_) => "zenoh",
+        }
+    }
+}
+
+/// Where a Zenoh session listens and connects (`--listen`, `--connect`, `--zenoh-config`).
+/// Explicit endpoints only: multicast scouting is always off.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct ZenohEndpoints {
+    /// `tcp/ADDR:PORT` or `udp/ADDR:PORT` endpoints to listen on.
+    pub listen: Vec<String>,
+    /// Endpoints of peers to connect to.
+    pub connect: Vec<String>,
+    /// A Zenoh configuration file (JSON5); `listen`/`connect`, when given, replace its endpoints.
+    pub config_file: Option<std::path::PathBuf>,
+}
 
 /// How a receiver waits for the next sample.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
@@ -166,6 +268,8 @@ pub const HANDSHAKE_POLL: Duration = Duration::from_millis(1);
 /// A transport failure, with the service it happened on.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct TransportError {
+    /// The transport (`iceoryx2`, `zenoh`).
+    pub via: &'static str,
     /// What was being done (`create node`, `open service`, `send`, …).
     pub op: &'static str,
     /// The service name (or node name) concerned.
@@ -178,7 +282,7 @@ pub struct TransportError {
 
 impl fmt::Display for TransportError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "iceoryx2: cannot {} `{}`: {}", self.op, self.on, self.detail)?;
+        write!(f, "{}: cannot {} `{}`: {}", self.via, self.op, self.on, self.detail)?;
         if !self.hint.is_empty() {
             write!(f, " ({})", self.hint)?;
         }
@@ -189,7 +293,7 @@ impl fmt::Display for TransportError {
 impl std::error::Error for TransportError {}
 
 fn terr(op: &'static str, on: &str, detail: impl Debug, hint: &'static str) -> TransportError {
-    TransportError { op, on: on.to_owned(), detail: format!("{detail:?}"), hint }
+    TransportError { via: "iceoryx2", op, on: on.to_owned(), detail: format!("{detail:?}"), hint }
 }
 
 /// A node of this process, created after cleaning up the resources of dead nodes.
@@ -362,13 +466,24 @@ pub fn open_event(node: &Node<Ipc>, name: &str, qos: &EventQos) -> Result<event_
     }
 }
 
-/// Publisher of `T` plus a notifier on the direction's event service.
+/// Publisher of `T` plus (iceoryx2) a notifier on the direction's event service.
 pub struct Sender<T: Wire> {
+    port: TxPort<T>,
+    name: String,
+}
+
+/// The transport's end of a [`Sender`].
+enum TxPort<T: Wire> {
+    Iceoryx2(IoxTx<T>),
+    #[cfg(feature = "zenoh")]
+    Zenoh(zenoh::ZenohTx<T>),
+}
+
+struct IoxTx<T: Wire> {
     publisher: Publisher<Ipc, T, ()>,
     notifier: Notifier<Ipc>,
     _service: ps_factory::PortFactory<Ipc, T, ()>,
     _event: event_factory::PortFactory<Ipc>,
-    name: String,
 }
 
 impl<T: Wire> Sender<T> {
@@ -386,69 +501,104 @@ impl<T: Wire> Sender<T> {
         })?;
         let event = open_event(node, event_name, &EVENT_QOS)?;
         let notifier = event.notifier_builder().create().map_err(|e| terr("create notifier on", event_name, e, ""))?;
-        Ok(Sender { publisher, notifier, _service: service, _event: event, name: name.to_owned() })
+        Ok(Sender { port: TxPort::Iceoryx2(IoxTx { publisher, notifier, _service: service, _event: event }), name: name.to_owned() })
     }
 
-    /// Loan a sample, write `value`, send it, then notify the peer's listeners (none if the
-    /// peer spins: the notification is then nearly free). Returns the number of subscribers
-    /// the sample was delivered to.
+    /// iceoryx2: loan a sample, write `value`, send it, then notify the peer's listeners (none if
+    /// the peer spins: the notification is then nearly free). Returns the number of subscribers
+    /// the sample was delivered to. Zenoh: put the value's bytes with the sender's identity
+    /// (docs/protocol.md §12); returns 1 (Zenoh does not count deliveries).
     #[inline]
     pub fn send(&self, value: &T) -> Result<usize, TransportError> {
-        let sample = match self.publisher.loan_uninit() {
-            Ok(s) => s,
-            Err(e) => return Err(terr("loan a sample on", &self.name, e, "")),
-        };
-        let sample = sample.write_payload(*value);
-        let delivered = match sample.send() {
-            Ok(n) => n,
-            Err(e) => return Err(terr("send on", &self.name, e, "")),
-        };
-        if let Err(e) = self.notifier.notify() {
-            return Err(terr("notify after sending on", &self.name, e, ""));
+        match &self.port {
+            TxPort::Iceoryx2(p) => p.send(value, &self.name),
+            #[cfg(feature = "zenoh")]
+            TxPort::Zenoh(z) => z.send(value, &self.name),
         }
-        Ok(delivered)
     }
 
     pub fn service_name(&self) -> &str {
         &self.name
     }
 
-    /// Connect to subscribers that appeared since the last send and deliver the history to them
-    /// (iceoryx2 delivers history only from the publisher side). Call it periodically while
-    /// waiting for a peer that should receive a hello.
+    /// iceoryx2: connect to subscribers that appeared since the last send and deliver the history
+    /// to them (iceoryx2 delivers history only from the publisher side). Zenoh (no history):
+    /// publish the last value again, at most every [`zenoh::REPEAT_EVERY`]. Call it periodically
+    /// while waiting for a peer that should receive a hello.
     pub fn update_connections(&self) -> Result<(), TransportError> {
-        use iceoryx2::port::update_connections::UpdateConnections;
-        self.publisher.update_connections().map_err(|e| terr("update connections of", &self.name, e, ""))
+        match &self.port {
+            TxPort::Iceoryx2(p) => {
+                use iceoryx2::port::update_connections::UpdateConnections;
+                p.publisher.update_connections().map_err(|e| terr("update connections of", &self.name, e, ""))
+            }
+            #[cfg(feature = "zenoh")]
+            TxPort::Zenoh(z) => z.repeat(&self.name),
+        }
     }
 
     /// The process ids of the nodes subscribed to this service (the peer, and any monitor or
     /// intruder of the same user). Allocates: for reports and hand-shakes, not per sample.
+    /// Zenoh: empty (a remote subscriber has no pid here; docs/protocol.md §12).
     pub fn subscriber_pids(&self) -> Vec<i32> {
         let mut pids = Vec::new();
-        self._service.dynamic_config().list_subscribers(|d| {
-            pids.push(d.node_id.pid::<Ipc>().map_or(-1, |p| p.value()));
-            CallbackProgression::Continue
-        });
+        match &self.port {
+            TxPort::Iceoryx2(p) => p._service.dynamic_config().list_subscribers(|d| {
+                pids.push(d.node_id.pid::<Ipc>().map_or(-1, |p| p.value()));
+                CallbackProgression::Continue
+            }),
+            #[cfg(feature = "zenoh")]
+            TxPort::Zenoh(_) => {}
+        }
         pids
+    }
+}
+
+impl<T: Wire> IoxTx<T> {
+    #[inline]
+    fn send(&self, value: &T, name: &str) -> Result<usize, TransportError> {
+        let sample = match self.publisher.loan_uninit() {
+            Ok(s) => s,
+            Err(e) => return Err(terr("loan a sample on", name, e, "")),
+        };
+        let sample = sample.write_payload(*value);
+        let delivered = match sample.send() {
+            Ok(n) => n,
+            Err(e) => return Err(terr("send on", name, e, "")),
+        };
+        if let Err(e) = self.notifier.notify() {
+            return Err(terr("notify after sending on", name, e, ""));
+        }
+        Ok(delivered)
     }
 }
 
 /// Subscriber of `T`, with a listener on the direction's event service when the strategy is
 /// [`WaitStrategy::Event`] or [`WaitStrategy::Hybrid`] (its fallback).
 pub struct Receiver<T: Wire> {
-    subscriber: Subscriber<Ipc, T, ()>,
-    listener: Option<Listener<Ipc>>,
-    /// The listener's socket, for `ppoll` (iceoryx2's `timed_wait` uses `SO_RCVTIMEO`, whose
-    /// timeout is rounded up to the kernel tick: several ms late on a 250 Hz kernel).
-    listener_fd: i32,
+    port: RxPort<T>,
     strategy: WaitStrategy,
     /// Notifications consumed so far (a flood is reported by the caller).
     notifications: core::cell::Cell<u64>,
     /// The hybrid wait's adaptive margin and counters.
     hybrid: core::cell::Cell<HybridStats>,
+    name: String,
+}
+
+/// The transport's end of a [`Receiver`].
+enum RxPort<T: Wire> {
+    Iceoryx2(IoxRx<T>),
+    #[cfg(feature = "zenoh")]
+    Zenoh(zenoh::ZenohRx<T>),
+}
+
+struct IoxRx<T: Wire> {
+    subscriber: Subscriber<Ipc, T, ()>,
+    listener: Option<Listener<Ipc>>,
+    /// The listener's socket, for `ppoll` (iceoryx2's `timed_wait` uses `SO_RCVTIMEO`, whose
+    /// timeout is rounded up to the kernel tick: several ms late on a 250 Hz kernel).
+    listener_fd: i32,
     _service: ps_factory::PortFactory<Ipc, T, ()>,
     _event: Option<event_factory::PortFactory<Ipc>>,
-    name: String,
 }
 
 /// Outcome of a wait.
@@ -510,17 +660,28 @@ impl<T: Wire> Receiver<T> {
                 (Some(listener), Some(event), fd)
             }
         };
-        Ok(Receiver {
-            subscriber,
-            listener,
-            listener_fd,
+        Ok(Receiver::with_port(RxPort::Iceoryx2(IoxRx { subscriber, listener, listener_fd, _service: service, _event: event }), strategy, name))
+    }
+
+    fn with_port(port: RxPort<T>, strategy: WaitStrategy, name: &str) -> Self {
+        Receiver {
+            port,
             strategy,
             notifications: core::cell::Cell::new(0),
             hybrid: core::cell::Cell::new(HybridStats::default()),
-            _service: service,
-            _event: event,
             name: name.to_owned(),
-        })
+        }
+    }
+
+    /// Received payloads that were not a `T` (Zenoh: wrong size, or no sender identity;
+    /// docs/protocol.md §12), dropped before the caller saw them; always 0 over iceoryx2, whose
+    /// samples are typed. A caller counts them with the samples it classified.
+    pub fn malformed(&self) -> u64 {
+        match &self.port {
+            RxPort::Iceoryx2(_) => 0,
+            #[cfg(feature = "zenoh")]
+            RxPort::Zenoh(z) => z.malformed(),
+        }
     }
 
     pub fn strategy(&self) -> WaitStrategy {
@@ -553,12 +714,17 @@ impl<T: Wire> Receiver<T> {
 
     /// The process ids of the nodes that have a publisher on this service (at most one: the
     /// peer). Allocates: for reports and hand-shakes, not per sample.
+    /// Zenoh: empty (a remote publisher has no pid here).
     pub fn publisher_pids(&self) -> Vec<i32> {
         let mut pids = Vec::new();
-        self._service.dynamic_config().list_publishers(|d| {
-            pids.push(d.node_id.pid::<Ipc>().map_or(-1, |p| p.value()));
-            CallbackProgression::Continue
-        });
+        match &self.port {
+            RxPort::Iceoryx2(p) => p._service.dynamic_config().list_publishers(|d| {
+                pids.push(d.node_id.pid::<Ipc>().map_or(-1, |p| p.value()));
+                CallbackProgression::Continue
+            }),
+            #[cfg(feature = "zenoh")]
+            RxPort::Zenoh(_) => {}
+        }
         pids
     }
 
@@ -572,7 +738,12 @@ impl<T: Wire> Receiver<T> {
     /// Take the oldest buffered sample with the node that published it.
     #[inline]
     pub fn try_receive_from(&self) -> Result<Option<(T, Origin)>, TransportError> {
-        match self.subscriber.receive() {
+        let p = match &self.port {
+            RxPort::Iceoryx2(p) => p,
+            #[cfg(feature = "zenoh")]
+            RxPort::Zenoh(z) => return z.try_receive(&self.name),
+        };
+        match p.subscriber.receive() {
             Ok(Some(sample)) => {
                 let id = sample.header().node_id();
                 let pid = id.pid::<Ipc>().map_or(-1, |p| p.value());
@@ -599,7 +770,12 @@ impl<T: Wire> Receiver<T> {
     /// of them) in shared memory, however many notifications arrived.
     #[inline]
     fn drain_notifications(&self) -> Result<(), TransportError> {
-        if let Some(l) = &self.listener {
+        let p = match &self.port {
+            RxPort::Iceoryx2(p) => p,
+            #[cfg(feature = "zenoh")]
+            RxPort::Zenoh(_) => return Ok(()),
+        };
+        if let Some(l) = &p.listener {
             match l.try_wait(|_| {}) {
                 Ok(n) => self.notifications.set(self.notifications.get().wrapping_add(n)),
                 Err(e) => return Err(terr("consume notifications of", &self.name, e, "")),
@@ -612,7 +788,12 @@ impl<T: Wire> Receiver<T> {
     /// something may have arrived or `deadline_ns` passed.
     #[inline]
     fn wait_once(&self, deadline_ns: u64) -> Result<(), TransportError> {
-        if self.listener.is_none() {
+        let p = match &self.port {
+            RxPort::Iceoryx2(p) => p,
+            #[cfg(feature = "zenoh")]
+            RxPort::Zenoh(z) => return z.wait_once(deadline_ns, self.strategy, &self.name),
+        };
+        if p.listener.is_none() {
             core::hint::spin_loop();
             return Ok(());
         }
@@ -622,7 +803,7 @@ impl<T: Wire> Receiver<T> {
         }
         let rem = deadline_ns - now;
         let ts = libc::timespec { tv_sec: (rem / 1_000_000_000) as libc::time_t, tv_nsec: (rem % 1_000_000_000) as libc::c_long };
-        let mut pfd = libc::pollfd { fd: self.listener_fd, events: libc::POLLIN, revents: 0 };
+        let mut pfd = libc::pollfd { fd: p.listener_fd, events: libc::POLLIN, revents: 0 };
         // SAFETY: one valid pollfd, valid timespec, no signal mask change.
         let rc = unsafe { libc::ppoll(&mut pfd, 1, &ts, core::ptr::null()) };
         if rc < 0 {
@@ -814,6 +995,54 @@ pub fn controller_node_name(loop_name: &LoopName) -> String {
     format!("madrpc-controller-{loop_name}")
 }
 
+/// What a process's ports live on: an iceoryx2 node, or a Zenoh session. Dropped after the ports.
+pub enum Link {
+    Iceoryx2(NodeHandle),
+    #[cfg(feature = "zenoh")]
+    Zenoh(zenoh::ZenohLink),
+}
+
+impl Link {
+    /// An iceoryx2 node named `node_name` (cleaning up dead nodes first), or a Zenoh session.
+    pub fn open(transport: &TransportKind, node_name: &str) -> Result<Link, TransportError> {
+        match transport {
+            TransportKind::Iceoryx2 => Ok(Link::Iceoryx2(open_node(node_name)?)),
+            #[cfg(feature = "zenoh")]
+            TransportKind::Zenoh(endpoints) => Ok(Link::Zenoh(zenoh::ZenohLink::open(endpoints)?)),
+            #[cfg(not(feature = "zenoh"))]
+            TransportKind::Zenoh(_) => Err(TransportError {
+                via: "zenoh",
+                op: "open a session for",
+                on: node_name.to_owned(),
+                detail: "this build has no Zenoh transport".into(),
+                hint: "rebuild with `--features zenoh`",
+            }),
+        }
+    }
+
+    /// The iceoryx2 node, if the link is one.
+    pub fn iceoryx2(&self) -> Option<&NodeHandle> {
+        match self {
+            Link::Iceoryx2(n) => Some(n),
+            #[cfg(feature = "zenoh")]
+            Link::Zenoh(_) => None,
+        }
+    }
+
+    /// Dead iceoryx2 nodes cleaned up at start-up (0 over Zenoh).
+    pub fn dead_nodes_cleaned(&self) -> u64 {
+        self.iceoryx2().map_or(0, |n| n.cleanup.cleanups)
+    }
+
+    pub fn transport(&self) -> &'static str {
+        match self {
+            Link::Iceoryx2(_) => "iceoryx2",
+            #[cfg(feature = "zenoh")]
+            Link::Zenoh(_) => "zenoh",
+        }
+    }
+}
+
 /// Every port of the plant side of a loop. Fields drop in declaration order: ports first, the
 /// node last.
 pub struct PlantPorts {
@@ -826,7 +1055,7 @@ pub struct PlantPorts {
     /// `madrpc/<loop>/controller_hello` (polled; no listener).
     pub controller_hello: Receiver<ControllerHello>,
     pub names: ServiceNames,
-    pub node: NodeHandle,
+    pub link: Link,
 }
 
 impl PlantPorts {
@@ -834,15 +1063,25 @@ impl PlantPorts {
     /// exist before anything is published, so a controller that has seen the hello can rely on
     /// its actuations being received.
     pub fn open(loop_name: &LoopName, wait: WaitStrategy) -> Result<PlantPorts, TransportError> {
+        Self::open_with(loop_name, wait, &TransportKind::Iceoryx2)
+    }
+
+    /// As [`PlantPorts::open`], over `transport`.
+    pub fn open_with(loop_name: &LoopName, wait: WaitStrategy, transport: &TransportKind) -> Result<PlantPorts, TransportError> {
+        let link = Link::open(transport, &plant_node_name(loop_name))?;
+        let node = match link {
+            Link::Iceoryx2(node) => node,
+            #[cfg(feature = "zenoh")]
+            Link::Zenoh(z) => return z.plant_ports(loop_name, wait),
+        };
         let names = loop_name.services();
-        let node = open_node(&plant_node_name(loop_name))?;
         let n = &node.node;
         let actuation = Receiver::open(n, &names.actuation, &ACTUATION_QOS, &names.actuation_event, wait)?;
         let controller_hello =
             Receiver::open(n, &names.controller_hello, &CONTROLLER_HELLO_QOS, &names.actuation_event, WaitStrategy::Spin)?;
         let measurement = Sender::open(n, &names.measurement, &DATA_QOS, &names.measurement_event)?;
         let hello = Sender::open(n, &names.plant_hello, &HELLO_QOS, &names.measurement_event)?;
-        Ok(PlantPorts { hello, measurement, actuation, controller_hello, names, node })
+        Ok(PlantPorts { hello, measurement, actuation, controller_hello, names, link: Link::Iceoryx2(node) })
     }
 }
 
@@ -857,7 +1096,7 @@ pub struct ControllerPorts {
     /// `madrpc/<loop>/controller_hello`, history 1.
     pub controller_hello: Sender<ControllerHello>,
     pub names: ServiceNames,
-    pub node: NodeHandle,
+    pub link: Link,
 }
 
 impl ControllerPorts {
@@ -869,14 +1108,29 @@ impl ControllerPorts {
 
     /// As [`ControllerPorts::open`] with an explicit node name.
     pub fn open_named(loop_name: &LoopName, node_name: &str, wait: WaitStrategy) -> Result<ControllerPorts, TransportError> {
+        Self::open_with(loop_name, node_name, wait, &TransportKind::Iceoryx2)
+    }
+
+    /// As [`ControllerPorts::open_named`], over `transport`.
+    pub fn open_with(
+        loop_name: &LoopName,
+        node_name: &str,
+        wait: WaitStrategy,
+        transport: &TransportKind,
+    ) -> Result<ControllerPorts, TransportError> {
+        let link = Link::open(transport, node_name)?;
+        let node = match link {
+            Link::Iceoryx2(node) => node,
+            #[cfg(feature = "zenoh")]
+            Link::Zenoh(z) => return z.controller_ports(loop_name, wait),
+        };
         let names = loop_name.services();
-        let node = open_node(node_name)?;
         let n = &node.node;
         let measurement = Receiver::open(n, &names.measurement, &DATA_QOS, &names.measurement_event, wait)?;
         let plant_hello = Receiver::open(n, &names.plant_hello, &HELLO_QOS, &names.measurement_event, WaitStrategy::Spin)?;
         let actuation = Sender::open(n, &names.actuation, &ACTUATION_QOS, &names.actuation_event)?;
         let controller_hello = Sender::open(n, &names.controller_hello, &CONTROLLER_HELLO_QOS, &names.actuation_event)?;
-        Ok(ControllerPorts { plant_hello, measurement, actuation, controller_hello, names, node })
+        Ok(ControllerPorts { plant_hello, measurement, actuation, controller_hello, names, link: Link::Iceoryx2(node) })
     }
 }
 
@@ -915,23 +1169,63 @@ pub const COMMAND_QOS: CommandQos = CommandQos {
 
 /// A received command, to be answered with [`reply`] (at once, or later: a tune is answered when
 /// the new controller is in place).
-pub type ActiveCommand = ActiveRequest<Ipc, CommandRequest, (), CommandReply, ()>;
+pub struct ActiveCommand {
+    request: CommandRequest,
+    responder: Responder,
+}
+
+enum Responder {
+    Iceoryx2(ActiveRequest<Ipc, CommandRequest, (), CommandReply, ()>),
+    #[cfg(feature = "zenoh")]
+    Zenoh(::zenoh::query::Query),
+}
+
+impl ActiveCommand {
+    /// The request as received (over Zenoh, a payload of the wrong size reads as all zeros, which
+    /// [`CommandRequest::check`] refuses).
+    pub fn payload(&self) -> &CommandRequest {
+        &self.request
+    }
+}
 
 /// Answer `request` (one reply per request; the client stops waiting after it).
 pub fn reply(request: &ActiveCommand, reply: &CommandReply) -> Result<(), TransportError> {
-    request.send_copy(*reply).map_err(|e| terr("reply on", "command", e, ""))
+    match &request.responder {
+        Responder::Iceoryx2(r) => r.send_copy(*reply).map_err(|e| terr("reply on", "command", e, "")),
+        #[cfg(feature = "zenoh")]
+        Responder::Zenoh(q) => zenoh::reply(q, reply),
+    }
 }
 
 /// The controller's end of `madrpc/<loop>/command`.
 pub struct CommandServer {
-    server: Server<Ipc, CommandRequest, (), CommandReply, ()>,
-    _service: rr_factory::PortFactory<Ipc, CommandRequest, (), CommandReply, ()>,
+    port: CommandPort,
     name: String,
 }
 
+enum CommandPort {
+    Iceoryx2 {
+        server: Server<Ipc, CommandRequest, (), CommandReply, ()>,
+        _service: rr_factory::PortFactory<Ipc, CommandRequest, (), CommandReply, ()>,
+    },
+    #[cfg(feature = "zenoh")]
+    Zenoh(zenoh::CommandQueryable),
+}
+
 impl CommandServer {
-    /// Create (or open) the service with [`COMMAND_QOS`] and its one server. A second controller
-    /// on the loop is refused here (`max_servers = 1`).
+    /// Create (or open) the command service of the loop on `link`: over iceoryx2 with
+    /// [`COMMAND_QOS`] and its one server (a second controller on the loop is refused here,
+    /// `max_servers = 1`); over Zenoh a queryable (docs/protocol.md §12).
+    pub fn open_on(link: &Link, name: &str) -> Result<CommandServer, TransportError> {
+        match link {
+            Link::Iceoryx2(n) => Self::open(&n.node, name),
+            #[cfg(feature = "zenoh")]
+            Link::Zenoh(z) => Ok(CommandServer { port: CommandPort::Zenoh(z.command_queryable(name)?), name: name.to_owned() }),
+        }
+    }
+
+    /// Create (or open) the iceoryx2 service with [`COMMAND_QOS`] and its one server. A second
+    /// controller on the loop is refused here (`max_servers = 1`).
     pub fn open(node: &Node<Ipc>, name: &str) -> Result<CommandServer, TransportError> {
         let sname = service_name(name)?;
         let q = COMMAND_QOS;
@@ -960,26 +1254,49 @@ impl CommandServer {
             .server_builder()
             .create()
             .map_err(|e| terr("create the command server of", name, e, "another controller serves this loop's commands"))?;
-        Ok(CommandServer { server, _service: service, name: name.to_owned() })
+        Ok(CommandServer { port: CommandPort::Iceoryx2 { server, _service: service }, name: name.to_owned() })
     }
 
     /// Take the oldest pending request, if any (non-blocking).
     #[inline]
     pub fn try_receive(&self) -> Result<Option<ActiveCommand>, TransportError> {
-        match self.server.receive() {
-            Ok(r) => Ok(r),
-            Err(e) => Err(terr("receive on", &self.name, e, "")),
+        match &self.port {
+            CommandPort::Iceoryx2 { server, .. } => match server.receive() {
+                Ok(r) => Ok(r.map(|r| ActiveCommand { request: *r.payload(), responder: Responder::Iceoryx2(r) })),
+                Err(e) => Err(terr("receive on", &self.name, e, "")),
+            },
+            #[cfg(feature = "zenoh")]
+            CommandPort::Zenoh(q) => Ok(q
+                .try_receive(&self.name)?
+                .map(|(request, query)| ActiveCommand { request, responder: Responder::Zenoh(query) })),
         }
     }
 }
 
 /// A client of `madrpc/<loop>/command` (`madrpc ctl`).
 pub struct CommandClient {
-    client: Client<Ipc, CommandRequest, (), CommandReply, ()>,
-    _service: rr_factory::PortFactory<Ipc, CommandRequest, (), CommandReply, ()>,
+    port: ClientPort,
+}
+
+enum ClientPort {
+    Iceoryx2 {
+        client: Client<Ipc, CommandRequest, (), CommandReply, ()>,
+        _service: rr_factory::PortFactory<Ipc, CommandRequest, (), CommandReply, ()>,
+    },
+    #[cfg(feature = "zenoh")]
+    Zenoh(zenoh::CommandGetter),
 }
 
 impl CommandClient {
+    /// A client on `link` (over Zenoh, a `get` on the loop's command key per request).
+    pub fn open_on(link: &Link, name: &str) -> Result<CommandClient, TransportError> {
+        match link {
+            Link::Iceoryx2(n) => Self::open(&n.node, name),
+            #[cfg(feature = "zenoh")]
+            Link::Zenoh(z) => Ok(CommandClient { port: ClientPort::Zenoh(z.command_getter(name)?) }),
+        }
+    }
+
     /// Open the existing service (the controller creates it; nothing is created here).
     pub fn open(node: &Node<Ipc>, name: &str) -> Result<CommandClient, TransportError> {
         let sname = service_name(name)?;
@@ -988,13 +1305,18 @@ impl CommandClient {
                 terr("open request-response service", name, e, "no controller runs this loop (start `madrpc run --loop …`)")
             })?;
         let client = service.client_builder().create().map_err(|e| terr("create a command client of", name, e, ""))?;
-        Ok(CommandClient { client, _service: service })
+        Ok(CommandClient { port: ClientPort::Iceoryx2 { client, _service: service } })
     }
 
     /// Send `request` and wait for its reply until `deadline_ns` (polled every 1 ms, ends early on
     /// SIGINT/SIGTERM): `None` when no reply came.
     pub fn request(&self, request: &CommandRequest, deadline_ns: u64) -> Result<Option<CommandReply>, TransportError> {
-        let pending = self.client.send_copy(*request).map_err(|e| terr("send a request on", "command", e, ""))?;
+        let client = match &self.port {
+            ClientPort::Iceoryx2 { client, .. } => client,
+            #[cfg(feature = "zenoh")]
+            ClientPort::Zenoh(g) => return g.request(request, deadline_ns),
+        };
+        let pending = client.send_copy(*request).map_err(|e| terr("send a request on", "command", e, ""))?;
         loop {
             match pending.receive() {
                 Ok(Some(r)) => return Ok(Some(*r.payload())),

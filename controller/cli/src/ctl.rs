@@ -3,7 +3,7 @@
 
 use serde_json::{json, Value};
 use shared_types::clock::mono_ns;
-use shared_types::transport::{open_node, CommandClient};
+use shared_types::transport::{CommandClient, Link, TransportKind};
 use shared_types::{
     reply_state, CommandKind, CommandReply, CommandRequest, LoopName, RefusalCode, ReplyStatus, NOT_APPLIED, STEP_PATH_NAMES,
 };
@@ -88,20 +88,21 @@ pub fn reply_json(loop_name: &str, kind: CommandKind, r: &CommandReply) -> Value
 }
 
 /// Send `request` to loop `loop_name`, print the reply as JSON; the exit code.
-pub fn main(loop_name: &LoopName, request: CommandRequest, timeout: Duration) -> u8 {
+pub fn main(loop_name: &LoopName, request: CommandRequest, timeout: Duration, transport: &TransportKind) -> u8 {
     let kind = CommandKind::from_u32(request.command).unwrap_or(CommandKind::Status);
     if let Err(e) = shared_types::signal::install_termination_handler() {
         eprintln!("error: {e}");
         return exit::ERROR;
     }
-    let node = match open_node(&format!("madrpc-ctl-{loop_name}-{}", std::process::id())) {
+    let link = match Link::open(transport, &format!("madrpc-ctl-{loop_name}-{}", std::process::id())) {
         Ok(n) => n,
         Err(e) => {
             eprintln!("error: {e}");
             return exit::ERROR;
         }
     };
-    let client = match CommandClient::open(&node.node, &loop_name.services().command) {
+    // the same name over both transports: `madrpc/<loop>/command`
+    let client = match CommandClient::open_on(&link, &loop_name.services().command) {
         Ok(c) => c,
         Err(e) => {
             eprintln!("error: loop `{loop_name}`: {e}");

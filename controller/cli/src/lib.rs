@@ -22,3 +22,4 @@ pub mod report;
 pub mod reproduce;
 pub mod runtime;
 pub mod serve;
+pub mod transport_args;

@@ -96,6 +96,8 @@ struct CtlArgs {
     /// How long to wait for the reply (a tune is answered when the new controller is in place).
     #[arg(long, default_value = "5s", value_parser = shared_types::duration::parse_duration)]
     timeout: std::time::Duration,
+    #[command(flatten)]
+    transport: madrpc_cli::transport_args::TransportArgs,
     #[command(subcommand)]
     command: CtlCommand,
 }
@@ -142,6 +144,13 @@ fn ctl(a: CtlArgs) -> u8 {
             return exit::USAGE;
         }
     };
+    let transport = match a.transport.kind() {
+        Ok(t) => t,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return exit::USAGE;
+        }
+    };
     let request = match a.command {
         CtlCommand::Status => Ok(CommandRequest::new(CommandKind::Status, 0, 0)),
         CtlCommand::Setpoint { r, ramp } => {
@@ -158,7 +167,7 @@ fn ctl(a: CtlArgs) -> u8 {
         CtlCommand::Stop => Ok(CommandRequest::new(CommandKind::Stop, 0, 0)),
     };
     match request {
-        Ok(r) if r.check().is_ok() => madrpc_cli::ctl::main(&loop_name, r, a.timeout),
+        Ok(r) if r.check().is_ok() => madrpc_cli::ctl::main(&loop_name, r, a.timeout, &transport),
         Ok(r) => {
             eprintln!("error: {}", r.check().unwrap_err());
             exit::USAGE
@@ -221,6 +230,8 @@ struct IdentifyArgs {
     /// How long to wait for the plant's hello.
     #[arg(long, default_value = "60s", value_parser = shared_types::duration::parse_duration)]
     connect_timeout: std::time::Duration,
+    #[command(flatten)]
+    transport: madrpc_cli::transport_args::TransportArgs,
 }
 
 fn parse_guard(s: &str) -> Result<(Option<f64>, Option<f64>), String> {
@@ -332,6 +343,8 @@ struct RunArgs {
     /// No status line on stderr while the loop runs.
     #[arg(long)]
     quiet: bool,
+    #[command(flatten)]
+    transport: madrpc_cli::transport_args::TransportArgs,
 }
 
 /// `--duration` of `madrpc run`.
@@ -418,6 +431,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
                 verify: !a.no_verify,
                 from_csv: a.from_csv.map(|p| (p, a.ts.unwrap_or(f64::NAN))),
                 connect_timeout: a.connect_timeout,
+                transport: a.transport.kind()?,
             })
         }
         Command::TraceConvert { input, output } => {
@@ -525,6 +539,7 @@ impl RunArgs {
                 quiet: self.quiet,
                 ..Default::default()
             },
+            transport: self.transport.kind()?,
         })
     }
 }

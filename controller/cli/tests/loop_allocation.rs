@@ -276,7 +276,7 @@ fn session_allocations(strategy: WaitStrategy, realtime: bool, with_commands: bo
     let mut late = 0;
     let mut alive = || true;
     let mut live = with_commands.then(|| {
-        madrpc_cli::runtime::command::LiveCommands::open(&ports.node.node, &ports.names.command, &s, ControllerKind::Madrpc, true).unwrap()
+        madrpc_cli::runtime::command::LiveCommands::open(&ports.link, &ports.names.command, &s, ControllerKind::Madrpc, true).unwrap()
     });
     let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let client_thread = with_commands.then(|| {

@@ -50,6 +50,8 @@ pub struct LoopArgs {
     /// (1 = as many timed sleeps as control steps; 0 = skip the floor).
     #[arg(long, default_value_t = 1.0)]
     pub floor_share: f64,
+    #[command(flatten)]
+    pub transport: crate::transport_args::TransportArgs,
 }
 
 /// Where the two processes run.
@@ -179,6 +181,7 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
             fresh_run_only: false,
             unbounded: false,
             stream: crate::runtime::stream::StreamOptions::default(),
+            transport: args.transport.kind()?,
         };
         // The floor first: a timed sleep on the controller's core under the loop's policy.
         let floor_cycles = (args.steps as f64 * args.floor_share.clamp(0.0, 10.0)) as usize;

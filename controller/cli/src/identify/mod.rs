@@ -42,6 +42,8 @@ pub struct IdentifyOptions {
     /// Fit a recorded experiment instead (`u`, `y` columns) at this sample time.
     pub from_csv: Option<(PathBuf, f64)>,
     pub connect_timeout: Duration,
+    /// iceoryx2 or Zenoh (`--transport`, docs/protocol.md §12).
+    pub transport: shared_types::transport::TransportKind,
 }
 
 /// What `madrpc identify` found.
@@ -459,5 +461,6 @@ fn run_options(opts: &IdentifyOptions, loop_file: &std::path::Path, sub: &str) -
         plot: false,
         unbounded: false,
         stream: crate::runtime::stream::StreamOptions { keep_rows: true, ..Default::default() },
+        transport: opts.transport.clone(),
     }
 }

@@ -217,13 +217,13 @@ impl LiveCommands {
     /// Create the command service of the loop (one server per loop) and the builder thread.
     /// `rebuildable`: tune and limits are allowed (the loop file's controller of `kind` runs).
     pub fn open(
-        node: &iceoryx2::prelude::Node<shared_types::transport::Ipc>,
+        link: &shared_types::transport::Link,
         service: &str,
         scenario: &Scenario,
         kind: ControllerKind,
         rebuildable: bool,
     ) -> Result<LiveCommands, super::RunError> {
-        let server = CommandServer::open(node, service)?;
+        let server = CommandServer::open_on(link, service)?;
         let builder = Builder::spawn(scenario.clone(), kind)?;
         Ok(LiveCommands {
             server,

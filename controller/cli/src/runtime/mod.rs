@@ -19,7 +19,7 @@ use madrpc::ControllerKind;
 use serde_json::{json, Value};
 use session::{EventLog, FaultCounters, LoopEvent, LoopSettings, Session, SessionEnd};
 use shared_types::clock::mono_ns;
-use shared_types::transport::{ControllerPorts, Origin};
+use shared_types::transport::{controller_node_name, ControllerPorts, Origin, TransportKind, ZenohEndpoints};
 use shared_types::Scenario;
 use shared_types::{
     controller_hello_flags, encode_name, Announce, ControllerHello, Header, LoopName, MessageKind, Mode, PlantHello, WaitStrategy,
@@ -71,6 +71,8 @@ pub struct RunOptions {
     /// The streamed trace and the watch of the run (`--trace-format`, `--trace-max-mb`,
     /// `--report-every`, `--quiet`).
     pub stream: stream::StreamOptions,
+    /// iceoryx2 (default) or Zenoh with its endpoints (`--transport`, docs/protocol.md §12).
+    pub transport: TransportKind,
 }
 
 /// Errors that end `madrpc run`.
@@ -203,7 +205,12 @@ fn handshake(
                     };
                     opens && Some(h.header.session) != previous
                 },
-                || shared_types::signal::termination_requested().is_some() || !alive(),
+                || {
+                    // Zenoh keeps no history: our state request again, for a plant that
+                    // connected since (iceoryx2: its history to new subscribers).
+                    let _ = ports.controller_hello.update_connections();
+                    shared_types::signal::termination_requested().is_some() || !alive()
+                },
             )?;
             match got.sample() {
                 Some(h) => (h, origin),
@@ -259,6 +266,30 @@ pub fn describe_pid(pid: i32) -> String {
 fn foreign_pids(pids: Vec<i32>, known: &[i32]) -> Vec<i32> {
     let me = std::process::id() as i32;
     pids.into_iter().filter(|p| *p != me && !known.contains(p)).collect()
+}
+
+/// The controller's transport, and where a spawned plant connects (Zenoh only): the first
+/// `--listen` endpoint (an unspecified address as `127.0.0.1`), or, without one, a free loopback
+/// port the controller then listens on. A free port is found by binding port 0 and releasing
+/// it, so another process could take it in between (the session then fails to open, and says so).
+fn spawned_plant_endpoints(transport: &TransportKind, spawned: bool) -> Result<(TransportKind, Option<String>), RunError> {
+    let TransportKind::Zenoh(ep) = transport else { return Ok((transport.clone(), None)) };
+    if !spawned {
+        return Ok((transport.clone(), None));
+    }
+    let mut ep: ZenohEndpoints = ep.clone();
+    if ep.listen.is_empty() {
+        if ep.config_file.is_some() {
+            return Err(RunError::Io(std::io::Error::other(
+                "--zenoh-config with a spawned plant: give --listen too, so the plant knows where to connect",
+            )));
+        }
+        let port = std::net::TcpListener::bind(("127.0.0.1", 0))?.local_addr()?.port();
+        ep.listen.push(format!("tcp/127.0.0.1:{port}"));
+    }
+    let first = &ep.listen[0];
+    let connect = first.replacen("/0.0.0.0:", "/127.0.0.1:", 1).replacen("/[::]:", "/[::1]:", 1);
+    Ok((TransportKind::Zenoh(ep), Some(connect)))
 }
 
 fn fmt_duration_arg(d: Duration) -> String {
@@ -323,7 +354,10 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         // Timed sleeps close to their instant (default slack 50 µs; SCHED_FIFO has none).
         shared_types::clock::minimise_timer_slack();
     }
-    let ports = ControllerPorts::open(&opts.loop_name, opts.wait)?;
+    // With a spawned plant over Zenoh the controller listens on loopback unless told otherwise;
+    // the child connects to it (docs/protocol.md §12).
+    let (transport, child_connect) = spawned_plant_endpoints(&opts.transport, !opts.external_plant)?;
+    let ports = ControllerPorts::open_with(&opts.loop_name, &controller_node_name(&opts.loop_name), opts.wait, &transport)?;
     // A plant already serving this loop would refuse our child's publishers: say so instead of
     // controlling it (docs/protocol.md §10).
     if !opts.external_plant {
@@ -335,7 +369,7 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
     // Live commands on madrpc/<loop>/command (docs/protocol.md §11).
     // Without them (another process holds the loop's command server) the loop still runs.
     let mut commands =
-        match command::LiveCommands::open(&ports.node.node, &ports.names.command, &scenario, opts.controller, custom.is_none()) {
+        match command::LiveCommands::open(&ports.link, &ports.names.command, &scenario, opts.controller, custom.is_none()) {
             Ok(c) => Some(c),
             Err(e) => {
                 eprintln!("madrpc: warning: no live commands on loop `{}`: {e}", opts.loop_name);
@@ -382,6 +416,9 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         if opts.unbounded {
             args.push("--duration".into());
             args.push("unbounded".into());
+        }
+        if let Some(endpoint) = &child_connect {
+            args.extend(["--transport".into(), "zenoh".into(), "--connect".into(), endpoint.into()]);
         }
         args.extend(opts.plant_args.iter().cloned());
         Some(PlantChild::spawn(supervisor::plant_executable(), args, opts.max_restarts)?)
@@ -649,6 +686,7 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             "commands": commands.as_ref().map(|c| c.counters),
             "every_command_counted": commands.as_ref().is_none_or(|c| c.counters.every_command_counted()),
             "end": end,
+            "transport": ports.link.transport(),
             "every_sample_counted": faults.received == faults.classified(),
             "notification_flood": faults.notification_flood(),
             "foreign_subscribers": foreign_subscribers,

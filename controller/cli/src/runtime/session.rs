@@ -60,7 +60,7 @@ impl Default for LoopSettings {
 /// sample, stepped with its `y`), `rejected_nan|inf|absurd` (stepped without `y`, answered),
 /// `bad_magic|version|fingerprint`, `wrong_kind`, `foreign` (published by a node other than the
 /// plant that said hello), `wrong_session`, `stale`, `duplicate`, `beyond_run` (a `seq` at or
-/// beyond the hello's `n_samples`) and `end_of_run`. `rejected_header` is a sub-count of the
+/// beyond the hello's `n_samples`), `end_of_run` and `malformed` (dropped by the transport). `rejected_header` is a sub-count of the
 /// bad-header classes: those that named the expected sample and were answered with the input held.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct FaultCounters {
@@ -85,6 +85,9 @@ pub struct FaultCounters {
     pub beyond_run: u64,
     /// End-of-run messages taken.
     pub end_of_run: u64,
+    /// Payloads that were not a measurement (Zenoh: wrong size, or no sender identity;
+    /// docs/protocol.md §12), dropped by the transport before classification.
+    pub malformed: u64,
     /// Gaps longer than `max_gap`: re-synchronised without predicting through them.
     pub resyncs: u64,
     /// Observer-only steps for missing samples (at most `max_gap` per received sample).
@@ -123,6 +126,7 @@ impl FaultCounters {
             + self.duplicate
             + self.beyond_run
             + self.end_of_run
+            + self.malformed
     }
 
     /// More notifications than a sender can legitimately give (one per sample plus a margin).
@@ -368,6 +372,12 @@ impl Session<'_> {
                 }
             };
             self.faults.notifications = self.ports.measurement.notifications();
+            // Payloads the transport dropped (cumulative per receiver, across sessions).
+            let malformed = self.ports.measurement.malformed();
+            if malformed > self.faults.malformed {
+                self.faults.received += malformed - self.faults.malformed;
+                self.faults.malformed = malformed;
+            }
             let m: Measurement;
             let recv_ns;
             match got {

@@ -168,6 +168,7 @@ pub fn run_options(spec: &ServiceSpec, index: usize, out: &Path) -> RunOptions {
         unbounded: false,
         // The service prints its own table; per-loop status lines would interleave unlabelled.
         stream: crate::runtime::stream::StreamOptions { quiet: true, ..Default::default() },
+        transport: shared_types::transport::TransportKind::Iceoryx2,
     }
 }
 

@@ -5,6 +5,7 @@
 //!               [--wait spin|event|hybrid] [--watchdog-misses N] [--safe-input U] [--session ID]
 //!               [--give-up DUR] [--start-timeout DUR] [--spin-margin DUR] [--report FILE]
 //!               [--duration unbounded]
+//!               [--transport iceoryx2|zenoh [--listen EP]... [--connect EP]... [--zenoh-config FILE]]
 //! ```
 //!
 //! Exit codes: 0 run completed (or stopped by SIGINT/SIGTERM), 1 set-up error, 2 usage,
@@ -92,6 +93,20 @@ struct Args {
     /// ones stay in force. Default: the loop file's `duration`.
     #[arg(long, value_parser = parse_run_length)]
     duration: Option<Unbounded>,
+    /// `iceoryx2` (this machine, shared memory) or `zenoh` (over the network, docs/protocol.md
+    /// §12; a build with the `zenoh` feature).
+    #[arg(long, default_value = "iceoryx2")]
+    transport: String,
+    /// Zenoh: listen on this endpoint, `tcp/ADDR:PORT` or `udp/ADDR:PORT` (repeatable).
+    #[arg(long)]
+    listen: Vec<String>,
+    /// Zenoh: connect to this peer, `tcp/HOST:PORT` (repeatable).
+    #[arg(long)]
+    connect: Vec<String>,
+    /// Zenoh: a configuration file (JSON5); --listen/--connect replace its endpoints, multicast
+    /// scouting is always off.
+    #[arg(long)]
+    zenoh_config: Option<PathBuf>,
 }
 
 /// `--duration unbounded`.
@@ -173,6 +188,14 @@ fn main() -> ExitCode {
     cfg.give_up = args.give_up;
     cfg.start_timeout = args.start_timeout;
     cfg.spin_margin = args.spin_margin;
+    cfg.transport = match shared_types::transport::TransportKind::from_flags(&args.transport, args.listen, args.connect, args.zenoh_config)
+    {
+        Ok(t) => t,
+        Err(e) => {
+            eprintln!("plant-process: {e}");
+            return ExitCode::from(2);
+        }
+    };
 
     let fifo = shared_types::rt::fifo_for(cfg.wait, mode == Mode::Realtime, args.fifo);
     if args.cpu.is_some() || fifo.is_some() || args.mlock {

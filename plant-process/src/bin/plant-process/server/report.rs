@@ -31,6 +31,9 @@ pub struct Rejections {
     /// Published by a node other than the controller whose hello opened the session (another
     /// process, e.g. one that took the actuation publisher after the controller died).
     pub foreign: u64,
+    /// Payloads that were not an actuation (Zenoh: wrong size, or no sender identity;
+    /// docs/protocol.md §12), dropped by the transport (counted in `actuations_received` too).
+    pub malformed: u64,
     /// Process id of the first foreign publisher.
     pub first_foreign_pid: Option<i32>,
     pub first_protocol_error: Option<ProtocolError>,
@@ -69,6 +72,7 @@ impl Rejections {
             + self.wrong_kind
             + self.invalid
             + self.foreign
+            + self.malformed
     }
 }
 
@@ -207,6 +211,7 @@ impl RunReport {
                 "wrong_kind": r.wrong_kind,
                 "invalid": r.invalid,
                 "foreign": r.foreign,
+                "malformed": r.malformed,
                 "first_foreign_pid": r.first_foreign_pid,
                 "first_error": r.first_protocol_error.map(|e| e.to_string()),
             },
@@ -253,9 +258,9 @@ impl RunReport {
         );
         if r.total() > 0 {
             s += &format!(
-                " (stale {}, duplicate {}, future {}, wrong session {}, bad magic {}, bad version {}, bad fingerprint {}, wrong kind {}, invalid {}, foreign {})",
+                " (stale {}, duplicate {}, future {}, wrong session {}, bad magic {}, bad version {}, bad fingerprint {}, wrong kind {}, invalid {}, foreign {}, malformed {})",
                 r.stale, r.duplicate, r.future, r.wrong_session, r.bad_magic, r.bad_version,
-                r.bad_fingerprint, r.wrong_kind, r.invalid, r.foreign
+                r.bad_fingerprint, r.wrong_kind, r.invalid, r.foreign, r.malformed
             );
         }
         if r.foreign > 0 {

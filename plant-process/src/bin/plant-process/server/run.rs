@@ -6,7 +6,7 @@ use std::fmt;
 
 use shared_types::clock::{mono_ns, spin_until_ns, wait_until_ns};
 use shared_types::signal::termination_requested;
-use shared_types::transport::{Origin, PlantPorts, Received, TransportError, WaitStrategy};
+use shared_types::transport::{Origin, PlantPorts, Received, TransportError, TransportKind, WaitStrategy};
 use shared_types::wake::{sleep_then_spin, AdaptiveMargin, LowEstimate};
 use shared_types::{
     encode_name, measurement_flags, Actuation, Announce, ControllerHello, Header, InputSource, LoopName, Measurement, MessageKind, Mode,
@@ -87,6 +87,8 @@ pub struct ServerConfig {
     /// Realtime with `WaitStrategy::Event`: sleep until this long before each deadline, then
     /// spin (precision). 0 = pure sleep.
     pub spin_margin: Duration,
+    /// iceoryx2 (this machine) or Zenoh (`--transport zenoh`, docs/protocol.md §12).
+    pub transport: TransportKind,
 }
 
 impl ServerConfig {
@@ -102,6 +104,7 @@ impl ServerConfig {
             give_up: Duration::from_secs(10),
             start_timeout: Duration::from_secs(60),
             spin_margin: Duration::from_micros(200),
+            transport: TransportKind::Iceoryx2,
         }
     }
 }
@@ -218,7 +221,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
         }
     };
     let session = cfg.session;
-    let ports = PlantPorts::open(&cfg.loop_name, cfg.wait)?;
+    let ports = PlantPorts::open_with(&cfg.loop_name, cfg.wait, &cfg.transport)?;
 
     // 1. hello
     let y0 = plant.output();
@@ -560,6 +563,9 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
         flags: (fl & !measurement_flags::EVENT_APPLIED) | end_flags,
     };
     ports.measurement.send(&end)?;
+    // Payloads the transport dropped before they could be read (Zenoh): received and rejected.
+    rej.malformed = ports.actuation.malformed();
+    let actuations_received = actuations_received + rej.malformed;
 
     let report = RunReport {
         scenario: spec.scenario.clone(),
@@ -579,7 +585,7 @@ pub fn serve(plant: &mut dyn Plant, spec: &RunSpec, cfg: &ServerConfig) -> Resul
         plant_late,
         round_trip: rtt,
         publish_lateness: lateness,
-        dead_nodes_cleaned: ports.node.cleanup.cleanups,
+        dead_nodes_cleaned: ports.link.dead_nodes_cleaned(),
         controller: seat.hello.controller_name().to_owned(),
         actuations_received,
         notifications: ports.actuation.notifications(),
@@ -686,7 +692,7 @@ fn empty_report(spec: &RunSpec, cfg: &ServerConfig, plant: &dyn Plant, ts_wall_n
         plant_late: 0,
         round_trip: latency_histogram(),
         publish_lateness: latency_histogram(),
-        dead_nodes_cleaned: ports.node.cleanup.cleanups,
+        dead_nodes_cleaned: ports.link.dead_nodes_cleaned(),
         controller: String::new(),
         actuations_received: 0,
         notifications: ports.actuation.notifications(),
