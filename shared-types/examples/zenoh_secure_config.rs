@@ -8,7 +8,7 @@
 //!     --controller CN... --plant CN... [--operator CN...] [--no-verify-name] > plant-zenoh.json5
 //! ```
 //!
-//! Certificates: `scripts/zenoh-tls-certs.sh`. Errors name the option and the rule (exit 2).
+//! Certificates: `examples/zenoh-tls-certs.sh`. Errors name the option and the rule (exit 2).
 
 use std::path::PathBuf;
 

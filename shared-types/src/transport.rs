@@ -100,7 +100,8 @@ impl TransportKind {
     ) -> Result<TransportKind, String> {
         match name {
             "iceoryx2" => {
-                let zenoh_only = [(!listen.is_empty(), "--listen"), (!connect.is_empty(), "--connect"), (config_file.is_some(), "--zenoh-config")];
+                let zenoh_only =
+                    [(!listen.is_empty(), "--listen"), (!connect.is_empty(), "--connect"), (config_file.is_some(), "--zenoh-config")];
                 match zenoh_only.iter().find(|(given, _)| *given) {
                     Some((_, flag)) => Err(format!("{flag} needs --transport zenoh (iceoryx2 has no endpoints: it stays on this machine)")),
                     None => Ok(TransportKind::Iceoryx2),
@@ -662,7 +663,11 @@ impl<T: Wire> Receiver<T> {
                 (Some(listener), Some(event), fd)
             }
         };
-        Ok(Receiver::with_port(RxPort::Iceoryx2(IoxRx { subscriber, listener, listener_fd, _service: service, _event: event }), strategy, name))
+        Ok(Receiver::with_port(
+            RxPort::Iceoryx2(IoxRx { subscriber, listener, listener_fd, _service: service, _event: event }),
+            strategy,
+            name,
+        ))
     }
 
     fn with_port(port: RxPort<T>, strategy: WaitStrategy, name: &str) -> Self {
@@ -1289,9 +1294,9 @@ impl CommandServer {
                 Err(e) => Err(terr("receive on", &self.name, e, "")),
             },
             #[cfg(feature = "zenoh")]
-            CommandPort::Zenoh(q) => Ok(q
-                .try_receive(&self.name)?
-                .map(|(request, query)| ActiveCommand { request, responder: Responder::Zenoh(query) })),
+            CommandPort::Zenoh(q) => {
+                Ok(q.try_receive(&self.name)?.map(|(request, query)| ActiveCommand { request, responder: Responder::Zenoh(query) }))
+            }
         }
     }
 }

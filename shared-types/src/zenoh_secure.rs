@@ -20,7 +20,7 @@
 //!   Anything else — another common name, another loop's keys, a plant publishing actuations — is
 //!   dropped by the receiving process's Zenoh session before the loop sees it.
 //!
-//! Certificates: `scripts/zenoh-tls-certs.sh` (openssl) makes a CA and one key and certificate
+//! Certificates: `examples/zenoh-tls-certs.sh` (openssl) makes a CA and one key and certificate
 //! per name, the name as common name.
 
 use std::fmt;

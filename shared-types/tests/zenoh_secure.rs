@@ -5,7 +5,7 @@
 //! nothing through. A control case without the access rules shows that the refused peer's puts
 //! would otherwise arrive (so the test can fail).
 //!
-//! Certificates come from `scripts/zenoh-tls-certs.sh` (skipped with a message without openssl).
+//! Certificates come from `examples/zenoh-tls-certs.sh` (skipped with a message without openssl).
 #![cfg(feature = "zenoh-tls")]
 
 use std::path::{Path, PathBuf};
@@ -27,14 +27,16 @@ impl Drop for TempDir {
     }
 }
 
-/// `scripts/zenoh-tls-certs.sh DIR NAME…`, or `None` (skip) without openssl.
+/// `examples/zenoh-tls-certs.sh DIR NAME…`, or `None` (skip) without openssl.
 fn certificates(dir: &Path, names: &[&str]) -> Option<()> {
     if Command::new("openssl").arg("version").output().is_err() {
+        // CI installs it (.ci/run): there the test must run
+        assert!(std::env::var_os("CI").is_none(), "CI must provide the openssl command-line tool for the TLS tests");
         eprintln!("SKIPPED: the openssl command-line tool is not installed (needed to make the test certificates)");
         return None;
     }
     let out = Command::new("bash")
-        .arg(repo_root().join("scripts/zenoh-tls-certs.sh"))
+        .arg(repo_root().join("examples/zenoh-tls-certs.sh"))
         .arg(dir)
         .args(names)
         .output()

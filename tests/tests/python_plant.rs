@@ -9,9 +9,8 @@
 //! `plant-process/tests/plant_process.rs` (two busy processes per test on a 2-core machine), so
 //! they run one at a time, also across test binaries.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
-use std::sync::OnceLock;
 use std::time::Duration;
 
 use shared_types::clock::mono_ns;
@@ -26,35 +25,7 @@ fn wait_exit(child: &mut Child, within: Duration) -> (i32, String) {
     (code, err)
 }
 
-fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
-}
-
-fn python_dir() -> PathBuf {
-    repo_root().join("plant-process/python")
-}
-
-/// The venv's interpreter, created by `setup_venv.sh` once per test binary; `None` (skip) when
-/// `python3 -m venv` is not available on this machine.
-fn venv_python() -> Option<PathBuf> {
-    static PY: OnceLock<Option<PathBuf>> = OnceLock::new();
-    PY.get_or_init(|| {
-        // `venv` with `ensurepip` (Debian splits the latter into python3-venv)
-        let venv_ok = Command::new("python3").args(["-c", "import venv, ensurepip"]).stdout(Stdio::null()).stderr(Stdio::null()).status();
-        if !matches!(venv_ok, Ok(s) if s.success()) {
-            eprintln!("SKIPPED: `python3 -m venv` is unavailable on this machine; the Python plant tests need Python >= 3.11 with venv");
-            return None;
-        }
-        let out =
-            Command::new("bash").arg(python_dir().join("setup_venv.sh")).stderr(Stdio::inherit()).output().expect("run setup_venv.sh");
-        assert!(out.status.success(), "setup_venv.sh failed ({}); stdout:\n{}", out.status, String::from_utf8_lossy(&out.stdout));
-        let stdout = String::from_utf8(out.stdout).unwrap();
-        let py = PathBuf::from(stdout.lines().last().expect("setup_venv.sh prints the interpreter").trim());
-        assert!(py.exists(), "{} does not exist", py.display());
-        Some(py)
-    })
-    .clone()
-}
+use madrpc_tests::python::{python_dir, venv_python};
 
 fn unique_loop(tag: &str) -> LoopName {
     LoopName::new(&format!("py-{tag}-{}-{}", std::process::id(), mono_ns() % 1_000_000_000)).unwrap()

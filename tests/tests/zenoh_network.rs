@@ -254,3 +254,75 @@ fn a_two_second_link_cut_ends_with_the_loop_back_in_control_without_a_jump() {
     let m = json(&run.dir.join("run/metrics.json"));
     assert!(m["audit"]["u_violation_max"].as_f64().unwrap() <= 1e-9, "{m}");
 }
+
+/// The Python example plant, which speaks only the local protocol (iceoryx2 from PyPI), driven
+/// from the other namespace: the plant and `madrpc bridge` in the plant's namespace, `madrpc run
+/// --external-plant --transport zenoh` in the controller's, the veth link (TCP) the only way
+/// between them. Lockstep: the run completes, its trace follows `madrpc sim` (the Python plant's
+/// arithmetic equals the Rust plant's to rounding), and the bridge forwarded every sample both ways.
+#[test]
+fn the_bridge_makes_the_python_plant_controllable_from_another_namespace() {
+    let _lock = process_test_lock();
+    let Some(py) = madrpc_tests::python::venv_python() else { return };
+    let Some(pair) = pair_or_skip("zenoh_network python plant through the bridge") else { return };
+    let dir = tmpdir("bridge");
+    let loop_name = format!("znet-bridge-{}", std::process::id());
+    let endpoint = format!("tcp/{}:{PLANT_PORT}", NetnsPair::PLANT_ADDR);
+    let sim =
+        std::process::Command::new(binary("madrpc")).args(["sim", "--scenario", "gf", "--out"]).arg(dir.join("sim")).output().unwrap();
+    assert!(sim.status.success(), "{}", String::from_utf8_lossy(&sim.stderr));
+    let spawn = |mut c: std::process::Command, what: &str| {
+        c.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap_or_else(|e| panic!("start {what}: {e}"))
+    };
+    let mut plant = pair.command(Side::Plant, &py);
+    plant.arg(madrpc_tests::python::python_dir().join("madrpc_plant.py")).args([
+        "--scenario",
+        "gf",
+        "--loop",
+        &loop_name,
+        "--mode",
+        "lockstep",
+        "--start-timeout",
+        "60s",
+    ]);
+    let mut plant = spawn(plant, "the Python plant");
+    let mut bridge = pair.command(Side::Plant, binary("madrpc"));
+    bridge.args(["bridge", "--loop", &loop_name, "--listen", &endpoint, "--exit-after-run", "--report"]).arg(dir.join("bridge.json"));
+    let mut bridge = spawn(bridge, "madrpc bridge");
+    let mut controller = pair.command(Side::Controller, binary("madrpc"));
+    controller
+        .args(["run", "--scenario", "gf", "--mode", "lockstep", "--external-plant", "--quiet", "--loop", &loop_name])
+        .args(["--transport", "zenoh", "--connect", &endpoint, "--out"])
+        .arg(dir.join("run"));
+    let mut controller = spawn(controller, "madrpc run");
+    let (cc, cout, cerr) = wait_exit(&mut controller, Duration::from_secs(300));
+    let (pc, _, perr) = wait_exit(&mut plant, Duration::from_secs(60));
+    let (bc, _, berr) = wait_exit(&mut bridge, Duration::from_secs(60));
+    assert_eq!(cc, 0, "controller:\n{cout}\n{cerr}\nplant:\n{perr}\nbridge:\n{berr}");
+    assert_eq!(pc, 0, "python plant:\n{perr}");
+    assert_eq!(bc, 0, "bridge:\n{berr}");
+
+    let rows = |p: &Path| std::fs::read_to_string(p).unwrap().lines().map(str::to_owned).collect::<Vec<_>>();
+    let (sim_rows, run_rows) = (rows(&dir.join("sim/trace.csv")), rows(&dir.join("run/trace.csv")));
+    assert_eq!(run_rows.len(), sim_rows.len(), "sample count");
+    assert_eq!(run_rows[0], sim_rows[0], "columns");
+    let header: Vec<&str> = sim_rows[0].split(',').collect();
+    // The Python plant integrates with its own matrix exponential: equal to rounding.
+    for name in ["y", "u", "xh3"] {
+        let i = header.iter().position(|c| *c == name).unwrap();
+        for (k, (a, b)) in sim_rows.iter().zip(&run_rows).enumerate().skip(1) {
+            let field = |row: &str| -> f64 { row.split(',').nth(i).unwrap().parse().unwrap() };
+            let (x, y) = (field(a), field(b));
+            assert!((x - y).abs() <= 1e-7 * (1.0 + x.abs()), "{name} at sample {k}: sim {x}, Python plant through the bridge {y}");
+        }
+    }
+    let n = run_rows.len() as u64 - 1;
+    let b = json(&dir.join("bridge.json"));
+    // every measurement (and the end-of-run one after the last sample), every answer
+    assert_eq!(b["up"]["forwarded"], n + 1, "{b}");
+    assert_eq!(b["down"]["forwarded"], n, "{b}");
+    assert_eq!(b["down"]["unknown_origin"], 0, "{b}");
+    let m = json(&dir.join("run/metrics.json"));
+    assert!(m["audit"]["u_violation_max"].as_f64().unwrap() <= 1e-9, "{m}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

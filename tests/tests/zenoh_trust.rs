@@ -4,7 +4,7 @@
 //! peer with a certificate of the loop's authority but a common name the rules do not name runs
 //! `madrpc run --take-over` against the running loop: it never sees the plant (exit 4), the
 //! plant never sees its hand-shake or an actuation of it, and the run completes under the named
-//! controller alone. Certificates from `scripts/zenoh-tls-certs.sh` (skipped without openssl).
+//! controller alone. Certificates from `examples/zenoh-tls-certs.sh` (skipped without openssl).
 //! Serialised with the other real-process tests; no timing is asserted.
 #![cfg(feature = "zenoh-tls")]
 
@@ -65,12 +65,14 @@ fn config_file(dir: &Path, name: &str, listen: &[String], connect: &[String], ac
 fn an_intruder_with_a_certificate_the_rules_do_not_name_cannot_take_over_the_plant() {
     let _lock = process_test_lock();
     if Command::new("openssl").arg("version").output().is_err() {
+        // CI installs it (.ci/run): there the test must run
+        assert!(std::env::var_os("CI").is_none(), "CI must provide the openssl command-line tool for the TLS tests");
         eprintln!("SKIPPED: the openssl command-line tool is not installed (needed to make the test certificates)");
         return;
     }
     let dir = TempDir(std::env::temp_dir().join(format!("madrpc-zenoh-trust-{}-{}", std::process::id(), shared_types::clock::mono_ns())));
     let out = Command::new("bash")
-        .arg(repo_root().join("scripts/zenoh-tls-certs.sh"))
+        .arg(repo_root().join("examples/zenoh-tls-certs.sh"))
         .arg(&dir.0)
         .args(["ctl", "plant", "intruder"])
         .output()

@@ -10,11 +10,14 @@
 //! - [`reproduce`]: the paper's comparison, report and figures;
 //! - [`identify`]: `madrpc identify`, open-loop test, fit and tuning of a plant over the protocol;
 //! - [`bench`]: latency benchmarks;
+//! - `bridge` (feature `zenoh`): `madrpc bridge`, a local plant reachable over Zenoh;
 //! - [`report`]: run folders, `trace.csv`, `metrics.json`, the metrics table.
 // `!(a <= b)` is deliberate throughout: it is also true when a value is NaN, which must be refused.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod bench;
+#[cfg(feature = "zenoh")]
+pub mod bridge;
 pub mod ctl;
 pub mod identify;
 pub mod loops;

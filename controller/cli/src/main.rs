@@ -84,6 +84,10 @@ enum Command {
     Identify(IdentifyArgs),
     /// Live commands to a running loop (`madrpc run --loop NAME`): prints the reply as JSON.
     Ctl(CtlArgs),
+    /// Make a plant of this machine (iceoryx2, the protocol of docs/protocol.md, any language)
+    /// reachable by a controller on another machine over Zenoh: forwards the loop's samples both
+    /// ways until SIGINT/SIGTERM and reports what it added (a build with `--features zenoh`).
+    Bridge(BridgeArgs),
     /// List the built-in scenarios.
     Scenarios,
 }
@@ -100,6 +104,80 @@ struct CtlArgs {
     transport: madrpc_cli::transport_args::TransportArgs,
     #[command(subcommand)]
     command: CtlCommand,
+}
+
+#[derive(clap::Args)]
+struct BridgeArgs {
+    /// The local loop (the plant's `--loop`); the same name on the Zenoh side.
+    #[arg(long = "loop", default_value = shared_types::DEFAULT_LOOP_NAME)]
+    loop_name: String,
+    /// Listen for the controller on this endpoint, `tcp/ADDR:PORT` or `udp/ADDR:PORT` (repeatable).
+    #[arg(long)]
+    listen: Vec<String>,
+    /// Connect to the controller's endpoint (repeatable).
+    #[arg(long)]
+    connect: Vec<String>,
+    /// A Zenoh configuration file (JSON5; e.g. TLS and access control, docs/protocol.md §10a).
+    #[arg(long)]
+    zenoh_config: Option<PathBuf>,
+    /// `event` (block until a sample comes; little CPU) or `spin` (busy-poll both sides).
+    #[arg(long, default_value = "event")]
+    wait: shared_types::WaitStrategy,
+    /// End once the plant's end-of-run measurement was forwarded (else: until SIGINT/SIGTERM).
+    #[arg(long)]
+    exit_after_run: bool,
+    /// Write the report (counts, added latency) as JSON to this file.
+    #[arg(long)]
+    report: Option<PathBuf>,
+}
+
+#[cfg(feature = "zenoh")]
+fn bridge(a: BridgeArgs) -> u8 {
+    let loop_name = match shared_types::LoopName::new(&a.loop_name) {
+        Ok(l) => l,
+        Err(e) => {
+            eprintln!("error: --loop: {e}");
+            return 2;
+        }
+    };
+    if a.wait == shared_types::WaitStrategy::Hybrid {
+        eprintln!("error: --wait hybrid: the bridge waits on two transports at once; use event or spin");
+        return 2;
+    }
+    if a.listen.is_empty() && a.connect.is_empty() && a.zenoh_config.is_none() {
+        eprintln!("error: madrpc bridge needs --listen, --connect or --zenoh-config (explicit endpoints only)");
+        return 2;
+    }
+    let opts = madrpc_cli::bridge::BridgeOptions {
+        loop_name: loop_name.clone(),
+        zenoh: shared_types::transport::ZenohEndpoints { listen: a.listen, connect: a.connect, config_file: a.zenoh_config },
+        wait: a.wait,
+        exit_after_run: a.exit_after_run,
+    };
+    eprintln!("madrpc bridge: loop `{}` between iceoryx2 and Zenoh ({} wait)", loop_name.as_str(), a.wait);
+    match madrpc_cli::bridge::run(&opts) {
+        Ok(report) => {
+            eprintln!("{}", report.summary(&loop_name));
+            if let Some(path) = &a.report {
+                let text = serde_json::to_string_pretty(&report.to_json()).expect("a JSON value serialises");
+                if let Err(e) = std::fs::write(path, text) {
+                    eprintln!("error: write {}: {e}", path.display());
+                    return 1;
+                }
+            }
+            0
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            1
+        }
+    }
+}
+
+#[cfg(not(feature = "zenoh"))]
+fn bridge(_: BridgeArgs) -> u8 {
+    eprintln!("error: madrpc bridge carries a loop over Zenoh: this build has no Zenoh transport (build with `--features zenoh`)");
+    2
 }
 
 #[derive(Subcommand)]
@@ -373,6 +451,9 @@ fn main() -> ExitCode {
     if let Command::Ctl(a) = cli.command {
         return ExitCode::from(ctl(a));
     }
+    if let Command::Bridge(a) = cli.command {
+        return ExitCode::from(bridge(a));
+    }
     if let Command::Run(a) = cli.command {
         let code = match a.into_options() {
             Ok(opts) => madrpc_cli::runtime::cli::run(opts).unwrap_or_else(|e| {
@@ -407,7 +488,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             }
             Ok(())
         }
-        Command::Run(_) | Command::Ctl(_) | Command::Serve { .. } => unreachable!("handled in main"),
+        Command::Run(_) | Command::Ctl(_) | Command::Bridge(_) | Command::Serve { .. } => unreachable!("handled in main"),
         Command::Identify(a) => {
             let loop_name = shared_types::LoopName::new(&a.loop_name).map_err(|e| format!("--loop: {e}"))?;
             if a.from_csv.is_some() && a.external_plant {
@@ -555,6 +636,7 @@ impl RunArgs {
                 ..Default::default()
             },
             transport: self.transport.kind()?,
+            plant_connect: None,
         })
     }
 }

@@ -96,7 +96,8 @@ fn a_realtime_run_over_zenoh_completes_within_the_limits() {
     let _s = serial();
     let dir = tmpdir("rt");
     let l = loop_name("rt");
-    let mut run = spawn_run(&["--scenario", "dcmotor", "--mode", "realtime", "--ts-wall", "10ms", "--loop", &l, "--transport", "zenoh"], &dir);
+    let mut run =
+        spawn_run(&["--scenario", "dcmotor", "--mode", "realtime", "--ts-wall", "10ms", "--loop", &l, "--transport", "zenoh"], &dir);
     let (code, out, err) = wait_exit(&mut run, Duration::from_secs(120));
     assert_eq!(code, 0, "{out}\n{err}");
     let plant = json(&dir.join("plant.json"));
@@ -281,4 +282,72 @@ fn live_commands_over_zenoh_are_answered() {
     let f = &json(&dir.join("latency.json"))["faults"];
     assert_eq!(f["end"], "stopped", "{f}");
     assert_eq!(f["every_command_counted"], true, "{f}");
+}
+
+/// `madrpc bridge`: a plant of this machine that speaks only iceoryx2 (`plant-process` without
+/// `--transport`) driven by a controller over Zenoh through the bridge. In lockstep the trace
+/// equals the simulation's sample by sample; the bridge forwarded every measurement and every
+/// answer, gave the one remote controller one local node, dropped nothing, and measured what it
+/// added in each direction.
+#[test]
+fn the_bridge_makes_a_local_plant_controllable_over_zenoh() {
+    let _s = serial();
+    let dir = tmpdir("bridge");
+    let l = loop_name("bridge");
+    let endpoint = free_endpoint();
+    let sim = Command::new(madrpc_exe()).args(["sim", "--scenario", "gf", "--out"]).arg(dir.join("sim")).output().unwrap();
+    assert!(sim.status.success(), "{}", String::from_utf8_lossy(&sim.stderr));
+    let mut plant = Command::new(common::plant_exe())
+        .args(["--scenario", "gf", "--loop", &l, "--mode", "lockstep", "--start-timeout", "60s", "--report"])
+        .arg(dir.join("plant.json"))
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut bridge = Command::new(madrpc_exe())
+        .args(["bridge", "--loop", &l, "--listen", &endpoint, "--exit-after-run", "--report"])
+        .arg(dir.join("bridge.json"))
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut run = spawn_run(
+        &["--scenario", "gf", "--mode", "lockstep", "--external-plant", "--loop", &l, "--transport", "zenoh", "--connect", &endpoint],
+        &dir.join("run"),
+    );
+    let (code, out, err) = wait_exit(&mut run, Duration::from_secs(300));
+    assert_eq!(code, 0, "controller: {out}\n{err}");
+    let (pcode, _, perr) = wait_exit(&mut plant, Duration::from_secs(60));
+    assert_eq!(pcode, 0, "plant: {perr}");
+    let (bcode, _, berr) = wait_exit(&mut bridge, Duration::from_secs(60));
+    assert_eq!(bcode, 0, "bridge: {berr}");
+
+    let sim_rows = csv_rows(&dir.join("sim/trace.csv"));
+    let rows = csv_rows(&dir.join("run/trace.csv"));
+    assert_eq!(rows.len(), sim_rows.len(), "sample count");
+    for (k, (a, b)) in sim_rows.iter().zip(&rows).enumerate() {
+        assert_eq!(a, b, "row {k} through the bridge differs from the simulation");
+    }
+    let n = rows.len() as u64 - 1;
+    let b = json(&dir.join("bridge.json"));
+    assert_eq!(b["end"], "end of run", "{b}");
+    // every measurement, and the plant's end-of-run measurement after the last sample
+    assert_eq!(b["up"]["forwarded"], n + 1, "every measurement forwarded: {b}");
+    assert_eq!(b["down"]["forwarded"], n, "every answer forwarded: {b}");
+    assert_eq!(b["down"]["remotes"], 1, "{b}");
+    for (dir_, what) in
+        [("up", "malformed"), ("down", "malformed"), ("down", "unknown_origin"), ("up", "send_errors"), ("down", "send_errors")]
+    {
+        assert_eq!(b[dir_][what], 0, "{dir_}.{what}: {b}");
+    }
+    // every forward timed (hellos and their repeats too)
+    assert!(b["up"]["forward_ns"]["count"].as_u64().unwrap() >= n + 1, "{b}");
+    assert!(b["up"]["from_plant_ns"]["p50"].as_u64().unwrap() >= b["up"]["forward_ns"]["p50"].as_u64().unwrap(), "{b}");
+    let p = json(&dir.join("plant.json"));
+    assert_eq!(p["completed"], true, "{p}");
+    assert_eq!(p["clamps"]["count"], 0, "{p}");
+    assert_eq!(p["controller_handshakes"], 1, "{p}");
+    assert_eq!(json(&dir.join("run/latency.json"))["faults"]["transport"], "zenoh");
 }

@@ -179,16 +179,13 @@ impl ZenohLink {
             .express(true)
             .wait()
             .map_err(|e| zerr("declare a publisher on", key, e, ""))?;
-        let tx = ZenohTx {
-            publisher,
-            identity: ZBytes::from(self.identity.to_vec()),
-            last: Cell::new(None),
-            last_sent_ns: Cell::new(0),
-        };
+        let tx = ZenohTx { publisher, identity: ZBytes::from(self.identity.to_vec()), last: Cell::new(None), last_sent_ns: Cell::new(0) };
         Ok(Sender { port: TxPort::Zenoh(tx), name: key.to_owned() })
     }
 
-    fn receiver<T: Wire>(&self, key: &str, buffer: usize, strategy: WaitStrategy) -> Result<Receiver<T>, TransportError> {
+    /// A subscriber of `T` on `key` with a ring buffer of `buffer` samples (the ports use it; so
+    /// does `madrpc bridge`).
+    pub fn receiver<T: Wire>(&self, key: &str, buffer: usize, strategy: WaitStrategy) -> Result<Receiver<T>, TransportError> {
         let subscriber = self
             .session
             .declare_subscriber(key.to_owned())
@@ -238,8 +235,7 @@ impl ZenohLink {
 
     /// A client of the command queryable on `key`.
     pub fn command_getter(&self, key: &str) -> Result<CommandGetter, TransportError> {
-        let querier =
-            self.session.declare_querier(key.to_owned()).wait().map_err(|e| zerr("declare a querier on", key, e, ""))?;
+        let querier = self.session.declare_querier(key.to_owned()).wait().map_err(|e| zerr("declare a querier on", key, e, ""))?;
         Ok(CommandGetter { querier, key: key.to_owned() })
     }
 }
@@ -290,11 +286,7 @@ pub struct ZenohTx<T: Wire> {
 impl<T: Wire> ZenohTx<T> {
     #[inline]
     pub(super) fn send(&self, value: &T, name: &str) -> Result<usize, TransportError> {
-        self.publisher
-            .put(super::bytes_of(value))
-            .attachment(self.identity.clone())
-            .wait()
-            .map_err(|e| zerr("put on", name, e, ""))?;
+        self.publisher.put(super::bytes_of(value)).attachment(self.identity.clone()).wait().map_err(|e| zerr("put on", name, e, ""))?;
         self.last.set(Some(*value));
         self.last_sent_ns.set(mono_ns());
         Ok(1)
@@ -392,10 +384,7 @@ impl CommandQueryable {
 
 /// Answer a command query with the reply's bytes.
 pub(super) fn reply(query: &Query, reply: &CommandReply) -> Result<(), TransportError> {
-    query
-        .reply(query.key_expr().clone(), super::bytes_of(reply))
-        .wait()
-        .map_err(|e| zerr("reply on", query.key_expr().as_str(), e, ""))
+    query.reply(query.key_expr().clone(), super::bytes_of(reply)).wait().map_err(|e| zerr("reply on", query.key_expr().as_str(), e, ""))
 }
 
 /// `madrpc ctl`'s end: one `get` per request.
@@ -495,7 +484,8 @@ mod tests {
 
     #[test]
     fn the_config_has_explicit_endpoints_and_no_multicast() {
-        let ep = ZenohEndpoints { listen: vec!["tcp/127.0.0.1:7447".into()], connect: vec!["tcp/127.0.0.1:7448".into()], config_file: None };
+        let ep =
+            ZenohEndpoints { listen: vec!["tcp/127.0.0.1:7447".into()], connect: vec!["tcp/127.0.0.1:7448".into()], config_file: None };
         let c = zenoh_config(&ep).unwrap();
         assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
         assert_eq!(c.get_json("scouting/gossip/enabled").unwrap(), "false");

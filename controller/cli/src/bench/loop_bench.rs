@@ -52,6 +52,11 @@ pub struct LoopArgs {
     pub floor_share: f64,
     #[command(flatten)]
     pub transport: crate::transport_args::TransportArgs,
+    /// Zenoh: the endpoint the plant connects to instead of the controller's first `--listen`
+    /// (a relay, or a fault-injecting forwarder in front of the controller: see the README's
+    /// "Zenoh under network faults").
+    #[arg(long)]
+    pub plant_connect: Option<String>,
 }
 
 /// Where the two processes run.
@@ -227,6 +232,7 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
             unbounded: false,
             stream: crate::runtime::stream::StreamOptions::default(),
             transport: args.transport.kind()?,
+            plant_connect: args.plant_connect.clone(),
         };
         // The floor first: a timed sleep on the controller's core under the loop's policy.
         let floor_cycles = (args.steps as f64 * args.floor_share.clamp(0.0, 10.0)) as usize;

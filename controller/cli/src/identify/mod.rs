@@ -533,5 +533,6 @@ fn run_options(opts: &IdentifyOptions, loop_file: &std::path::Path, sub: &str) -
         unbounded: false,
         stream: crate::runtime::stream::StreamOptions { keep_rows: true, ..Default::default() },
         transport: opts.transport.clone(),
+        plant_connect: None,
     }
 }

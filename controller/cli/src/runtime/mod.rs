@@ -73,6 +73,9 @@ pub struct RunOptions {
     pub stream: stream::StreamOptions,
     /// iceoryx2 (default) or Zenoh with its endpoints (`--transport`, docs/protocol.md §12).
     pub transport: TransportKind,
+    /// Zenoh with a spawned plant: the endpoint the plant connects to instead of the controller's
+    /// first `--listen` (e.g. a relay or a fault-injecting forwarder in front of it).
+    pub plant_connect: Option<String>,
 }
 
 /// Errors that end `madrpc run`.
@@ -365,6 +368,7 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
     // With a spawned plant over Zenoh the controller listens on loopback unless told otherwise;
     // the child connects to it (docs/protocol.md §12).
     let (transport, child_connect) = spawned_plant_endpoints(&opts.transport, !opts.external_plant)?;
+    let child_connect = child_connect.map(|own| opts.plant_connect.clone().unwrap_or(own));
     let ports = ControllerPorts::open_with(&opts.loop_name, &controller_node_name(&opts.loop_name), opts.wait, &transport)?;
     // A plant already serving this loop would refuse our child's publishers: say so instead of
     // controlling it (docs/protocol.md §10).
@@ -376,14 +380,13 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
 
     // Live commands on madrpc/<loop>/command (docs/protocol.md §11).
     // Without them (another process holds the loop's command server) the loop still runs.
-    let mut commands =
-        match command::LiveCommands::open(&ports.link, &ports.names.command, &scenario, opts.controller, custom.is_none()) {
-            Ok(c) => Some(c),
-            Err(e) => {
-                eprintln!("madrpc: warning: no live commands on loop `{}`: {e}", opts.loop_name);
-                None
-            }
-        };
+    let mut commands = match command::LiveCommands::open(&ports.link, &ports.names.command, &scenario, opts.controller, custom.is_none()) {
+        Ok(c) => Some(c),
+        Err(e) => {
+            eprintln!("madrpc: warning: no live commands on loop `{}`: {e}", opts.loop_name);
+            None
+        }
+    };
 
     // The trace streams to disk (never preallocated from the run's length); the writer thread
     // and its ring are set up here, before the first sample.

@@ -169,6 +169,7 @@ pub fn run_options(spec: &ServiceSpec, index: usize, out: &Path) -> RunOptions {
         // The service prints its own table; per-loop status lines would interleave unlabelled.
         stream: crate::runtime::stream::StreamOptions { quiet: true, ..Default::default() },
         transport: shared_types::transport::TransportKind::Iceoryx2,
+        plant_connect: None,
     }
 }
 

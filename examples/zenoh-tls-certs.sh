@@ -4,7 +4,7 @@
 # it whose common name (CN) is the name — the name the access-control rules allow (the
 # controller's and the plant's, `--zenoh-tls-allow-*`).
 #
-#   scripts/zenoh-tls-certs.sh OUTDIR [--san SAN[,SAN…]] NAME…
+#   examples/zenoh-tls-certs.sh OUTDIR [--san SAN[,SAN…]] NAME…
 #
 # OUTDIR/ca.pem (give it to every peer), OUTDIR/ca.key (keep it off the peers), OUTDIR/NAME.pem and
 # OUTDIR/NAME.key (mode 0600) for each NAME. The certificates are valid for DNS:localhost,
