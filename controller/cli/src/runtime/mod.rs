@@ -6,6 +6,7 @@
 pub mod cli;
 pub mod command;
 pub mod latency;
+pub mod plant_clock;
 pub mod session;
 pub mod stream;
 pub mod supervisor;
@@ -199,13 +200,16 @@ fn handshake(
         None => {
             let deadline = mono_ns() + timeout.as_nanos() as u64;
             let mut origin = Origin::default();
+            // the plant's stamp on our clock (another host over Zenoh: docs/protocol.md §12)
+            let mut clock = plant_clock::PlantClock::new(ports.link.transport() == "iceoryx2");
             let got = ports.plant_hello.poll_until_from(
                 deadline,
                 |h, o| {
                     origin = o;
+                    clock.observe(h.header.stamp_ns, mono_ns());
                     let opens = match h.announce() {
                         Some(Announce::Start) => true,
-                        Some(Announce::State) => h.header.stamp_ns >= requested_ns,
+                        Some(Announce::State) => clock.local(h.header.stamp_ns) >= requested_ns,
                         // the history of a running plant: not an invitation
                         _ => false,
                     };

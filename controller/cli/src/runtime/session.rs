@@ -5,6 +5,7 @@
 
 use super::command::{LiveCommands, PollContext};
 use super::latency::LatencySet;
+use super::plant_clock::PlantClock;
 use super::stream::{StreamRow, TraceSink, LATE_ANSWER, PLANT_MISS};
 use madrpc::control::{Controller, StepInput, StepPath};
 use madrpc::metrics::OnlineMetrics;
@@ -320,6 +321,8 @@ impl Session<'_> {
         // The next measurement's instant on the plant's schedule (real time): the deadline of
         // the last one stepped, `t_{k+1}` (docs/protocol.md §7). `None`: not known.
         let mut next_arrival: Option<u64> = None;
+        // The plant's stamps and deadlines on our clock (another host over Zenoh: translated).
+        let mut plant_clock = PlantClock::new(self.ports.link.transport() == "iceoryx2");
         // The last step's input, for the warm-up's rehearsal (real time only).
         let mut last_input: Option<StepInput> = None;
         if let Some(o) = self.plant_origin {
@@ -415,7 +418,7 @@ impl Session<'_> {
                         self.faults.plant_lost_events += 1;
                         self.events.push(LoopEvent::PlantLost { session, k: expected, at_ns: mono_ns() });
                     }
-                    if let Some(end) = self.look_at_hellos(session, true)? {
+                    if let Some(end) = self.look_at_hellos(session, true, &mut plant_clock)? {
                         return Ok(end);
                     }
                     if !(self.plant_alive)() || (lost && mono_ns() - last_progress > s.give_up_ns) {
@@ -434,7 +437,10 @@ impl Session<'_> {
             let header_ok = m.header.check(MessageKind::Measurement).is_ok();
             if !header_ok {
                 self.faults.rejected_header += 1;
+            } else {
+                plant_clock.observe(m.header.stamp_ns, recv_ns);
             }
+            let (stamp_ns, deadline_ns) = (plant_clock.local(m.header.stamp_ns), plant_clock.local(m.deadline_ns));
             if header_ok && m.flags & measurement_flags::END_OF_RUN != 0 {
                 return Ok(if m.flags & measurement_flags::INTERRUPTED != 0 { SessionEnd::Interrupted } else { SessionEnd::Completed });
             }
@@ -515,7 +521,7 @@ impl Session<'_> {
                 u_last
             };
             let r = self.reference(k, y0);
-            let b = budget(realtime, &s, ts_wall, recv_ns, m.deadline_ns);
+            let b = budget(realtime, &s, ts_wall, recv_ns, deadline_ns);
             let held = self.commands.as_deref().is_some_and(|c| c.held());
             let t0 = mono_ns();
             let input = StepInput { y: y_ok.then_some(m.y), r, u_applied_prev: u_prev, budget: b };
@@ -554,13 +560,13 @@ impl Session<'_> {
             self.ports.actuation.send(&act)?;
             let sent_ns = mono_ns();
             actuation_seq += 1;
-            if realtime && m.deadline_ns != 0 && sent_ns > m.deadline_ns {
+            if realtime && deadline_ns != 0 && sent_ns > deadline_ns {
                 *self.late_answers += 1;
             }
-            let late = realtime && m.deadline_ns != 0 && sent_ns > m.deadline_ns;
+            let late = realtime && deadline_ns != 0 && sent_ns > deadline_ns;
             let timing = self.controller.last_timing();
             let (read_ns, compute_ns, answer_ns) =
-                (t0.saturating_sub(recv_ns).max(1), (t1 - t0).max(1), sent_ns.saturating_sub(m.header.stamp_ns).max(1));
+                (t0.saturating_sub(recv_ns).max(1), (t1 - t0).max(1), sent_ns.saturating_sub(stamp_ns).max(1));
             let (observer_ns, qp_ns) = (timing.observer_ns.max(1), timing.qp_ns.max(1));
             self.latency.read.saturating_record(read_ns);
             self.latency.compute.saturating_record(compute_ns);
@@ -568,7 +574,7 @@ impl Session<'_> {
             self.latency.qp.saturating_record(qp_ns);
             self.latency.answer.saturating_record(answer_ns);
             if let Some(c) = self.commands.as_deref_mut() {
-                c.record_answer(sent_ns.saturating_sub(m.header.stamp_ns));
+                c.record_answer(sent_ns.saturating_sub(stamp_ns));
             }
             let plant_miss = header_ok && m.flags & measurement_flags::DEADLINE_MISS != 0;
             self.record(StreamRow {
@@ -583,7 +589,7 @@ impl Session<'_> {
             });
             u_last = out.u;
             expected = k + 1;
-            next_arrival = (realtime && header_ok && m.deadline_ns != 0).then_some(m.deadline_ns);
+            next_arrival = (realtime && header_ok && deadline_ns != 0).then_some(deadline_ns);
             last_progress = sent_ns;
             // Between two samples: live commands (bounded, after the answer was sent).
             self.poll_commands(expected, u_last)?;
@@ -592,7 +598,7 @@ impl Session<'_> {
             }
             // After the answer, outside its latency: did the plant hand the loop to another
             // controller? (One hello at most per sample: bounded work, no allocation.)
-            if let Some(end) = self.look_at_hellos(session, false)? {
+            if let Some(end) = self.look_at_hellos(session, false, &mut plant_clock)? {
                 return Ok(end);
             }
         }
@@ -602,7 +608,7 @@ impl Session<'_> {
     /// names another controller in charge after our hand-shake ends the session
     /// ([`SessionEnd::LostLoop`]); one of another session is a new plant run
     /// ([`SessionEnd::NewSession`]).
-    fn look_at_hellos(&self, session: u64, drain: bool) -> Result<Option<SessionEnd>, TransportError> {
+    fn look_at_hellos(&self, session: u64, drain: bool, clock: &mut PlantClock) -> Result<Option<SessionEnd>, TransportError> {
         let me = std::process::id();
         let plant_node = self.plant_origin.map(|o| o.node);
         let mut newest_other: Option<(PlantHello, Origin)> = None;
@@ -616,8 +622,9 @@ impl Session<'_> {
             if plant_node.is_some_and(|n| n != origin.node) || h.check().is_err() {
                 continue;
             }
+            clock.observe(h.header.stamp_ns, mono_ns());
             let decision = matches!(h.announce(), Some(Announce::Accepted | Announce::Refused));
-            if decision && h.header.stamp_ns > self.hello_sent_ns && h.controller_pid != me {
+            if decision && clock.local(h.header.stamp_ns) > self.hello_sent_ns && h.controller_pid != me {
                 return Ok(Some(SessionEnd::LostLoop {
                     controller_pid: h.controller_pid,
                     refused: h.announce() == Some(Announce::Refused),
