@@ -23,6 +23,9 @@ pub struct Floor {
     pub cpus: (usize, usize),
     /// Late wake-ups of the companion thread.
     pub companion_late_wakeups: u64,
+    /// Cycles in which either thread woke late: a round trip needs both processes awake in
+    /// time, so this is the floor the loop's misses are read against.
+    pub late_cycles_either: u64,
 }
 
 impl Floor {
@@ -39,6 +42,7 @@ impl Floor {
             "rt": self.rt,
             "cpus": [self.cpus.0, self.cpus.1],
             "companion_late_wakeups": self.companion_late_wakeups,
+            "late_cycles_either": self.late_cycles_either,
         })
     }
 }
@@ -59,24 +63,53 @@ pub fn measure(ts_wall: Duration, cycles: usize, deadline: Duration, cpus: (usiz
     };
     let main = sleeper(cpus.0);
     let companion = sleeper(cpus.1);
-    let (lateness, late_wakeups, rt) = main.join().expect("the floor thread does not panic");
-    let (_, companion_late_wakeups, _) = companion.join().expect("the floor thread does not panic");
-    Floor { lateness, late_wakeups, rt, cpus, companion_late_wakeups }
+    let (lateness, main_late, rt) = main.join().expect("the floor thread does not panic");
+    let (_, companion_late, _) = companion.join().expect("the floor thread does not panic");
+    Floor {
+        lateness,
+        late_wakeups: main_late.count(),
+        rt,
+        cpus,
+        companion_late_wakeups: companion_late.count(),
+        late_cycles_either: main_late.union_count(&companion_late),
+    }
 }
 
-/// The timed-sleep loop of one floor thread: its lateness histogram and late wake-ups.
-fn timed_sleeps(t0: u64, period: u64, cycles: usize, deadline: u64) -> (Histogram<u64>, u64) {
+/// Which cycles of one floor thread woke late: one bit per cycle, far less than the trace row
+/// the loop itself keeps per step.
+struct LateCycles(Vec<u64>);
+
+impl LateCycles {
+    fn new(cycles: usize) -> Self {
+        LateCycles(vec![0; cycles.div_ceil(64)])
+    }
+    fn mark(&mut self, k: usize) {
+        self.0[k / 64] |= 1 << (k % 64);
+    }
+    fn count(&self) -> u64 {
+        self.0.iter().map(|w| u64::from(w.count_ones())).sum()
+    }
+    /// Cycles late in `self` or in `other` (the same cycle counted once).
+    fn union_count(&self, other: &LateCycles) -> u64 {
+        self.0.iter().zip(&other.0).map(|(a, b)| u64::from((a | b).count_ones())).sum()
+    }
+}
+
+/// The timed-sleep loop of one floor thread: its lateness histogram and late cycles.
+fn timed_sleeps(t0: u64, period: u64, cycles: usize, deadline: u64) -> (Histogram<u64>, LateCycles) {
     let mut lateness = shared_types::hgrm::latency_histogram();
-    let mut late = 0;
-    for k in 0..cycles as u64 {
+    let mut late = LateCycles::new(cycles);
+    for k in 0..cycles {
         if shared_types::signal::termination_requested().is_some() {
             break;
         }
-        let target = t0 + k * period;
+        let target = t0 + k as u64 * period;
         while !sleep_until_ns(target) && shared_types::signal::termination_requested().is_none() {}
         let woke = mono_ns().saturating_sub(target);
         lateness.saturating_record(woke.max(1));
-        late += u64::from(woke > deadline);
+        if woke > deadline {
+            late.mark(k);
+        }
     }
     (lateness, late)
 }
@@ -98,6 +131,19 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_cycle_late_on_both_cores_counts_once() {
+        let (mut a, mut b) = (LateCycles::new(130), LateCycles::new(130));
+        for k in [0, 63, 64, 129] {
+            a.mark(k);
+        }
+        for k in [63, 65, 129] {
+            b.mark(k);
+        }
+        assert_eq!((a.count(), b.count()), (4, 3));
+        assert_eq!(a.union_count(&b), 5, "0, 63, 64, 65, 129");
+    }
+
+    #[test]
     fn the_floor_counts_every_cycle_and_no_wake_up_is_early() {
         let f = measure(Duration::from_millis(1), 50, Duration::from_millis(10), (0, 0), None);
         assert_eq!(f.lateness.len(), 50);
@@ -105,6 +151,8 @@ mod tests {
         assert_eq!(f.to_json()["cpus"], serde_json::json!([0, 0]));
         assert!(f.lateness.min() >= 1, "lateness is recorded as >= 1 ns");
         assert!(f.late_wakeups <= 50);
+        assert!(f.late_cycles_either >= f.late_wakeups.max(f.companion_late_wakeups));
+        assert!(f.late_cycles_either <= f.late_wakeups + f.companion_late_wakeups);
         let (me, _) = cpu_times();
         assert!(me > 0);
     }

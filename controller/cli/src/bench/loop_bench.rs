@@ -268,7 +268,8 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
          `floor`: before each configuration, the machine's own wake-up lateness on the controller's core under the same \
          policy and placement (a `cyclictest`-like absolute timed sleep every Ts_wall, a companion sleeper in phase on the \
          plant's core, as many cycles as steps × `--floor-share`); its \
-         late wake-ups (later than Ts_wall/2) are what no software can beat. CPU: process CPU time over the run's wall time.\n"
+         late wake-ups (later than Ts_wall/2) are what no software can beat; a round trip needs both processes awake, so \
+         `on either core` (cycles in which either sleeper woke late) is the floor of a two-process loop. CPU: process CPU time over the run's wall time.\n"
     );
     let _ = writeln!(
         md,
@@ -323,7 +324,7 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
             let h = &f.lateness;
             let _ = writeln!(
                 md,
-                "| {:?} | {} | {} | floor (wake-up lateness) | {} | {} | {} | {} | {} | {} | | {} late wake-ups | {:.1e} | | |",
+                "| {:?} | {} | {} | floor (wake-up lateness) | {} | {} | {} | {} | {} | {} | | {} late wake-ups ({} on either core) | {:.1e} | | |",
                 o.ts_wall,
                 o.placement.as_str(),
                 o.wait,
@@ -334,6 +335,7 @@ pub fn run(args: &LoopArgs) -> Result<(), Box<dyn Error>> {
                 us(h.value_at_quantile(0.9999)),
                 us(h.max()),
                 f.late_wakeups,
+                f.late_cycles_either,
                 f.late_wakeups as f64 / h.len().max(1) as f64,
             );
         }
