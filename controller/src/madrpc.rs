@@ -10,6 +10,7 @@ pub use crate::predictive::mpc_core::GUARD_TOLERANCE;
 use crate::predictive::mpc_core::{MpcCore, SolverSettings};
 use crate::predictive::{MpcQp, PredictionMatrices, TerminalSlack, Weights};
 use crate::rejector::{DisturbanceRejector, ModifiedPlant};
+use std::time::Instant;
 
 /// The MADRPC controller: a [`DisturbanceRejector`] that makes the plant look like the
 /// modified plant, and a constrained MPC of that modified plant (nominal QP with a shared
@@ -23,7 +24,32 @@ pub struct Madrpc {
     rejector: DisturbanceRejector,
     core: MpcCore,
     warnings: Vec<String>,
-    timing: StepTiming,
+    timing: StepClock,
+}
+
+/// The clock readings of the last step (start, after the observer, end), converted into a
+/// [`StepTiming`] only when it is asked for ([`Controller::last_timing`]): the step itself only
+/// reads the clock.
+#[derive(Debug, Clone, Copy)]
+struct StepClock {
+    start: Instant,
+    observed: Instant,
+    end: Instant,
+}
+
+impl StepClock {
+    fn new() -> Self {
+        let now = Instant::now();
+        StepClock { start: now, observed: now, end: now }
+    }
+
+    fn timing(&self) -> StepTiming {
+        let ns = |d: std::time::Duration| d.as_nanos() as u64;
+        StepTiming {
+            observer_ns: ns(self.observed.saturating_duration_since(self.start)),
+            qp_ns: ns(self.end.saturating_duration_since(self.observed)),
+        }
+    }
 }
 
 impl Madrpc {
@@ -47,7 +73,7 @@ impl Madrpc {
         };
         // docs/method.md §7 conventions: u0_{-1} = 0, u_{-1} = u_ss, and ur_{-1} = -u_ss.
         let core = MpcCore::new(pred, &w, setup.limits, solver, setup.u_ss, 0.0)?;
-        Ok(Madrpc { rejector, core, warnings, cfg, timing: StepTiming::default() })
+        Ok(Madrpc { rejector, core, warnings, cfg, timing: StepClock::new() })
     }
 
     /// The validated configuration the controller was built from.
@@ -117,7 +143,7 @@ impl Controller for Madrpc {
     }
 
     fn last_timing(&self) -> StepTiming {
-        self.timing
+        self.timing.timing()
     }
 
     fn solver_counts(&self) -> crate::predictive::mpc_core::SolverCounts {
@@ -139,12 +165,13 @@ impl Controller for Madrpc {
     }
 
     fn hold(&mut self, input: &StepInput, u_hold: f64) -> StepOutput {
-        let t_start = std::time::Instant::now();
+        let start = Instant::now();
         let u_prev = self.core.applied_prev(input.u_applied_prev);
         let xh = self.rejector.observe(input.y.filter(|v| v.is_finite()), u_prev);
         let ur = self.rejector.compensation();
         self.core.rebase(u_hold, ur);
-        self.timing = StepTiming { observer_ns: t_start.elapsed().as_nanos() as u64, qp_ns: 0 };
+        let end = Instant::now();
+        self.timing = StepClock { start, observed: end, end };
         StepOutput {
             u: u_hold,
             u0: u_hold + ur,
@@ -171,7 +198,7 @@ impl Controller for Madrpc {
     }
 
     fn step(&mut self, input: &StepInput) -> StepOutput {
-        let t_start = std::time::Instant::now();
+        let start = Instant::now();
         // The applied input echo must be usable; otherwise trust our own last output.
         let u_prev = self.core.applied_prev(input.u_applied_prev);
         let y = input.y.filter(|v| v.is_finite());
@@ -180,11 +207,10 @@ impl Controller for Madrpc {
         // 1. Rejector: observer fed the applied input (docs/method.md §4), compensation ur_k.
         let xh = self.rejector.observe(y, u_prev);
         let ur = self.rejector.compensation();
-        let t_observed = std::time::Instant::now();
+        let observed = Instant::now();
         let out = self.core.step(&[xh[0], xh[1]], 0.0, r, u_prev, ur, y.is_some(), input.budget);
         // "qp" covers the QP's vectors, warm point, solve(s) and guard: everything after the observer.
-        self.timing =
-            StepTiming { observer_ns: t_observed.duration_since(t_start).as_nanos() as u64, qp_ns: t_observed.elapsed().as_nanos() as u64 };
+        self.timing = StepClock { start, observed, end: Instant::now() };
         StepOutput {
             u: out.u,
             u0: out.u0,

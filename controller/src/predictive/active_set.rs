@@ -288,6 +288,23 @@ fn runs(entries: &[(usize, usize, f64)], vals: &mut Vec<f64>) -> Vec<Run> {
     out
 }
 
+/// Whether a row of one [`Run`] is violated (or NaN) at the start of a solve, from the
+/// caller's right-hand sides: `!(val x_j - rhs_k >= -tol_k)` with `rhs_k = -b_k / |a_k|` and
+/// `tol_k = feas_tol (1 + |rhs_k|)` formed as the normalisation pass of a solve forms them.
+#[inline]
+#[allow(clippy::needless_range_loop)] // one index over equal-length slices is what vectorises
+fn run_flagged(vals: &[f64], xs: &[f64], b: &[f64], inv: &[f64], feas_tol: f64) -> bool {
+    let n = vals.len();
+    let (xs, b, inv) = (&xs[..n], &b[..n], &inv[..n]);
+    let mut flagged = false;
+    for i in 0..n {
+        let rk = -b[i] * inv[i];
+        let tk = feas_tol * (1.0 + rk.abs());
+        flagged |= !(vals[i] * xs[i] - rk >= -tk);
+    }
+    flagged
+}
+
 impl RowGroups {
     fn new(kinds: &[RowKind]) -> Self {
         let mut g = RowGroups::default();
@@ -399,7 +416,50 @@ struct ScreenBlock {
     margin_c: f64,
 }
 
+/// The lower bound of [`SlackScreen`] for one row at `theta` (`m = 4`, the packed form):
+/// `S_k theta + c_k - (smax_k |theta|_1 + cabs_k)`.
+#[inline]
+fn row_bound4(e: &[f64; 7], t: [f64; 4], theta_l1: f64) -> f64 {
+    let sk = (e[0] * t[0] + e[1] * t[1]) + (e[2] * t[2] + e[3] * t[3]) + e[4];
+    sk - (e[5] * theta_l1 + e[6])
+}
+
+impl ScreenBlock {
+    /// The block's bound at `theta` (`m = 4`; see [`ScreenBlock`]).
+    #[inline]
+    fn bound4(&self, t: [f64; 4], theta_l1: f64) -> f64 {
+        let (ce, ra) = (&self.centre[..4], &self.radius[..4]);
+        let a = [t[0].abs(), t[1].abs(), t[2].abs(), t[3].abs()];
+        let sk = ((ce[0] * t[0] + ce[1] * t[1]) + (ce[2] * t[2] + ce[3] * t[3])) + self.c_min;
+        let w = ((ra[0] * a[0] + ra[1] * a[1]) + (ra[2] * a[2] + ra[3] * a[3])) + (self.margin_l1 * theta_l1 + self.margin_c);
+        sk - w
+    }
+}
+
 impl SlackScreen {
+    /// The lower bound for the screened row at position `r` at `theta` (any `m`).
+    #[inline]
+    fn row_bound(&self, r: usize, theta: &[f64], theta_l1: f64) -> f64 {
+        let sk = dot(&self.s[r * self.m..(r + 1) * self.m], theta) + self.c[r];
+        sk - (self.smax[r] * theta_l1 + self.cabs[r])
+    }
+
+    /// Whether every screened row's bound at `theta` is non-negative (no row can be violated
+    /// at the start point), by the same bounds as [`DenseActiveSet::anchor_at_start`]; nothing
+    /// is stored. `theta` must fit (length `m`, finite).
+    fn clears(&self, theta: &[f64]) -> bool {
+        let theta_l1: f64 = theta.iter().map(|v| v.abs()).sum();
+        match theta {
+            &[t0, t1, t2, t3] if self.packed4.len() == self.rows.len() => {
+                let t = [t0, t1, t2, t3];
+                self.blocks
+                    .iter()
+                    .all(|b| b.bound4(t, theta_l1) >= 0.0 || self.packed4[b.start..b.end].iter().all(|e| row_bound4(e, t, theta_l1) >= 0.0))
+            }
+            _ => (0..self.rows.len()).all(|r| self.row_bound(r, theta, theta_l1) >= 0.0),
+        }
+    }
+
     /// The [`ScreenBlock`]s of the screen's rows.
     fn blocks(&self) -> Vec<ScreenBlock> {
         let m = self.m;
@@ -440,6 +500,9 @@ impl SlackScreen {
 struct AffineStart {
     m: usize,
     t: Vec<f64>,
+    /// For `m = 4`: `T` column-major (`t_cols[j * n + i] = T_ij`), so `x` is formed by one
+    /// vectorised pass with the same sums as the row-major form.
+    t_cols: Vec<f64>,
     t_abs: Vec<f64>,
     t0: Vec<f64>,
     t0_abs: Vec<f64>,
@@ -851,7 +914,8 @@ impl DenseActiveSet {
         };
         let (t, t_abs, t0, t0_abs) = map(n, &eq.x_map);
         let finite = t.iter().chain(&t_abs).chain(&t0).chain(&t0_abs).all(|v| v.is_finite());
-        finite.then_some(AffineStart { m, t, t_abs, t0, t0_abs })
+        let t_cols = if m == 4 { (0..m * n).map(|k| t[(k % n) * m + k / n]).collect() } else { Vec::new() };
+        finite.then_some(AffineStart { m, t, t_cols, t_abs, t0, t0_abs })
     }
 
     /// The [`SlackScreen`] of a parametrisation from its [`AffineStart`]: `None` when no dense
@@ -934,12 +998,9 @@ impl DenseActiveSet {
         match theta {
             // The modified plant (docs/method.md §5): theta = (r, x1, x2, u_in).
             &[t0, t1, t2, t3] if sc.packed4.len() == sc.rows.len() => {
-                let a = [t0.abs(), t1.abs(), t2.abs(), t3.abs()];
+                let t = [t0, t1, t2, t3];
                 for b in &sc.blocks {
-                    let (ce, ra) = (&b.centre[..4], &b.radius[..4]);
-                    let sk = ((ce[0] * t0 + ce[1] * t1) + (ce[2] * t2 + ce[3] * t3)) + b.c_min;
-                    let w = ((ra[0] * a[0] + ra[1] * a[1]) + (ra[2] * a[2] + ra[3] * a[3])) + (b.margin_l1 * theta_l1 + b.margin_c);
-                    let block_bound = sk - w;
+                    let block_bound = b.bound4(t, theta_l1);
                     if block_bound >= 0.0 {
                         for &k in &sc.rows[b.start..b.end] {
                             self.s_ref[k] = block_bound;
@@ -947,8 +1008,7 @@ impl DenseActiveSet {
                         continue;
                     }
                     for (&k, e) in sc.rows[b.start..b.end].iter().zip(&sc.packed4[b.start..b.end]) {
-                        let sk = (e[0] * t0 + e[1] * t1) + (e[2] * t2 + e[3] * t3) + e[4];
-                        let bound = sk - (e[5] * theta_l1 + e[6]);
+                        let bound = row_bound4(e, t, theta_l1);
                         self.s_ref[k] = bound;
                         negative |= bound < 0.0;
                     }
@@ -956,8 +1016,7 @@ impl DenseActiveSet {
             }
             _ => {
                 for (r, &k) in sc.rows.iter().enumerate() {
-                    let sk = dot(&sc.s[r * sc.m..(r + 1) * sc.m], theta) + sc.c[r];
-                    let bound = sk - (sc.smax[r] * theta_l1 + sc.cabs[r]);
+                    let bound = sc.row_bound(r, theta, theta_l1);
                     self.s_ref[k] = bound;
                     negative |= bound < 0.0;
                 }
@@ -1307,6 +1366,20 @@ impl DenseActiveSet {
     /// lazily, and one iteration per equality as in the sequential phase (`x` is already this
     /// solve's dual-feasible iterate if the budget stops here).
     fn finish_equality_start(&mut self, q: &[f64], ctr: &mut Counter) -> Result<(), Stop> {
+        self.equality_multipliers(q);
+        if !self.x_finite() || self.u[..self.me].iter().any(|v| !v.is_finite()) {
+            return Err(Stop::Numerical);
+        }
+        for _ in 0..self.me {
+            ctr.tick()?;
+        }
+        Ok(())
+    }
+
+    /// The equalities active with their multipliers `u = U_q q + U_r rhs_eq` ([`EqualityPhase`]),
+    /// `J`, `R` to be restored lazily.
+    #[inline]
+    fn equality_multipliers(&mut self, q: &[f64]) {
         let (n, mi, me) = (self.n, self.mi, self.me);
         let eq = self.eq_phase.as_ref().expect("equality phase");
         let w = n + me;
@@ -1317,13 +1390,6 @@ impl DenseActiveSet {
         }
         self.iq = me;
         self.factor_valid = false;
-        if !self.x_finite() || self.u[..me].iter().any(|v| !v.is_finite()) {
-            return Err(Stop::Numerical);
-        }
-        for _ in 0..me {
-            ctr.tick()?;
-        }
-        Ok(())
     }
 
     /// Start of a solve from the parameter `theta` ([`AffineStart`]): `x` of the
@@ -1331,15 +1397,34 @@ impl DenseActiveSet {
     /// after [`Self::start_after_equalities`]. `Ok(false)` (nothing done) without the map or when
     /// `theta` does not fit or is not finite.
     fn start_from_theta(&mut self, theta: &[f64], q: &[f64], ctr: &mut Counter) -> Result<bool, Stop> {
-        let Some(st) = self.affine.as_ref() else { return Ok(false) };
-        if theta.len() != st.m || !theta.iter().all(|v| v.is_finite()) {
+        if !self.x_from_theta(theta) {
             return Ok(false);
+        }
+        // The multipliers as in the plain start.
+        self.finish_equality_start(q, ctr)?;
+        Ok(true)
+    }
+
+    /// `x = T theta + t0` ([`AffineStart`]); false (nothing done) without the map or when
+    /// `theta` does not fit or is not finite.
+    #[inline]
+    #[allow(clippy::needless_range_loop)] // one index over equal-length slices is what vectorises
+    fn x_from_theta(&mut self, theta: &[f64]) -> bool {
+        let Some(st) = self.affine.as_ref() else { return false };
+        if theta.len() != st.m || !theta.iter().all(|v| v.is_finite()) {
+            return false;
         }
         match theta {
             // The modified plant (docs/method.md §5): theta = (r, x1, x2, u_in).
             &[a, b, c, d] => {
-                for ((xi, t), &t0) in self.x.iter_mut().zip(st.t.chunks_exact(4)).zip(&st.t0) {
-                    *xi = ((t[0] * a + t[1] * b) + (t[2] * c + t[3] * d)) + t0;
+                let n = self.n;
+                let (x, t0) = (&mut self.x[..n], &st.t0[..n]);
+                let (c0, rest) = st.t_cols.split_at(n);
+                let (c1, rest) = rest.split_at(n);
+                let (c2, c3) = rest.split_at(n);
+                let c3 = &c3[..n];
+                for i in 0..n {
+                    x[i] = ((c0[i] * a + c1[i] * b) + (c2[i] * c + c3[i] * d)) + t0[i];
                 }
             }
             _ => {
@@ -1348,9 +1433,7 @@ impl DenseActiveSet {
                 }
             }
         }
-        // The multipliers as in the plain start.
-        self.finish_equality_start(q, ctr)?;
-        Ok(true)
+        true
     }
 
     /// Start of a solve without precomputation: unconstrained minimiser, then the equalities one
@@ -1617,6 +1700,110 @@ impl QpBackend for DenseActiveSet {
 }
 
 impl DenseActiveSet {
+    /// The common case of a solve from `theta`, decided without the general iteration: the
+    /// start point from `theta` (the equality-constrained optimum, [`AffineStart`]) satisfies
+    /// every inequality row, so it is the optimum. The test of each structured row is the first
+    /// scan's (`!(n_k'x - rhs_k >= -tol_k)` with `rhs_k`, `tol_k` formed as the normalisation
+    /// pass forms them), the dense rows are cleared by the screen's bounds alone
+    /// ([`SlackScreen::clears`]); start point, multipliers, iterations and objective are the
+    /// general path's, so the answer is the general path's bit for bit. The right-hand sides of
+    /// the inequalities are not stored and the scan's reference is not moved (it stays the
+    /// consistent one of an earlier solve).
+    ///
+    /// `None` (the general path then runs; only `x`, `u` and the active list were overwritten,
+    /// which it forms anew) when there is no map or no precomputed equality phase, `theta` does
+    /// not fit, a row is all zero, a warm start is pending, `b_ineq` is not finite, a row may
+    /// be violated, the start is not finite, the budget ends within the equalities or the
+    /// deadline has passed.
+    fn solve_at_start_point(
+        &mut self,
+        theta: &[f64],
+        q: &[f64],
+        b_ineq: &[f64],
+        b_eq: &[f64],
+        budget: QpBudget,
+        z: &mut [f64],
+    ) -> Option<QpReport> {
+        let (mi, me) = (self.mi, self.me);
+        let warm = self.settings.warm_start && self.warm_len > 0;
+        if self.eq_phase.is_none() || warm || !self.zero_rows.is_empty() {
+            return None;
+        }
+        // b_ineq = +-inf and NaN are the general path's to answer.
+        let mut finite = true;
+        for b in b_ineq {
+            finite &= b.is_finite();
+        }
+        if !finite || !self.x_from_theta(theta) {
+            return None;
+        }
+        if let Some(deadline) = budget.deadline {
+            if Instant::now() >= deadline {
+                return None;
+            }
+        }
+        let g = &self.groups;
+        if !g.prefix.is_empty() {
+            let mut acc = 0.0;
+            for (p, &x) in self.prefix.iter_mut().zip(&self.x) {
+                acc += x;
+                *p = acc;
+            }
+        }
+        let ft = self.settings.feas_tol;
+        let mut flagged = false;
+        for (runs, src) in [(&g.unit_runs, &self.x[..]), (&g.prefix_runs, &self.prefix[..])] {
+            for r in runs {
+                flagged |= run_flagged(
+                    &g.run_vals[r.off..r.off + r.len],
+                    &src[r.j0..r.j0 + r.len],
+                    &b_ineq[r.k0..r.k0 + r.len],
+                    &self.inv_norm[r.k0..r.k0 + r.len],
+                    ft,
+                );
+            }
+        }
+        if flagged {
+            return None;
+        }
+        if !self.groups.dense.is_empty() {
+            // Every dense row must be screened (the screen lists them all) and cleared.
+            match self.screen.as_ref() {
+                Some(sc) if sc.rows.len() == self.groups.dense.len() && sc.clears(theta) => {}
+                _ => return None,
+            }
+        }
+        // The equalities as the normalisation pass sets them (no zero row: the phase exists).
+        for (e, &b) in b_eq.iter().enumerate() {
+            let r = b * self.inv_norm[mi + e];
+            self.rhs[mi + e] = r;
+            self.tol[mi + e] = ft * (1.0 + r.abs());
+        }
+        // Only the rows of the last run can be marked active.
+        for &k in &self.act[..self.iq] {
+            if k < mi {
+                self.is_active[k] = false;
+            }
+        }
+        self.equality_multipliers(q);
+        if !self.x_finite() || self.u[..me].iter().any(|v| !v.is_finite()) {
+            return None;
+        }
+        let limit = self.settings.max_iter.unwrap_or(self.default_max_iter).min(budget.max_iter);
+        let mut ctr = Counter { iters: 0, limit, deadline: budget.deadline, every: self.settings.time_check_every.max(1), since_check: 0 };
+        for _ in 0..me {
+            ctr.tick().ok()?;
+        }
+        self.cand_valid = false;
+        if self.screen.is_some() {
+            self.reanchor = false;
+        }
+        self.evaluated = self.groups.unit.len() + self.groups.prefix.len();
+        self.write_results(z);
+        self.warm_len = 0;
+        Some(QpReport { status: QpStatus::Optimal, iterations: ctr.iters, objective: self.objective(q) })
+    }
+
     /// The solve behind [`QpBackend::solve`] and [`QpBackend::solve_parametric`].
     fn solve_with(&mut self, theta: Option<&[f64]>, q: &[f64], b_ineq: &[f64], b_eq: &[f64], budget: QpBudget, z: &mut [f64]) -> QpReport {
         let n = self.n;
@@ -1629,6 +1816,11 @@ impl DenseActiveSet {
         }
         if q.iter().chain(b_eq).any(|v| !v.is_finite()) {
             return fail(QpStatus::NumericalError);
+        }
+        if let Some(theta) = theta {
+            if let Some(rep) = self.solve_at_start_point(theta, q, b_ineq, b_eq, budget, z) {
+                return rep;
+            }
         }
         let ft = self.settings.feas_tol;
         // One pass normalises the right-hand sides and notes NaN and -inf (checked after it).

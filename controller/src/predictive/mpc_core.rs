@@ -11,7 +11,7 @@
 //! the threshold above which a clamp of the final guard is counted (`guard_clamped`).
 
 use super::prediction::PredictionMatrices;
-use super::qp::free_response;
+use super::qp::{free_response, free_response_and_error};
 use super::warm_point::{admissible_interval, clamp_forward, shift};
 use super::{build_backend, MpcQp, QpBackend, QpBudget, QpReport, QpStatus, StepVectors, TerminalSlack, Weights};
 use crate::config::{BackendKind, ConfigError};
@@ -135,6 +135,35 @@ pub(crate) struct CoreOutput {
     pub guard_clamped: bool,
 }
 
+/// What the constraint-only warm point is formed from (the fields of [`MpcCore`] it reads, so
+/// that it can be formed while the step's vectors borrow the free responses).
+struct WarmPlan<'a> {
+    plan_applied: &'a [f64],
+    has_plan: bool,
+    u0_prev: f64,
+    limits: &'a Limits,
+}
+
+impl WarmPlan<'_> {
+    /// The previous plan's applied inputs shifted by one (or the applied input held), clamped
+    /// forward into the hard rows, as MPC moves with the new compensation `ur` (docs/method.md §5a
+    /// step 3), into `du0`; `warm_applied` is scratch.
+    fn fill(&self, u_prev: f64, ur: f64, warm_applied: &mut [f64], du0: &mut [f64]) {
+        warm_applied.copy_from_slice(self.plan_applied);
+        if self.has_plan {
+            shift(warm_applied);
+        } else {
+            warm_applied.fill(u_prev);
+        }
+        clamp_forward(warm_applied, u_prev, self.limits);
+        // Back to MPC moves with the new compensation: u0_i = v_i + ur_k.
+        du0[0] = warm_applied[0] + ur - self.u0_prev;
+        for (d, w) in du0[1..].iter_mut().zip(warm_applied.windows(2)) {
+            *d = w[1] - w[0];
+        }
+    }
+}
+
 /// Shared MPC machinery; see the module documentation.
 pub(crate) struct MpcCore {
     pub pred: PredictionMatrices,
@@ -212,23 +241,10 @@ impl MpcCore {
     }
 
     /// Fill the constraint-only warm point (docs/method.md §5a step 3) into `self.du0` and
-    /// `self.warm_applied`; returns false when there is no previous plan (it is then the hold
-    /// plan).
-    fn warm_point(&mut self, u_prev: f64, ur: f64) -> bool {
-        let c = self.pred.c;
-        self.warm_applied.copy_from_slice(&self.plan_applied);
-        if self.has_plan {
-            shift(&mut self.warm_applied);
-        } else {
-            self.warm_applied.fill(u_prev);
-        }
-        clamp_forward(&mut self.warm_applied, u_prev, &self.limits);
-        // Back to MPC moves with the new compensation: u0_i = v_i + ur_k.
-        self.du0[0] = self.warm_applied[0] + ur - self.u0_prev;
-        for i in 1..c {
-            self.du0[i] = self.warm_applied[i] - self.warm_applied[i - 1];
-        }
-        self.has_plan
+    /// `self.warm_applied` (without a previous plan it is the hold plan).
+    fn warm_point(&mut self, u_prev: f64, ur: f64) {
+        let plan = WarmPlan { plan_applied: &self.plan_applied, has_plan: self.has_plan, u0_prev: self.u0_prev, limits: &self.limits };
+        plan.fill(u_prev, ur, &mut self.warm_applied, &mut self.du0);
     }
 
     /// Start over from the applied input `u_prev` with compensation `ur` (a bumpless swap or a
@@ -297,9 +313,16 @@ impl MpcCore {
     ) -> CoreOutput {
         let c = self.pred.c;
         let u_in = self.u0_prev + free_input_offset;
-        free_response(&self.pred.p_mat, &self.pred.v, x, u_in, &mut self.y_free);
-        free_response(&self.pred.pt, &self.pred.vt, x, u_in, &mut self.yt_free);
         let has_output_offset = output_offset != 0.0;
+        // The tracking error of the free response (the cost offset's sum) in the same pass,
+        // unless an output offset is added afterwards.
+        let mut tracking_error = None;
+        if has_output_offset {
+            free_response(&self.pred.p_mat, &self.pred.v, x, u_in, &mut self.y_free);
+        } else {
+            tracking_error = Some(free_response_and_error(&self.pred.p_mat, &self.pred.v, x, u_in, r, &mut self.y_free));
+        }
+        free_response(&self.pred.pt, &self.pred.vt, x, u_in, &mut self.yt_free);
         if has_output_offset {
             self.y_free.iter_mut().chain(self.yt_free.iter_mut()).for_each(|y| *y += output_offset);
         }
@@ -312,8 +335,14 @@ impl MpcCore {
             self.hold_plan(u_prev, ur);
             path = StepPath::RejectedSample;
         } else {
-            // 3. Constraint-only warm point (also the answer of last resort).
-            let had_plan = self.warm_point(u_prev, ur);
+            // 3. Constraint-only warm point (also the answer of last resort): formed before the
+            // solve only for a backend that starts from it, else only when no solution came.
+            let had_plan = self.has_plan;
+            let mut warm_formed = false;
+            if self.nominal.backend.uses_warm_point() {
+                self.warm_point(u_prev, ur);
+                warm_formed = true;
+            }
             // 2. Vectors of the nominal QP.
             let sv = StepVectors {
                 y_free: &self.y_free,
@@ -326,12 +355,20 @@ impl MpcCore {
                 state: if has_output_offset { None } else { Some((x, u_in)) },
             };
             let nom = &mut self.nominal;
-            let offset = nom.qp.cost_offset(&sv);
+            let offset = match tracking_error {
+                Some(e) => nom.qp.cost_offset_from_error(e),
+                None => nom.qp.cost_offset(&sv),
+            };
             // 4. Solve within the budget.
             let rep = nom.fill_and_solve(&sv, &self.du0, budget);
             iterations += rep.iterations;
             self.counts.count(rep.status, nom.backend.as_ref());
             let try_fallback = rep.status.is_infeasible() || (rep.status == QpStatus::NumericalError && self.fallback_on_numerical_error);
+            if !rep.status.has_solution() && !warm_formed {
+                let plan =
+                    WarmPlan { plan_applied: &self.plan_applied, has_plan: self.has_plan, u0_prev: self.u0_prev, limits: &self.limits };
+                plan.fill(u_prev, ur, &mut self.warm_applied, &mut self.du0);
+            }
             path = if rep.status.has_solution() {
                 self.du0.copy_from_slice(&nom.z[..c]);
                 cost = rep.objective + offset;

@@ -355,6 +355,12 @@ impl MpcQp {
         self.gamma * s.y_free.iter().map(|y| (s.r - y) * (s.r - y)).sum::<f64>()
     }
 
+    /// [`MpcQp::cost_offset`] from the tracking error `sum_i (r - y_free_i)^2` already summed
+    /// (by [`free_response_and_error`]).
+    pub fn cost_offset_from_error(&self, tracking_error: f64) -> f64 {
+        self.gamma * tracking_error
+    }
+
     /// Slack values that make the soft rows of a given move plan feasible (used to complete a
     /// warm point): `xi1` the largest output-row violation (or 0), `xi2` the terminal residuals.
     pub fn complete_slacks(&self, du0: &[f64], b_ineq: &[f64], b_eq: &[f64], z: &mut [f64]) {
@@ -397,6 +403,7 @@ impl MpcQp {
 /// `P` is column-major, so its columns are contiguous slices and the loop runs without index
 /// checks; every entry is summed in the same order as `((P_i0 x_0 + P_i1 x_1) + ..) + V_i u0_prev`,
 /// so the result is bit for bit the row-by-row formula.
+#[allow(clippy::needless_range_loop)] // one index over equal-length slices is what vectorises
 pub fn free_response(p_mat: &DMatrix<f64>, v: &DVector<f64>, x: &[f64], u0_prev: f64, out: &mut [f64]) {
     let rows = out.len();
     let cols = p_mat.as_slice();
@@ -404,9 +411,10 @@ pub fn free_response(p_mat: &DMatrix<f64>, v: &DVector<f64>, x: &[f64], u0_prev:
     match x {
         // The modified plant (docs/method.md §5): two states, the common case, unrolled.
         [x0, x1] if p_mat.nrows() == rows && p_mat.ncols() == 2 => {
+            // Equal-length slices indexed in one loop: no bounds checks, vectorised.
             let (c0, c1) = (&cols[..rows], &cols[rows..2 * rows]);
-            for (((o, &p0), &p1), &vi) in out.iter_mut().zip(c0).zip(c1).zip(v) {
-                *o = (0.0 + p0 * x0 + p1 * x1) + vi * u0_prev;
+            for i in 0..rows {
+                out[i] = (0.0 + c0[i] * x0 + c1[i] * x1) + v[i] * u0_prev;
             }
         }
         _ => {
@@ -419,6 +427,14 @@ pub fn free_response(p_mat: &DMatrix<f64>, v: &DVector<f64>, x: &[f64], u0_prev:
             }
         }
     }
+}
+
+/// [`free_response`] and the tracking error of the free response `sum_i (r - y_i)^2` (the sum
+/// of [`MpcQp::cost_offset`] before its weight, summed in the same order), while the response
+/// is in cache: both bit for bit the separate computations.
+pub fn free_response_and_error(p_mat: &DMatrix<f64>, v: &DVector<f64>, x: &[f64], u0_prev: f64, r: f64, out: &mut [f64]) -> f64 {
+    free_response(p_mat, v, x, u0_prev, out);
+    out.iter().map(|y| (r - y) * (r - y)).sum::<f64>()
 }
 
 #[cfg(test)]
@@ -477,6 +493,40 @@ mod tests {
                 prop_assert!((e1[i] - (r - yt[i])).abs() <= 1e-12 * (1.0 + r.abs() + yt[i].abs()));
                 prop_assert!((e2[i] - (r - yt[i])).abs() <= 1e-12 * (1.0 + r.abs() + yt[i].abs()));
             }
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 64, failure_persistence: None, .. ProptestConfig::default() })]
+        /// The fused pass gives the free response and the cost offset of the separate
+        /// computations bit for bit, for the two-state model and for a general order.
+        #[test]
+        fn fused_free_response_and_error_equal_the_separate_passes(
+            c in 2usize..12, extra in 0usize..60, gamma in 0.001f64..10.0,
+            x in prop::collection::vec(-5.0f64..5.0, 3), u_in in -10.0f64..10.0, r in -50.0f64..50.0, order3 in any::<bool>(),
+        ) {
+            let p = c + extra;
+            let pred = if order3 {
+                let a = DMatrix::from_row_slice(3, 3, &[0.9, 0.1, 0.0, 0.0, 0.8, 0.2, 0.0, 0.0, 0.7]);
+                PredictionMatrices::from_state_space(&a, &DVector::from_column_slice(&[0.0, 0.1, 0.3]), &DVector::from_column_slice(&[1.0, 0.0, 0.0]), p, c, 3)
+            } else {
+                PredictionMatrices::new(&ModifiedPlant::new(0.05, 0.9, 2.8), p, c)
+            };
+            let x = &x[..pred.order()];
+            let w = Weights { gamma, lambda: 1.0, eps1: 1e5, eps2: 1e5 };
+            let qp = MpcQp::new(&pred, &w, &Limits::default(), TerminalSlack::Shared);
+            let (mut y1, mut y2) = (vec![0.0; p], vec![0.0; p]);
+            free_response(&pred.p_mat, &pred.v, x, u_in, &mut y1);
+            let err = free_response_and_error(&pred.p_mat, &pred.v, x, u_in, r, &mut y2);
+            prop_assert_eq!(&y1, &y2);
+            let sv = StepVectors { y_free: &y1, yt_free: &[0.0; 3], r, u0_prev: u_in, u_applied_prev: 0.0, ur: 0.0, state: None };
+            prop_assert_eq!(qp.cost_offset(&sv).to_bits(), qp.cost_offset_from_error(err).to_bits());
+            // ... and an independent computation of the offset: gamma ||r - P x - V u_in||^2.
+            let want: f64 = (0..p).map(|i| {
+                let y: f64 = (0..x.len()).map(|j| pred.p_mat[(i, j)] * x[j]).sum::<f64>() + pred.v[i] * u_in;
+                (r - y).powi(2)
+            }).sum::<f64>() * gamma;
+            prop_assert!((qp.cost_offset_from_error(err) - want).abs() <= 1e-12 * (1.0 + want.abs()));
         }
     }
 }
