@@ -70,6 +70,7 @@ impl Madrpc {
             nominal_slack: TerminalSlack::Shared,
             fallback_on_numerical_error: false,
             parametric_start: true,
+            cost_from_state: true,
         };
         // docs/method.md §7 conventions: u0_{-1} = 0, u_{-1} = u_ss, and ur_{-1} = -u_ss.
         let core = MpcCore::new(pred, &w, setup.limits, solver, setup.u_ss, 0.0)?;
@@ -112,9 +113,9 @@ impl Madrpc {
         let v = &self.core.fallback;
         (&v.q, &v.b_ineq, &v.b_eq)
     }
-    /// Free response of the last step (length p).
-    pub fn last_free_response(&self) -> &[f64] {
-        &self.core.y_free
+    /// Free response of the last step (length p; formed here when the step did not need it).
+    pub fn last_free_response(&self) -> Vec<f64> {
+        self.core.free_response_of_last_step()
     }
     /// Solve every QP from its vectors alone, without their parametrisation `theta` (the
     /// active set then starts from `X_q q + X_r b_eq` and scans unscreened: the computation
@@ -124,6 +125,7 @@ impl Madrpc {
     pub fn without_parametrisation(mut self) -> Self {
         self.core.nominal.use_theta = false;
         self.core.fallback.use_theta = false;
+        self.core.cost_from_state = false;
         self
     }
     /// Name of the nominal QP's backend, as in [`BackendKind::as_str`](crate::config::BackendKind::as_str):
@@ -378,7 +380,7 @@ mod tests {
         let u_prev = 3.0;
         c.core.hold_plan(u_prev, ur);
         let s = c.nominal_qp().structure.clone();
-        let y_free = c.core.y_free.clone();
+        let y_free = c.last_free_response();
         let sv =
             StepVectors { y_free: &y_free, yt_free: &[0.0; 2], r: 15.0, u0_prev: c.core.u0_prev, u_applied_prev: u_prev, ur, state: None };
         let (mut q, mut bi, mut be) = (vec![0.0; s.n()], vec![0.0; s.m_ineq()], vec![0.0; 2]);

@@ -454,6 +454,7 @@ impl OfMpc {
             // The map of the model's state to the start point is not well conditioned for every
             // model: the plain start (results unchanged bit for bit), the screen still prunes.
             parametric_start: false,
+            cost_from_state: false,
         };
         let limits = shift_limits(&setup.limits, model.u_op, model.y_op);
         let u0 = setup.u_ss - model.u_op;

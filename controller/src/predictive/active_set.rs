@@ -288,7 +288,7 @@ fn runs(entries: &[(usize, usize, f64)], vals: &mut Vec<f64>) -> Vec<Run> {
     out
 }
 
-/// Whether a row of one [`Run`] is violated (or NaN) at the start of a solve, from the
+/// Whether a row of one [`Run`] is violated (or NaN, or its right-hand side NaN or `-inf`) at the start of a solve, from the
 /// caller's right-hand sides: `!(val x_j - rhs_k >= -tol_k)` with `rhs_k = -b_k / |a_k|` and
 /// `tol_k = feas_tol (1 + |rhs_k|)` formed as the normalisation pass of a solve forms them.
 #[inline]
@@ -300,7 +300,8 @@ fn run_flagged(vals: &[f64], xs: &[f64], b: &[f64], inv: &[f64], feas_tol: f64) 
     for i in 0..n {
         let rk = -b[i] * inv[i];
         let tk = feas_tol * (1.0 + rk.abs());
-        flagged |= !(vals[i] * xs[i] - rk >= -tk);
+        // ... and a NaN or -inf right-hand side (rk NaN or +inf), which the general path refuses.
+        flagged |= !(vals[i] * xs[i] - rk >= -tk) | !(rk < f64::INFINITY);
     }
     flagged
 }
@@ -1618,6 +1619,7 @@ impl DenseActiveSet {
     }
 
     /// Results of an optimal run (the multiplier buffers were cleared by [`Self::clear_results`]).
+    #[inline]
     fn write_results(&mut self, z: &mut [f64]) {
         self.out_active_len = 0;
         for p in 0..self.iq {
@@ -1635,6 +1637,7 @@ impl DenseActiveSet {
 
     /// `1/2 x'Hx + q'x` at the optimum of the active set, with `Hx = N_A u - q` (the run's
     /// invariant): `= 1/2 (q'x + sum_p u_p n_p'x)`, O(n * |A|) instead of O(n^2).
+    #[inline]
     fn objective(&self, q: &[f64]) -> f64 {
         let mut nu = 0.0;
         for p in 0..self.iq {
@@ -1712,7 +1715,7 @@ impl DenseActiveSet {
     ///
     /// `None` (the general path then runs; only `x`, `u` and the active list were overwritten,
     /// which it forms anew) when there is no map or no precomputed equality phase, `theta` does
-    /// not fit, a row is all zero, a warm start is pending, `b_ineq` is not finite, a row may
+    /// not fit, a row is all zero, a warm start is pending, a right-hand side is NaN or `-inf`, a row may
     /// be violated, the start is not finite, the budget ends within the equalities or the
     /// deadline has passed.
     fn solve_at_start_point(
@@ -1729,12 +1732,19 @@ impl DenseActiveSet {
         if self.eq_phase.is_none() || warm || !self.zero_rows.is_empty() {
             return None;
         }
-        // b_ineq = +-inf and NaN are the general path's to answer.
-        let mut finite = true;
-        for b in b_ineq {
-            finite &= b.is_finite();
+        // A NaN or -inf right-hand side is the general path's to answer (the structured rows'
+        // test below flags it; dense rows are checked here, the screen does not read them).
+        if !self.groups.dense.is_empty() {
+            let mut finite = true;
+            for b in b_ineq {
+                // false for NaN and -inf, true for +inf (a row that is never active)
+                finite &= *b > f64::NEG_INFINITY;
+            }
+            if !finite {
+                return None;
+            }
         }
-        if !finite || !self.x_from_theta(theta) {
+        if !self.x_from_theta(theta) {
             return None;
         }
         if let Some(deadline) = budget.deadline {

@@ -95,6 +95,10 @@ pub(crate) struct SolverSettings {
     /// higher-order model's state has large entries that cancel; its results stay the plain
     /// start's, bit for bit).
     pub parametric_start: bool,
+    /// Take the cost offset from the state ([`MpcQp::cost_offset_from_state`]) and form the
+    /// free response over the horizon only when the vectors read it (output limits): MADRPC
+    /// true; OF-MPC false (its traces stay bit for bit).
+    pub cost_from_state: bool,
 }
 
 /// Solver outcomes the step paths do not show (counted over a run, reported in the audit):
@@ -164,6 +168,15 @@ impl WarmPlan<'_> {
     }
 }
 
+/// How a step has the cost offset of [`MpcQp::cost_offset`].
+#[derive(Debug, Clone, Copy)]
+enum Tracking {
+    /// The offset itself, from the state.
+    Offset(f64),
+    /// The free response's tracking error `sum (r - y_free)^2`, to be weighted.
+    Error(f64),
+}
+
 /// Shared MPC machinery; see the module documentation.
 pub(crate) struct MpcCore {
     pub pred: PredictionMatrices,
@@ -171,8 +184,15 @@ pub(crate) struct MpcCore {
     pub fallback: Variant,
     limits: Limits,
     fallback_on_numerical_error: bool,
-    /// Free response over the horizon (length p).
+    /// See [`SolverSettings::cost_from_state`].
+    pub cost_from_state: bool,
+    /// Free response over the horizon (length p), formed by the last step only when
+    /// `y_free_formed` (else [`MpcCore::free_response_of_last_step`] forms it).
     pub y_free: Vec<f64>,
+    pub y_free_formed: bool,
+    /// State and input the last step's free responses were formed from.
+    x_last: Vec<f64>,
+    u_in_last: f64,
     /// Free terminal response (length n_t).
     pub yt_free: Vec<f64>,
     /// Moves of the plan actually used this step (length c).
@@ -201,14 +221,18 @@ impl MpcCore {
     ) -> Result<Self, ConfigError> {
         let nominal = Variant::new(&pred, w, &limits, s.nominal_slack, &s)?;
         let fallback = Variant::new(&pred, w, &limits, TerminalSlack::PerRow, &s)?;
-        let (p, c, nt) = (pred.p, pred.c, pred.n_terminal);
+        let (p, c, nt, nx) = (pred.p, pred.c, pred.n_terminal, pred.order());
         Ok(MpcCore {
             pred,
             nominal,
             fallback,
             limits,
             fallback_on_numerical_error: s.fallback_on_numerical_error,
+            cost_from_state: s.cost_from_state,
             y_free: vec![0.0; p],
+            y_free_formed: true,
+            x_last: vec![0.0; nx],
+            u_in_last: 0.0,
             yt_free: vec![0.0; nt],
             du0: vec![0.0; c],
             plan_applied: vec![u_prev; c],
@@ -229,6 +253,18 @@ impl MpcCore {
         self.has_plan = false;
         self.u0_prev = 0.0;
         self.u_prev = u_applied;
+    }
+
+    /// The free response over the horizon of the last step (the step forms it only when its
+    /// vectors read it): `P x + V u_in` of the step's state, bit for bit what the step would have
+    /// formed (no output offset).
+    pub fn free_response_of_last_step(&self) -> Vec<f64> {
+        if self.y_free_formed {
+            return self.y_free.clone();
+        }
+        let mut y = vec![0.0; self.pred.p];
+        free_response(&self.pred.p_mat, &self.pred.v, &self.x_last, self.u_in_last, &mut y);
+        y
     }
 
     /// The echo of the applied input if usable, otherwise our own last output.
@@ -314,13 +350,29 @@ impl MpcCore {
         let c = self.pred.c;
         let u_in = self.u0_prev + free_input_offset;
         let has_output_offset = output_offset != 0.0;
-        // The tracking error of the free response (the cost offset's sum) in the same pass,
-        // unless an output offset is added afterwards.
-        let mut tracking_error = None;
+        self.x_last.copy_from_slice(x);
+        self.u_in_last = u_in;
+        // The cost offset: from the state when the vectors need no free response over the
+        // horizon (no output limits), else the free response's tracking error summed while it
+        // is formed (unless an output offset is added afterwards).
+        let needs_free = self.nominal.qp.reads_free_response(&StepVectors {
+            y_free: &[],
+            yt_free: &[],
+            r,
+            u0_prev: self.u0_prev,
+            u_applied_prev: u_prev,
+            ur,
+            state: if has_output_offset { None } else { Some((x, u_in)) },
+        });
+        let mut tracking = None;
+        if !has_output_offset && !needs_free && self.cost_from_state {
+            tracking = self.nominal.qp.cost_offset_from_state(r, x, u_in).map(Tracking::Offset);
+        }
+        self.y_free_formed = tracking.is_none();
         if has_output_offset {
             free_response(&self.pred.p_mat, &self.pred.v, x, u_in, &mut self.y_free);
-        } else {
-            tracking_error = Some(free_response_and_error(&self.pred.p_mat, &self.pred.v, x, u_in, r, &mut self.y_free));
+        } else if tracking.is_none() {
+            tracking = Some(Tracking::Error(free_response_and_error(&self.pred.p_mat, &self.pred.v, x, u_in, r, &mut self.y_free)));
         }
         free_response(&self.pred.pt, &self.pred.vt, x, u_in, &mut self.yt_free);
         if has_output_offset {
@@ -355,8 +407,9 @@ impl MpcCore {
                 state: if has_output_offset { None } else { Some((x, u_in)) },
             };
             let nom = &mut self.nominal;
-            let offset = match tracking_error {
-                Some(e) => nom.qp.cost_offset_from_error(e),
+            let offset = match tracking {
+                Some(Tracking::Offset(o)) => o,
+                Some(Tracking::Error(e)) => nom.qp.cost_offset_from_error(e),
                 None => nom.qp.cost_offset(&sv),
             };
             // 4. Solve within the budget.

@@ -105,6 +105,72 @@ pub struct MpcQp {
     /// (the same products `fill_vectors` forms with a known state), for the backends.
     parametric: ParametricVectors,
     gamma: f64,
+    /// The cost offset as a quadratic form of the state (see [`TrackingForm`]); `None` when the
+    /// model is not of that form.
+    tracking: Option<TrackingForm>,
+}
+
+/// `sum_i (r - y_free_i)^2` as a quadratic form of `w = (r - x_1, x_2, u_in)` for a two-state
+/// model whose free response reads `x_1` with weight one (`P_i1 = 1` exactly, the modified
+/// plant's integrator, docs/method.md §5): `r - y_free_i = w_0 - P_i2 w_1 - V_i w_2 = b_i'w`, so
+/// the sum is `w'Gw` with `G = sum_i b_i b_i'` (3 x 3, summed at start-up in twice the working
+/// precision). The terms of `w` go to zero with the tracking error, the velocity and the MPC
+/// output at rest, so the form keeps its accuracy relative to the error it measures; it costs
+/// nine products instead of the free response over the horizon and its sum.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackingForm {
+    /// `[G00, G11, G22, 2 G01, 2 G02, 2 G12]`.
+    g: [f64; 6],
+}
+
+impl TrackingForm {
+    /// The form of `P`, `V` (`None` unless two states with `P_i1 = 1` for every row).
+    pub fn new(p_mat: &DMatrix<f64>, v: &DVector<f64>) -> Option<Self> {
+        if p_mat.ncols() != 2 || (0..p_mat.nrows()).any(|i| p_mat[(i, 0)] != 1.0) {
+            return None;
+        }
+        let mut acc = [Dot2Sum::default(); 6];
+        for i in 0..p_mat.nrows() {
+            let b = [1.0, -p_mat[(i, 1)], -v[i]];
+            for (k, (a, c)) in [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)].into_iter().enumerate() {
+                acc[k].add_product(b[a], b[c]);
+            }
+        }
+        let g = [acc[0].value(), acc[1].value(), acc[2].value(), 2.0 * acc[3].value(), 2.0 * acc[4].value(), 2.0 * acc[5].value()];
+        g.iter().all(|v| v.is_finite()).then_some(TrackingForm { g })
+    }
+
+    /// `sum_i (r - y_free_i)^2` at `r`, `x = (x_1, x_2)`, `u_in`.
+    #[inline]
+    pub fn eval(&self, r: f64, x: [f64; 2], u_in: f64) -> f64 {
+        let (w0, w1, w2) = (r - x[0], x[1], u_in);
+        let g = &self.g;
+        ((g[0] * w0 * w0 + g[1] * w1 * w1) + g[2] * w2 * w2) + ((g[3] * w0 * w1 + g[4] * w0 * w2) + g[5] * w1 * w2)
+    }
+}
+
+/// A sum of products in twice the working precision (Ogita, Rump & Oishi), for the forms built
+/// at start-up.
+#[derive(Debug, Clone, Copy, Default)]
+struct Dot2Sum {
+    sum: f64,
+    err: f64,
+}
+
+impl Dot2Sum {
+    fn add_product(&mut self, a: f64, b: f64) {
+        let p = a * b;
+        let pe = a.mul_add(b, -p);
+        let s = self.sum + p;
+        let bb = s - self.sum;
+        let se = (self.sum - (s - bb)) + (p - bb);
+        self.sum = s;
+        self.err += pe + se;
+    }
+
+    fn value(self) -> f64 {
+        self.sum + self.err
+    }
 }
 
 impl MpcQp {
@@ -217,6 +283,7 @@ impl MpcQp {
             q_map,
             parametric,
             gamma: w.gamma,
+            tracking: TrackingForm::new(&pred.p_mat, &pred.v),
         }
     }
 
@@ -353,6 +420,21 @@ impl MpcQp {
     /// `J = 1/2 z'Hz + q'z + gamma ||yr - y_free||^2`.
     pub fn cost_offset(&self, s: &StepVectors<'_>) -> f64 {
         self.gamma * s.y_free.iter().map(|y| (s.r - y) * (s.r - y)).sum::<f64>()
+    }
+
+    /// Whether the vectors read the free response over the horizon: only for output limits
+    /// (their right-hand sides) or when `q` is formed from it (no state given).
+    pub fn reads_free_response(&self, s: &StepVectors<'_>) -> bool {
+        self.layout.y_max.is_some() || self.layout.y_min.is_some() || s.state.is_none()
+    }
+
+    /// [`MpcQp::cost_offset`] from the state by the [`TrackingForm`] (no free response needed);
+    /// `None` when the model has no such form.
+    pub fn cost_offset_from_state(&self, r: f64, x: &[f64], u_in: f64) -> Option<f64> {
+        match (self.tracking, x) {
+            (Some(t), &[x0, x1]) => Some(self.gamma * t.eval(r, [x0, x1], u_in)),
+            _ => None,
+        }
     }
 
     /// [`MpcQp::cost_offset`] from the tracking error `sum_i (r - y_free_i)^2` already summed
@@ -528,5 +610,57 @@ mod tests {
             }).sum::<f64>() * gamma;
             prop_assert!((qp.cost_offset_from_error(err) - want).abs() <= 1e-12 * (1.0 + want.abs()));
         }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 128, failure_persistence: None, .. ProptestConfig::default() })]
+        /// The tracking form gives the cost offset of the free response computed directly,
+        /// `gamma sum_i (r - P_i x - V_i u_in)^2`, to rounding relative to the size of its terms.
+        #[test]
+        fn tracking_form_equals_the_free_response_sum(
+            ts in 0.01f64..0.2, tau in 0.2f64..3.0, b0 in -5.0f64..5.0, c in 2usize..12, extra in 0usize..80,
+            gamma in 0.001f64..10.0, x in prop::array::uniform2(-50.0f64..50.0), u_in in -30.0f64..30.0, r in -50.0f64..50.0,
+            near in any::<bool>(),
+        ) {
+            let p = c + extra;
+            let pred = PredictionMatrices::new(&ModifiedPlant::new(ts, tau, b0), p, c);
+            let w = Weights { gamma, lambda: 1.0, eps1: 1e5, eps2: 1e5 };
+            let qp = MpcQp::new(&pred, &w, &Limits::default(), TerminalSlack::Shared);
+            // Near rest as well: r = x1, tiny velocity and output (the form's accuracy there).
+            let (x, u_in) = if near { ([r, x[1] * 1e-9], u_in * 1e-9) } else { (x, u_in) };
+            let got = qp.cost_offset_from_state(r, &x, u_in).expect("the modified plant has the form");
+            // Row by row, (a) as the free response is formed (its rounding is relative to the
+            // sizes of r and y_free) and (b) from the tracking error r - x1 (relative to it).
+            let (mut raw, mut raw_scale, mut centred, mut scale) = (0.0, 0.0, 0.0, 0.0);
+            for i in 0..p {
+                let (px, vu) = (pred.p_mat[(i, 1)] * x[1], pred.v[i] * u_in);
+                let e = r - (pred.p_mat[(i, 0)] * x[0] + px + vu);
+                raw += gamma * e * e;
+                let t = r.abs() + x[0].abs() + px.abs() + vu.abs();
+                raw_scale += gamma * t * t;
+                let e = (r - x[0]) - px - vu;
+                centred += gamma * e * e;
+                let t = (r - x[0]).abs() + px.abs() + vu.abs();
+                scale += gamma * t * t;
+            }
+            prop_assert!((got - raw).abs() <= 1e-13 * raw_scale + 1e-300, "{} vs {} (scale {})", got, raw, raw_scale);
+            prop_assert!((got - centred).abs() <= 1e-13 * scale + 1e-300, "{} vs {} (scale {})", got, centred, scale);
+        }
+    }
+
+    #[test]
+    fn tracking_form_needs_the_integrator_row() {
+        let a = DMatrix::from_row_slice(2, 2, &[0.9, 0.1, 0.0, 0.8]);
+        let pred = PredictionMatrices::from_state_space(
+            &a,
+            &DVector::from_column_slice(&[0.0, 0.1]),
+            &DVector::from_column_slice(&[1.0, 0.0]),
+            10,
+            3,
+            2,
+        );
+        assert!(TrackingForm::new(&pred.p_mat, &pred.v).is_none());
+        let pred = PredictionMatrices::new(&ModifiedPlant::new(0.05, 0.9, 2.8), 40, 9);
+        assert!(TrackingForm::new(&pred.p_mat, &pred.v).is_some());
     }
 }
