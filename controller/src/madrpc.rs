@@ -128,6 +128,14 @@ impl Madrpc {
         self.core.cost_from_state = false;
         self
     }
+    /// Take the cost offset from the free response over the horizon (formed every step) instead
+    /// of the tracking form of the state (`qp::TrackingForm`, the default; docs/method.md §5):
+    /// the computation before the form, bit for bit. Only the reported cost differs, by rounding
+    /// (`tests/tests/parametric_start.rs`).
+    pub fn with_cost_from_free_response(mut self) -> Self {
+        self.core.cost_from_state = false;
+        self
+    }
     /// Name of the nominal QP's backend, as in [`BackendKind::as_str`](crate::config::BackendKind::as_str):
     /// `active_set` or `clarabel`.
     pub fn backend_name(&self) -> &'static str {

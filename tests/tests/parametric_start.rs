@@ -6,7 +6,9 @@
 //! see [`TOL_TERMINAL`]), sample by sample (the paths and
 //! iteration counts are equal), and the previous computation still gives the traces that
 //! `trace_identity` pinned before the parametric start, bit for bit, so the comparison is
-//! against the old traces themselves.
+//! against the old traces themselves. (The previous computation also takes the cost offset from
+//! the free response's sum; the tracking form of the state that replaced it is compared alone in
+//! [`cost_from_the_tracking_form_agrees_with_the_free_response_sum`].)
 
 use madrpc::comparison::ofmpc::{OfMpc, OfmpcConfig};
 use madrpc::config::MadrpcConfig;
@@ -138,4 +140,52 @@ fn parametric_start_traces_agree_with_the_previous_computation() {
     }
     assert_eq!(pinned_seen, BEFORE.len(), "every pinned trace compared");
     assert!(moved > 0, "the parametric start changes the last bits somewhere: else this test compares a computation with itself");
+}
+
+/// FNV-1a 64 of the MADRPC `trace.csv` pinned by `trace_identity` before the cost offset was
+/// taken from the tracking form of the state (the scenarios without output limits; with them the
+/// free response is formed for the output rows and the cost is unchanged).
+const BEFORE_TRACKING_FORM: &[(&str, u64)] =
+    &[("dcmotor", 0x74758ff58406a05b), ("dcmotor-uncertain", 0xc24ef2995ed3bfc1), ("cstr", 0xddbdcad6f4a44605)];
+
+/// The cost offset from the tracking form (the default) against the free response's sum
+/// (`Madrpc::with_cost_from_free_response`, which still gives the traces pinned before the form):
+/// on every MADRPC closed loop of the built-in scenarios and the constrained sequences, every
+/// column but the cost is equal bit for bit, and the cost agrees to 1e-12 of its column's size.
+#[test]
+fn cost_from_the_tracking_form_agrees_with_the_free_response_sum() {
+    let mut names: Vec<&str> = plant_process::scenarios::builtin_names().to_vec();
+    names.extend(madrpc_cli::bench::step::CONSTRAINED.iter().map(|c| c.0));
+    let mut moved = 0;
+    for name in names {
+        let sc = madrpc_cli::bench::step::sequence(name).unwrap();
+        let run = |from_form: bool| {
+            let spec = madrpc_cli::loops::plant_spec(&sc).unwrap();
+            let mut plant = spec.build(sc.ts, sc.u_ss).unwrap();
+            let setup = loop_setup(&sc, plant.output());
+            let ctl = Madrpc::new(MadrpcConfig::from_table(tuning(&sc, "madrpc").unwrap()).unwrap(), setup).unwrap();
+            let mut ctl = if from_form { ctl } else { ctl.with_cost_from_free_response() };
+            sim::run_with(&sc, plant.as_mut(), &mut ctl).unwrap()
+        };
+        let (now, before) = (run(true), run(false));
+        if let Some(&(_, pinned)) = BEFORE_TRACKING_FORM.iter().find(|(n, _)| *n == name) {
+            assert_eq!(fnv1a(before.to_csv().as_bytes()), pinned, "{name}: the free response's sum is not the pinned computation");
+        }
+        let scale = before.rows.iter().map(|r| r.step.cost).filter(|c| c.is_finite()).fold(0.0f64, |a, c| a.max(c.abs()));
+        let mut worst = 0.0f64;
+        for (k, (a, b)) in now.rows.iter().zip(&before.rows).enumerate() {
+            let (mut a, mut b) = (*a, *b);
+            let (ca, cb) = (a.step.cost, b.step.cost);
+            (a.step.cost, b.step.cost) = (0.0, 0.0);
+            assert_eq!(format!("{a:?}"), format!("{b:?}"), "{name}: sample {k} differs beyond the cost");
+            if ca.is_finite() || cb.is_finite() {
+                let d = (ca - cb).abs() / (1.0 + scale);
+                assert!(d <= 1e-12, "{name}: cost at sample {k}: {ca} vs {cb} ({d:e} of 1 + {scale})");
+                worst = worst.max(d);
+            }
+        }
+        moved += usize::from(now.to_csv() != before.to_csv());
+        println!("{name}: cost deviation {worst:.1e} of its column's size");
+    }
+    assert!(moved > 0, "the form changes the last bits of the cost somewhere: else this test compares a computation with itself");
 }
