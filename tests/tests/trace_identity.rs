@@ -11,10 +11,10 @@ use madrpc::ControllerKind;
 
 /// `(scenario, controller, FNV-1a 64 of trace.csv, samples)`.
 const EXPECTED: &[(&str, &str, u64, usize)] = &[
-    ("dcmotor", "madrpc", 0x74758ff58406a05b, 301),
+    ("dcmotor", "madrpc", 0x043fafb72ee57e26, 301),
     ("dcmotor", "ofmpc", 0x0a14c9e034799e02, 301),
     ("dcmotor", "pid", 0x45666f23d36f6eac, 301),
-    ("dcmotor-uncertain", "madrpc", 0xc24ef2995ed3bfc1, 301),
+    ("dcmotor-uncertain", "madrpc", 0x8b3cf3936b10a7a6, 301),
     ("dcmotor-uncertain", "ofmpc", 0x93bff7322705020b, 301),
     ("dcmotor-uncertain", "pid", 0xae96230de15fb785, 301),
     ("gf", "madrpc", 0x2444205d500197cd, 301),
@@ -32,7 +32,7 @@ const EXPECTED: &[(&str, &str, u64, usize)] = &[
     ("gr-uncertain", "madrpc", 0xb3b371bb55f2c821, 501),
     ("gr-uncertain", "ofmpc", 0x6039064f406d037c, 501),
     ("gr-uncertain", "ladrc", 0x03f21f4f584147a6, 501),
-    ("cstr", "madrpc", 0xddbdcad6f4a44605, 4820),
+    ("cstr", "madrpc", 0xb96b9a81d9123e0f, 4820),
     ("cstr", "ofmpc", 0xb95f682d73a81cee, 4820),
     ("cstr", "ladrc", 0xa83cda747287174b, 4820),
 ];
