@@ -616,6 +616,20 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }
 
+/// `x = T theta + t0` for `m = 4` with `T` column-major in `t_cols` (the columns `n = x.len()`
+/// long): `((T_i0 a + T_i1 b) + (T_i2 c + T_i3 d)) + t0_i`, the row-major form's sums. The
+/// slices as separate arguments do not alias, so the loop is vectorised without run-time checks.
+#[inline]
+#[allow(clippy::needless_range_loop)] // one index over equal-length slices is what vectorises
+fn affine4(x: &mut [f64], t_cols: &[f64], t0: &[f64], theta: [f64; 4]) {
+    let n = x.len();
+    let [a, b, c, d] = theta;
+    let (c0, c1, c2, c3, t0) = (&t_cols[..n], &t_cols[n..2 * n], &t_cols[2 * n..3 * n], &t_cols[3 * n..4 * n], &t0[..n]);
+    for i in 0..n {
+        x[i] = ((c0[i] * a + c1[i] * b) + (c2[i] * c + c3[i] * d)) + t0[i];
+    }
+}
+
 /// `a b` as the rounded product and its exact error (`a b = p + e`).
 fn two_product(a: f64, b: f64) -> (f64, f64) {
     let p = a * b;
@@ -1409,7 +1423,6 @@ impl DenseActiveSet {
     /// `x = T theta + t0` ([`AffineStart`]); false (nothing done) without the map or when
     /// `theta` does not fit or is not finite.
     #[inline]
-    #[allow(clippy::needless_range_loop)] // one index over equal-length slices is what vectorises
     fn x_from_theta(&mut self, theta: &[f64]) -> bool {
         let Some(st) = self.affine.as_ref() else { return false };
         if theta.len() != st.m || !theta.iter().all(|v| v.is_finite()) {
@@ -1417,17 +1430,7 @@ impl DenseActiveSet {
         }
         match theta {
             // The modified plant (docs/method.md §5): theta = (r, x1, x2, u_in).
-            &[a, b, c, d] => {
-                let n = self.n;
-                let (x, t0) = (&mut self.x[..n], &st.t0[..n]);
-                let (c0, rest) = st.t_cols.split_at(n);
-                let (c1, rest) = rest.split_at(n);
-                let (c2, c3) = rest.split_at(n);
-                let c3 = &c3[..n];
-                for i in 0..n {
-                    x[i] = ((c0[i] * a + c1[i] * b) + (c2[i] * c + c3[i] * d)) + t0[i];
-                }
-            }
+            &[a, b, c, d] => affine4(&mut self.x, &st.t_cols, &st.t0, [a, b, c, d]),
             _ => {
                 for ((xi, t), &t0) in self.x.iter_mut().zip(st.t.chunks_exact(st.m)).zip(&st.t0) {
                     *xi = dot(t, theta) + t0;

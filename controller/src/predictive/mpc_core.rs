@@ -34,6 +34,11 @@ pub(crate) struct Variant {
     theta: Vec<f64>,
     /// Pass `theta` to the backend (`solve_parametric`); off: `solve` on the vectors alone.
     pub use_theta: bool,
+    /// The vectors' constant entries are in place (written by the first fill; nothing else
+    /// writes these buffers).
+    constants_filled: bool,
+    /// The backend is the active set (whose clarabel rescues are counted).
+    is_active_set: bool,
 }
 
 impl Variant {
@@ -47,7 +52,6 @@ impl Variant {
         let theta = vec![0.0; qp.parametric().m()];
         Ok(Variant {
             qp,
-            backend,
             q: vec![0.0; n],
             b_ineq: vec![0.0; mi],
             b_eq: vec![0.0; me],
@@ -55,13 +59,17 @@ impl Variant {
             warm: vec![0.0; n],
             theta,
             use_theta: true,
+            constants_filled: false,
+            is_active_set: backend.name() == "active_set",
+            backend,
         })
     }
 
     /// Fill the vectors of this variant for a step and solve them within the budget (with the
     /// step's `theta` when the vectors were formed from a known state).
     fn fill_and_solve(&mut self, sv: &StepVectors<'_>, du0: &[f64], budget: QpBudget) -> QpReport {
-        self.qp.fill_vectors(sv, &mut self.q, &mut self.b_ineq, &mut self.b_eq);
+        self.qp.fill_step_vectors(sv, &mut self.q, &mut self.b_ineq, &mut self.b_eq, !self.constants_filled);
+        self.constants_filled = true;
         // The warm point as a full QP point, only for backends that use one.
         let warm = if self.backend.uses_warm_point() {
             self.qp.complete_slacks(du0, &self.b_ineq, &self.b_eq, &mut self.warm);
@@ -115,13 +123,13 @@ pub struct SolverCounts {
 }
 
 impl SolverCounts {
-    fn count(&mut self, status: QpStatus, backend: &dyn QpBackend) {
+    fn count(&mut self, status: QpStatus, variant: &Variant) {
         match status {
             QpStatus::AlmostOptimal => self.almost_solved += 1,
             QpStatus::AlmostInfeasible => self.almost_infeasible += 1,
             _ => {}
         }
-        if backend.name() == "active_set" && backend.last_solver() == "clarabel" {
+        if variant.is_active_set && variant.backend.last_solver() == "clarabel" {
             self.numerical_rescues += 1;
         }
     }
@@ -415,7 +423,7 @@ impl MpcCore {
             // 4. Solve within the budget.
             let rep = nom.fill_and_solve(&sv, &self.du0, budget);
             iterations += rep.iterations;
-            self.counts.count(rep.status, nom.backend.as_ref());
+            self.counts.count(rep.status, nom);
             let try_fallback = rep.status.is_infeasible() || (rep.status == QpStatus::NumericalError && self.fallback_on_numerical_error);
             if !rep.status.has_solution() && !warm_formed {
                 let plan =
@@ -431,7 +439,7 @@ impl MpcCore {
                 let fb = &mut self.fallback;
                 let rep = fb.fill_and_solve(&sv, &self.du0, budget);
                 iterations += rep.iterations;
-                self.counts.count(rep.status, fb.backend.as_ref());
+                self.counts.count(rep.status, fb);
                 if rep.status.has_solution() {
                     self.du0.copy_from_slice(&fb.z[..c]);
                     cost = rep.objective + offset;

@@ -348,9 +348,18 @@ impl MpcQp {
 
     /// Fill `q` (length n), `b_ineq` (m_ineq) and `b_eq` (`n_t`) for one step. Allocation-free.
     pub fn fill_vectors(&self, s: &StepVectors<'_>, q: &mut [f64], b_ineq: &mut [f64], b_eq: &mut [f64]) {
+        self.fill_step_vectors(s, q, b_ineq, b_eq, true);
+    }
+
+    /// [`MpcQp::fill_vectors`]; with `constant_parts = false` the entries that do not depend on
+    /// the step (the slacks' zero cost terms, the rate rows after the first, the `xi1 >= 0` row)
+    /// are left as they are: for buffers this QP filled before.
+    pub fn fill_step_vectors(&self, s: &StepVectors<'_>, q: &mut [f64], b_ineq: &mut [f64], b_eq: &mut [f64], constant_parts: bool) {
         let (c, p) = (self.c, self.p);
         // Only the moves have a linear cost term.
-        q[c..].fill(0.0);
+        if constant_parts {
+            q[c..].fill(0.0);
+        }
         match s.state {
             // The modified plant (docs/method.md §5), unrolled: the same sums as the loop below.
             Some((&[x0, x1], u_in)) if self.q_map.ncols() == 4 => {
@@ -393,11 +402,15 @@ impl MpcQp {
             b_ineq[r0..r0 + c].fill(-v + s.u0_prev - s.ur);
         }
         if let (Some(r0), Some(v)) = (self.layout.du_max, l.du_max) {
-            b_ineq[r0..r0 + c].fill(v);
+            if constant_parts {
+                b_ineq[r0..r0 + c].fill(v);
+            }
             b_ineq[r0] = v + first_move_shift;
         }
         if let (Some(r0), Some(v)) = (self.layout.du_min, l.du_min) {
-            b_ineq[r0..r0 + c].fill(-v);
+            if constant_parts {
+                b_ineq[r0..r0 + c].fill(-v);
+            }
             b_ineq[r0] = -v - first_move_shift;
         }
         if let (Some(r0), Some(v)) = (self.layout.y_max, l.y_max) {
@@ -410,7 +423,9 @@ impl MpcQp {
                 b_ineq[r0 + i] = -v + s.y_free[i];
             }
         }
-        b_ineq[self.layout.xi1] = 0.0;
+        if constant_parts {
+            b_ineq[self.layout.xi1] = 0.0;
+        }
         for (i, b) in b_eq.iter_mut().enumerate() {
             *b = s.r - s.yt_free[i];
         }
