@@ -127,11 +127,23 @@ pub struct ActiveSetSettings {
     /// (`n (n + m_eq)`): the same start point in real arithmetic, to rounding in floating point
     /// (see the module docs). Off: the start of `solve`, bit for bit. Default `true`.
     pub parametric_start: bool,
+    /// With the parametric start, answer a solve whose start point satisfies every row without
+    /// the general iteration (`DenseActiveSet::solve_at_start_point`; the same answer bit for
+    /// bit). Off: always the general path (for the tests of that equality). Default `true`.
+    pub start_point_shortcut: bool,
 }
 
 impl Default for ActiveSetSettings {
     fn default() -> Self {
-        Self { feas_tol: 1e-9, lin_dep_tol: 1e-10, max_iter: None, warm_start: true, time_check_every: 4, parametric_start: true }
+        Self {
+            feas_tol: 1e-9,
+            lin_dep_tol: 1e-10,
+            max_iter: None,
+            warm_start: true,
+            time_check_every: 4,
+            parametric_start: true,
+            start_point_shortcut: true,
+        }
     }
 }
 
@@ -159,6 +171,11 @@ impl ActiveSetSettings {
     /// Set [`ActiveSetSettings::parametric_start`].
     pub fn with_parametric_start(mut self, on: bool) -> Self {
         self.parametric_start = on;
+        self
+    }
+    /// Set [`ActiveSetSettings::start_point_shortcut`].
+    pub fn with_start_point_shortcut(mut self, on: bool) -> Self {
+        self.start_point_shortcut = on;
         self
     }
     /// Set [`ActiveSetSettings::time_check_every`] (values below 1 are treated as 1).
@@ -1732,7 +1749,7 @@ impl DenseActiveSet {
     ) -> Option<QpReport> {
         let (mi, me) = (self.mi, self.me);
         let warm = self.settings.warm_start && self.warm_len > 0;
-        if self.eq_phase.is_none() || warm || !self.zero_rows.is_empty() {
+        if !self.settings.start_point_shortcut || self.eq_phase.is_none() || warm || !self.zero_rows.is_empty() {
             return None;
         }
         // A NaN or -inf right-hand side is the general path's to answer (the structured rows'
