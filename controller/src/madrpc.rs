@@ -10,6 +10,7 @@ pub use crate::predictive::mpc_core::GUARD_TOLERANCE;
 use crate::predictive::mpc_core::{MpcCore, SolverSettings};
 use crate::predictive::{MpcQp, PredictionMatrices, TerminalSlack, Weights};
 use crate::rejector::{DisturbanceRejector, ModifiedPlant};
+use std::time::Instant;
 
 /// The MADRPC controller: a [`DisturbanceRejector`] that makes the plant look like the
 /// modified plant, and a constrained MPC of that modified plant (nominal QP with a shared
@@ -23,7 +24,32 @@ pub struct Madrpc {
     rejector: DisturbanceRejector,
     core: MpcCore,
     warnings: Vec<String>,
-    timing: StepTiming,
+    timing: StepClock,
+}
+
+/// The clock readings of the last step (start, after the observer, end), converted into a
+/// [`StepTiming`] only when it is asked for ([`Controller::last_timing`]): the step itself only
+/// reads the clock.
+#[derive(Debug, Clone, Copy)]
+struct StepClock {
+    start: Instant,
+    observed: Instant,
+    end: Instant,
+}
+
+impl StepClock {
+    fn new() -> Self {
+        let now = Instant::now();
+        StepClock { start: now, observed: now, end: now }
+    }
+
+    fn timing(&self) -> StepTiming {
+        let ns = |d: std::time::Duration| d.as_nanos() as u64;
+        StepTiming {
+            observer_ns: ns(self.observed.saturating_duration_since(self.start)),
+            qp_ns: ns(self.end.saturating_duration_since(self.observed)),
+        }
+    }
 }
 
 impl Madrpc {
@@ -44,10 +70,11 @@ impl Madrpc {
             nominal_slack: TerminalSlack::Shared,
             fallback_on_numerical_error: false,
             parametric_start: true,
+            cost_from_state: true,
         };
         // docs/method.md §7 conventions: u0_{-1} = 0, u_{-1} = u_ss, and ur_{-1} = -u_ss.
         let core = MpcCore::new(pred, &w, setup.limits, solver, setup.u_ss, 0.0)?;
-        Ok(Madrpc { rejector, core, warnings, cfg, timing: StepTiming::default() })
+        Ok(Madrpc { rejector, core, warnings, cfg, timing: StepClock::new() })
     }
 
     /// The validated configuration the controller was built from.
@@ -86,9 +113,9 @@ impl Madrpc {
         let v = &self.core.fallback;
         (&v.q, &v.b_ineq, &v.b_eq)
     }
-    /// Free response of the last step (length p).
-    pub fn last_free_response(&self) -> &[f64] {
-        &self.core.y_free
+    /// Free response of the last step (length p; formed here when the step did not need it).
+    pub fn last_free_response(&self) -> Vec<f64> {
+        self.core.free_response_of_last_step()
     }
     /// Solve every QP from its vectors alone, without their parametrisation `theta` (the
     /// active set then starts from `X_q q + X_r b_eq` and scans unscreened: the computation
@@ -98,6 +125,15 @@ impl Madrpc {
     pub fn without_parametrisation(mut self) -> Self {
         self.core.nominal.use_theta = false;
         self.core.fallback.use_theta = false;
+        self.core.cost_from_state = false;
+        self
+    }
+    /// Take the cost offset from the free response over the horizon (formed every step) instead
+    /// of the tracking form of the state (`qp::TrackingForm`, the default; docs/method.md §5):
+    /// the computation before the form, bit for bit. Only the reported cost differs, by rounding
+    /// (`tests/tests/parametric_start.rs`).
+    pub fn with_cost_from_free_response(mut self) -> Self {
+        self.core.cost_from_state = false;
         self
     }
     /// Name of the nominal QP's backend, as in [`BackendKind::as_str`](crate::config::BackendKind::as_str):
@@ -117,7 +153,7 @@ impl Controller for Madrpc {
     }
 
     fn last_timing(&self) -> StepTiming {
-        self.timing
+        self.timing.timing()
     }
 
     fn solver_counts(&self) -> crate::predictive::mpc_core::SolverCounts {
@@ -139,12 +175,13 @@ impl Controller for Madrpc {
     }
 
     fn hold(&mut self, input: &StepInput, u_hold: f64) -> StepOutput {
-        let t_start = std::time::Instant::now();
+        let start = Instant::now();
         let u_prev = self.core.applied_prev(input.u_applied_prev);
         let xh = self.rejector.observe(input.y.filter(|v| v.is_finite()), u_prev);
         let ur = self.rejector.compensation();
         self.core.rebase(u_hold, ur);
-        self.timing = StepTiming { observer_ns: t_start.elapsed().as_nanos() as u64, qp_ns: 0 };
+        let end = Instant::now();
+        self.timing = StepClock { start, observed: end, end };
         StepOutput {
             u: u_hold,
             u0: u_hold + ur,
@@ -171,7 +208,7 @@ impl Controller for Madrpc {
     }
 
     fn step(&mut self, input: &StepInput) -> StepOutput {
-        let t_start = std::time::Instant::now();
+        let start = Instant::now();
         // The applied input echo must be usable; otherwise trust our own last output.
         let u_prev = self.core.applied_prev(input.u_applied_prev);
         let y = input.y.filter(|v| v.is_finite());
@@ -180,11 +217,10 @@ impl Controller for Madrpc {
         // 1. Rejector: observer fed the applied input (docs/method.md §4), compensation ur_k.
         let xh = self.rejector.observe(y, u_prev);
         let ur = self.rejector.compensation();
-        let t_observed = std::time::Instant::now();
+        let observed = Instant::now();
         let out = self.core.step(&[xh[0], xh[1]], 0.0, r, u_prev, ur, y.is_some(), input.budget);
         // "qp" covers the QP's vectors, warm point, solve(s) and guard: everything after the observer.
-        self.timing =
-            StepTiming { observer_ns: t_observed.duration_since(t_start).as_nanos() as u64, qp_ns: t_observed.elapsed().as_nanos() as u64 };
+        self.timing = StepClock { start, observed, end: Instant::now() };
         StepOutput {
             u: out.u,
             u0: out.u0,
@@ -352,7 +388,7 @@ mod tests {
         let u_prev = 3.0;
         c.core.hold_plan(u_prev, ur);
         let s = c.nominal_qp().structure.clone();
-        let y_free = c.core.y_free.clone();
+        let y_free = c.last_free_response();
         let sv =
             StepVectors { y_free: &y_free, yt_free: &[0.0; 2], r: 15.0, u0_prev: c.core.u0_prev, u_applied_prev: u_prev, ur, state: None };
         let (mut q, mut bi, mut be) = (vec![0.0; s.n()], vec![0.0; s.m_ineq()], vec![0.0; 2]);

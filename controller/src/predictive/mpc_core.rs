@@ -11,7 +11,7 @@
 //! the threshold above which a clamp of the final guard is counted (`guard_clamped`).
 
 use super::prediction::PredictionMatrices;
-use super::qp::free_response;
+use super::qp::{free_response, free_response_and_error};
 use super::warm_point::{admissible_interval, clamp_forward, shift};
 use super::{build_backend, MpcQp, QpBackend, QpBudget, QpReport, QpStatus, StepVectors, TerminalSlack, Weights};
 use crate::config::{BackendKind, ConfigError};
@@ -34,6 +34,11 @@ pub(crate) struct Variant {
     theta: Vec<f64>,
     /// Pass `theta` to the backend (`solve_parametric`); off: `solve` on the vectors alone.
     pub use_theta: bool,
+    /// The vectors' constant entries are in place (written by the first fill; nothing else
+    /// writes these buffers).
+    constants_filled: bool,
+    /// The backend is the active set (whose clarabel rescues are counted).
+    is_active_set: bool,
 }
 
 impl Variant {
@@ -47,7 +52,6 @@ impl Variant {
         let theta = vec![0.0; qp.parametric().m()];
         Ok(Variant {
             qp,
-            backend,
             q: vec![0.0; n],
             b_ineq: vec![0.0; mi],
             b_eq: vec![0.0; me],
@@ -55,13 +59,17 @@ impl Variant {
             warm: vec![0.0; n],
             theta,
             use_theta: true,
+            constants_filled: false,
+            is_active_set: backend.name() == "active_set",
+            backend,
         })
     }
 
     /// Fill the vectors of this variant for a step and solve them within the budget (with the
     /// step's `theta` when the vectors were formed from a known state).
     fn fill_and_solve(&mut self, sv: &StepVectors<'_>, du0: &[f64], budget: QpBudget) -> QpReport {
-        self.qp.fill_vectors(sv, &mut self.q, &mut self.b_ineq, &mut self.b_eq);
+        self.qp.fill_step_vectors(sv, &mut self.q, &mut self.b_ineq, &mut self.b_eq, !self.constants_filled);
+        self.constants_filled = true;
         // The warm point as a full QP point, only for backends that use one.
         let warm = if self.backend.uses_warm_point() {
             self.qp.complete_slacks(du0, &self.b_ineq, &self.b_eq, &mut self.warm);
@@ -95,6 +103,10 @@ pub(crate) struct SolverSettings {
     /// higher-order model's state has large entries that cancel; its results stay the plain
     /// start's, bit for bit).
     pub parametric_start: bool,
+    /// Take the cost offset from the state ([`MpcQp::cost_offset_from_state`]) and form the
+    /// free response over the horizon only when the vectors read it (output limits): MADRPC
+    /// true; OF-MPC false (its traces stay bit for bit).
+    pub cost_from_state: bool,
 }
 
 /// Solver outcomes the step paths do not show (counted over a run, reported in the audit):
@@ -111,13 +123,13 @@ pub struct SolverCounts {
 }
 
 impl SolverCounts {
-    fn count(&mut self, status: QpStatus, backend: &dyn QpBackend) {
+    fn count(&mut self, status: QpStatus, variant: &Variant) {
         match status {
             QpStatus::AlmostOptimal => self.almost_solved += 1,
             QpStatus::AlmostInfeasible => self.almost_infeasible += 1,
             _ => {}
         }
-        if backend.name() == "active_set" && backend.last_solver() == "clarabel" {
+        if variant.is_active_set && variant.backend.last_solver() == "clarabel" {
             self.numerical_rescues += 1;
         }
     }
@@ -135,6 +147,44 @@ pub(crate) struct CoreOutput {
     pub guard_clamped: bool,
 }
 
+/// What the constraint-only warm point is formed from (the fields of [`MpcCore`] it reads, so
+/// that it can be formed while the step's vectors borrow the free responses).
+struct WarmPlan<'a> {
+    plan_applied: &'a [f64],
+    has_plan: bool,
+    u0_prev: f64,
+    limits: &'a Limits,
+}
+
+impl WarmPlan<'_> {
+    /// The previous plan's applied inputs shifted by one (or the applied input held), clamped
+    /// forward into the hard rows, as MPC moves with the new compensation `ur` (docs/method.md §5a
+    /// step 3), into `du0`; `warm_applied` is scratch.
+    fn fill(&self, u_prev: f64, ur: f64, warm_applied: &mut [f64], du0: &mut [f64]) {
+        warm_applied.copy_from_slice(self.plan_applied);
+        if self.has_plan {
+            shift(warm_applied);
+        } else {
+            warm_applied.fill(u_prev);
+        }
+        clamp_forward(warm_applied, u_prev, self.limits);
+        // Back to MPC moves with the new compensation: u0_i = v_i + ur_k.
+        du0[0] = warm_applied[0] + ur - self.u0_prev;
+        for (d, w) in du0[1..].iter_mut().zip(warm_applied.windows(2)) {
+            *d = w[1] - w[0];
+        }
+    }
+}
+
+/// How a step has the cost offset of [`MpcQp::cost_offset`].
+#[derive(Debug, Clone, Copy)]
+enum Tracking {
+    /// The offset itself, from the state.
+    Offset(f64),
+    /// The free response's tracking error `sum (r - y_free)^2`, to be weighted.
+    Error(f64),
+}
+
 /// Shared MPC machinery; see the module documentation.
 pub(crate) struct MpcCore {
     pub pred: PredictionMatrices,
@@ -142,8 +192,15 @@ pub(crate) struct MpcCore {
     pub fallback: Variant,
     limits: Limits,
     fallback_on_numerical_error: bool,
-    /// Free response over the horizon (length p).
+    /// See [`SolverSettings::cost_from_state`].
+    pub cost_from_state: bool,
+    /// Free response over the horizon (length p), formed by the last step only when
+    /// `y_free_formed` (else [`MpcCore::free_response_of_last_step`] forms it).
     pub y_free: Vec<f64>,
+    pub y_free_formed: bool,
+    /// State and input the last step's free responses were formed from.
+    x_last: Vec<f64>,
+    u_in_last: f64,
     /// Free terminal response (length n_t).
     pub yt_free: Vec<f64>,
     /// Moves of the plan actually used this step (length c).
@@ -172,14 +229,18 @@ impl MpcCore {
     ) -> Result<Self, ConfigError> {
         let nominal = Variant::new(&pred, w, &limits, s.nominal_slack, &s)?;
         let fallback = Variant::new(&pred, w, &limits, TerminalSlack::PerRow, &s)?;
-        let (p, c, nt) = (pred.p, pred.c, pred.n_terminal);
+        let (p, c, nt, nx) = (pred.p, pred.c, pred.n_terminal, pred.order());
         Ok(MpcCore {
             pred,
             nominal,
             fallback,
             limits,
             fallback_on_numerical_error: s.fallback_on_numerical_error,
+            cost_from_state: s.cost_from_state,
             y_free: vec![0.0; p],
+            y_free_formed: true,
+            x_last: vec![0.0; nx],
+            u_in_last: 0.0,
             yt_free: vec![0.0; nt],
             du0: vec![0.0; c],
             plan_applied: vec![u_prev; c],
@@ -202,6 +263,18 @@ impl MpcCore {
         self.u_prev = u_applied;
     }
 
+    /// The free response over the horizon of the last step (the step forms it only when its
+    /// vectors read it): `P x + V u_in` of the step's state, bit for bit what the step would have
+    /// formed (no output offset).
+    pub fn free_response_of_last_step(&self) -> Vec<f64> {
+        if self.y_free_formed {
+            return self.y_free.clone();
+        }
+        let mut y = vec![0.0; self.pred.p];
+        free_response(&self.pred.p_mat, &self.pred.v, &self.x_last, self.u_in_last, &mut y);
+        y
+    }
+
     /// The echo of the applied input if usable, otherwise our own last output.
     pub fn applied_prev(&self, echo: f64) -> f64 {
         if echo.is_finite() {
@@ -212,23 +285,10 @@ impl MpcCore {
     }
 
     /// Fill the constraint-only warm point (docs/method.md §5a step 3) into `self.du0` and
-    /// `self.warm_applied`; returns false when there is no previous plan (it is then the hold
-    /// plan).
-    fn warm_point(&mut self, u_prev: f64, ur: f64) -> bool {
-        let c = self.pred.c;
-        self.warm_applied.copy_from_slice(&self.plan_applied);
-        if self.has_plan {
-            shift(&mut self.warm_applied);
-        } else {
-            self.warm_applied.fill(u_prev);
-        }
-        clamp_forward(&mut self.warm_applied, u_prev, &self.limits);
-        // Back to MPC moves with the new compensation: u0_i = v_i + ur_k.
-        self.du0[0] = self.warm_applied[0] + ur - self.u0_prev;
-        for i in 1..c {
-            self.du0[i] = self.warm_applied[i] - self.warm_applied[i - 1];
-        }
-        self.has_plan
+    /// `self.warm_applied` (without a previous plan it is the hold plan).
+    fn warm_point(&mut self, u_prev: f64, ur: f64) {
+        let plan = WarmPlan { plan_applied: &self.plan_applied, has_plan: self.has_plan, u0_prev: self.u0_prev, limits: &self.limits };
+        plan.fill(u_prev, ur, &mut self.warm_applied, &mut self.du0);
     }
 
     /// Start over from the applied input `u_prev` with compensation `ur` (a bumpless swap or a
@@ -297,9 +357,32 @@ impl MpcCore {
     ) -> CoreOutput {
         let c = self.pred.c;
         let u_in = self.u0_prev + free_input_offset;
-        free_response(&self.pred.p_mat, &self.pred.v, x, u_in, &mut self.y_free);
-        free_response(&self.pred.pt, &self.pred.vt, x, u_in, &mut self.yt_free);
         let has_output_offset = output_offset != 0.0;
+        self.x_last.copy_from_slice(x);
+        self.u_in_last = u_in;
+        // The cost offset: from the state when the vectors need no free response over the
+        // horizon (no output limits), else the free response's tracking error summed while it
+        // is formed (unless an output offset is added afterwards).
+        let needs_free = self.nominal.qp.reads_free_response(&StepVectors {
+            y_free: &[],
+            yt_free: &[],
+            r,
+            u0_prev: self.u0_prev,
+            u_applied_prev: u_prev,
+            ur,
+            state: if has_output_offset { None } else { Some((x, u_in)) },
+        });
+        let mut tracking = None;
+        if !has_output_offset && !needs_free && self.cost_from_state {
+            tracking = self.nominal.qp.cost_offset_from_state(r, x, u_in).map(Tracking::Offset);
+        }
+        self.y_free_formed = tracking.is_none();
+        if has_output_offset {
+            free_response(&self.pred.p_mat, &self.pred.v, x, u_in, &mut self.y_free);
+        } else if tracking.is_none() {
+            tracking = Some(Tracking::Error(free_response_and_error(&self.pred.p_mat, &self.pred.v, x, u_in, r, &mut self.y_free)));
+        }
+        free_response(&self.pred.pt, &self.pred.vt, x, u_in, &mut self.yt_free);
         if has_output_offset {
             self.y_free.iter_mut().chain(self.yt_free.iter_mut()).for_each(|y| *y += output_offset);
         }
@@ -312,8 +395,14 @@ impl MpcCore {
             self.hold_plan(u_prev, ur);
             path = StepPath::RejectedSample;
         } else {
-            // 3. Constraint-only warm point (also the answer of last resort).
-            let had_plan = self.warm_point(u_prev, ur);
+            // 3. Constraint-only warm point (also the answer of last resort): formed before the
+            // solve only for a backend that starts from it, else only when no solution came.
+            let had_plan = self.has_plan;
+            let mut warm_formed = false;
+            if self.nominal.backend.uses_warm_point() {
+                self.warm_point(u_prev, ur);
+                warm_formed = true;
+            }
             // 2. Vectors of the nominal QP.
             let sv = StepVectors {
                 y_free: &self.y_free,
@@ -326,12 +415,21 @@ impl MpcCore {
                 state: if has_output_offset { None } else { Some((x, u_in)) },
             };
             let nom = &mut self.nominal;
-            let offset = nom.qp.cost_offset(&sv);
+            let offset = match tracking {
+                Some(Tracking::Offset(o)) => o,
+                Some(Tracking::Error(e)) => nom.qp.cost_offset_from_error(e),
+                None => nom.qp.cost_offset(&sv),
+            };
             // 4. Solve within the budget.
             let rep = nom.fill_and_solve(&sv, &self.du0, budget);
             iterations += rep.iterations;
-            self.counts.count(rep.status, nom.backend.as_ref());
+            self.counts.count(rep.status, nom);
             let try_fallback = rep.status.is_infeasible() || (rep.status == QpStatus::NumericalError && self.fallback_on_numerical_error);
+            if !rep.status.has_solution() && !warm_formed {
+                let plan =
+                    WarmPlan { plan_applied: &self.plan_applied, has_plan: self.has_plan, u0_prev: self.u0_prev, limits: &self.limits };
+                plan.fill(u_prev, ur, &mut self.warm_applied, &mut self.du0);
+            }
             path = if rep.status.has_solution() {
                 self.du0.copy_from_slice(&nom.z[..c]);
                 cost = rep.objective + offset;
@@ -341,7 +439,7 @@ impl MpcCore {
                 let fb = &mut self.fallback;
                 let rep = fb.fill_and_solve(&sv, &self.du0, budget);
                 iterations += rep.iterations;
-                self.counts.count(rep.status, fb.backend.as_ref());
+                self.counts.count(rep.status, fb);
                 if rep.status.has_solution() {
                     self.du0.copy_from_slice(&fb.z[..c]);
                     cost = rep.objective + offset;
