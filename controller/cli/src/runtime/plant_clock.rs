@@ -77,14 +77,14 @@ mod tests {
             let theirs = 1_000_000_000 + i as u64 * 10_000_000;
             c.observe(theirs, (theirs as i64 + offset) as u64 + d);
         }
-        // the minimum delay (200 µs), plus what the drift allowance let it rise since (≤ 100 ppm
-        // of 20 ms = 2 µs)
+        // the minimum delay (200 µs), plus what the drift allowance let it rise since (100 ppm of
+        // the 20.8 ms between its reception and the last one: 2.08 µs)
         let o = c.offset_ns().unwrap();
-        assert!(o >= offset + 200_000 && o <= offset + 202_000, "{o}");
+        assert!(o >= offset + 200_000 && o <= offset + 202_100, "{o}");
         let deadline_theirs = 2_000_000_000u64;
         let local = c.local(deadline_theirs) as i64;
         let truth = deadline_theirs as i64 + offset;
-        assert!(local >= truth && local - truth <= 202_000, "{local} vs {truth}");
+        assert!(local >= truth && local - truth <= 202_100, "{local} vs {truth}");
         assert_eq!(c.local(0), 0, "no deadline stays no deadline");
     }
 
