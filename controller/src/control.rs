@@ -109,7 +109,8 @@ pub struct HandOver {
     pub u_prev: f64,
 }
 
-/// Where the time of the last step went (ns), for the latency histograms of `madrpc run`.
+/// Where the time of the last step went (ns), for the latency histograms of `madrpc run`
+/// (measured only while [`Controller::set_step_timing`] is on; zero otherwise).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct StepTiming {
     /// Observer update and compensation.
@@ -146,9 +147,18 @@ pub trait Controller: Send {
     fn planned_moves(&self) -> &[f64] {
         &[]
     }
-    /// Timing of the last step (zero where a controller does not measure it).
+    /// Timing of the last step (zero where a controller does not measure it, or when its step
+    /// timing is off, see [`Controller::set_step_timing`]).
     fn last_timing(&self) -> StepTiming {
         StepTiming::default()
+    }
+    /// Read the clock in [`Controller::step`] and [`Controller::hold`] for
+    /// [`Controller::last_timing`] (`on`), or not (the default: a step then reads no clock unless
+    /// its budget has a deadline, and `last_timing` is zero). The loop of `madrpc run` turns it
+    /// on for its observer/QP histograms. Returns whether the controller measures its steps.
+    fn set_step_timing(&mut self, on: bool) -> bool {
+        let _ = on;
+        false
     }
     /// Whether the controller reads the plant's state (OF-MPC with `full_state`, docs/method.md §6). The
     /// in-process loop then calls [`Controller::set_plant_state`] before every `step`.

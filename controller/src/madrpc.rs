@@ -25,11 +25,13 @@ pub struct Madrpc {
     core: MpcCore,
     warnings: Vec<String>,
     timing: StepClock,
+    /// Read the clock in `step` and `hold` ([`Controller::set_step_timing`]; off by default).
+    timed: bool,
 }
 
 /// The clock readings of the last step (start, after the observer, end), converted into a
 /// [`StepTiming`] only when it is asked for ([`Controller::last_timing`]): the step itself only
-/// reads the clock.
+/// reads the clock, and only when its timing is on ([`Controller::set_step_timing`]).
 #[derive(Debug, Clone, Copy)]
 struct StepClock {
     start: Instant,
@@ -74,7 +76,7 @@ impl Madrpc {
         };
         // docs/method.md §7 conventions: u0_{-1} = 0, u_{-1} = u_ss, and ur_{-1} = -u_ss.
         let core = MpcCore::new(pred, &w, setup.limits, solver, setup.u_ss, 0.0)?;
-        Ok(Madrpc { rejector, core, warnings, cfg, timing: StepClock::new() })
+        Ok(Madrpc { rejector, core, warnings, cfg, timing: StepClock::new(), timed: false })
     }
 
     /// The validated configuration the controller was built from.
@@ -153,7 +155,19 @@ impl Controller for Madrpc {
     }
 
     fn last_timing(&self) -> StepTiming {
-        self.timing.timing()
+        if self.timed {
+            self.timing.timing()
+        } else {
+            StepTiming::default()
+        }
+    }
+
+    fn set_step_timing(&mut self, on: bool) -> bool {
+        if on && !self.timed {
+            self.timing = StepClock::new();
+        }
+        self.timed = on;
+        true
     }
 
     fn solver_counts(&self) -> crate::predictive::mpc_core::SolverCounts {
@@ -175,13 +189,15 @@ impl Controller for Madrpc {
     }
 
     fn hold(&mut self, input: &StepInput, u_hold: f64) -> StepOutput {
-        let start = Instant::now();
+        let start = self.timed.then(Instant::now);
         let u_prev = self.core.applied_prev(input.u_applied_prev);
         let xh = self.rejector.observe(input.y.filter(|v| v.is_finite()), u_prev);
         let ur = self.rejector.compensation();
         self.core.rebase(u_hold, ur);
-        let end = Instant::now();
-        self.timing = StepClock { start, observed: end, end };
+        if let Some(start) = start {
+            let end = Instant::now();
+            self.timing = StepClock { start, observed: end, end };
+        }
         StepOutput {
             u: u_hold,
             u0: u_hold + ur,
@@ -208,7 +224,7 @@ impl Controller for Madrpc {
     }
 
     fn step(&mut self, input: &StepInput) -> StepOutput {
-        let start = Instant::now();
+        let start = self.timed.then(Instant::now);
         // The applied input echo must be usable; otherwise trust our own last output.
         let u_prev = self.core.applied_prev(input.u_applied_prev);
         let y = input.y.filter(|v| v.is_finite());
@@ -217,10 +233,12 @@ impl Controller for Madrpc {
         // 1. Rejector: observer fed the applied input (docs/method.md §4), compensation ur_k.
         let xh = self.rejector.observe(y, u_prev);
         let ur = self.rejector.compensation();
-        let observed = Instant::now();
+        let observed = start.map(|_| Instant::now());
         let out = self.core.step(&[xh[0], xh[1]], 0.0, r, u_prev, ur, y.is_some(), input.budget);
         // "qp" covers the QP's vectors, warm point, solve(s) and guard: everything after the observer.
-        self.timing = StepClock { start, observed, end: Instant::now() };
+        if let (Some(start), Some(observed)) = (start, observed) {
+            self.timing = StepClock { start, observed, end: Instant::now() };
+        }
         StepOutput {
             u: out.u,
             u0: out.u0,

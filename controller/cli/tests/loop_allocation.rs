@@ -116,6 +116,8 @@ fn the_control_step_allocates_nothing() {
     let s = madrpc_cli::loops::builtin(SCENARIO).unwrap();
     let mut plant = madrpc_cli::loops::build_plant(&s).unwrap();
     let (mut c, _) = build_controller(ControllerKind::Madrpc, &s, plant.output()).unwrap();
+    // As `madrpc run`: the step reads the clock for its observer/QP split.
+    assert!(c.set_step_timing(true));
     let mut u = s.u_ss;
     let mut hist = LatencySet::default();
     let mut step = |k: usize, c: &mut Box<dyn Controller>, plant: &mut Box<dyn plant_process::Plant>, u: &mut f64| {

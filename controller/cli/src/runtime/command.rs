@@ -548,6 +548,8 @@ impl LiveCommands {
         if !new.take_over(&state) {
             return refuse(self, cx, "the new controller cannot take over");
         }
+        // The loop's observer/QP histograms continue with the new controller.
+        new.set_step_timing(true);
         let old = std::mem::replace(cx.controller, new);
         let _ = self.builder.to.try_send(ToBuilder::Retire(old));
         let _ = self.builder.to.try_send(ToBuilder::Commit);

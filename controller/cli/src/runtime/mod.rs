@@ -484,6 +484,8 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
             Some(c) => (c.build)(&hello),
             None => build_controller(opts.controller, &scenario, hello.y0)?.0,
         };
+        // The observer/QP histograms of the loop: the step reads the clock (off by default).
+        controller.set_step_timing(true);
         // Hybrid in real time: a twin for the warm-up's rehearsal (docs/protocol.md §4).
         let warm_up = opts.wait == WaitStrategy::Hybrid && hello.mode == Mode::Realtime as u32;
         let mut twin = if warm_up {
@@ -494,6 +496,10 @@ pub fn run_with(opts: &RunOptions, mut custom: Option<CustomController<'_>>) -> 
         } else {
             None
         };
+        if let Some(t) = twin.as_mut() {
+            // The rehearsal runs the step as the loop will (clock readings included).
+            t.set_step_timing(true);
+        }
         let resume =
             (hello.announce() == Some(Announce::State)).then_some(session::Resume { k: hello.k, y: hello.y, u_applied: hello.u_applied });
         if let Some(r) = resume {
