@@ -317,9 +317,8 @@ fn run_flagged(vals: &[f64], xs: &[f64], b: &[f64], inv: &[f64], feas_tol: f64) 
     for i in 0..n {
         let rk = -b[i] * inv[i];
         let tk = feas_tol * (1.0 + rk.abs());
-        // ... and a NaN or -inf right-hand side (rk NaN or +inf), which the general path refuses:
-        // a NaN rk makes the first test true, so `!(rk < inf)` reduces to `rk == inf`.
-        flagged |= !(vals[i] * xs[i] - rk >= -tk) | (rk == f64::INFINITY);
+        // ... and a NaN or -inf right-hand side (rk NaN or +inf), which the general path refuses.
+        flagged |= !(vals[i] * xs[i] - rk >= -tk) | !(rk < f64::INFINITY);
     }
     flagged
 }
@@ -632,19 +631,6 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
         tail += x * y;
     }
     (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
-}
-
-/// Whether every entry of `v` is finite: the answer of `v.iter().all(|x| x.is_finite())`
-/// without its compare and branch per entry. `x - x` is `+0` exactly for a finite `x` and NaN
-/// for NaN or an infinity, and a sum of `+0` stays `+0` while a NaN term makes it NaN.
-#[inline]
-#[allow(clippy::eq_op)] // `x - x` is the test itself, not a mistake
-pub(crate) fn all_finite(v: &[f64]) -> bool {
-    let mut acc = 0.0f64;
-    for &x in v {
-        acc += x - x;
-    }
-    acc == 0.0
 }
 
 /// `x = T theta + t0` for `m = 4` with `T` column-major in `t_cols` (the columns `n = x.len()`
@@ -1293,7 +1279,7 @@ impl DenseActiveSet {
     }
 
     fn x_finite(&self) -> bool {
-        all_finite(&self.x)
+        self.x.iter().all(|v| v.is_finite())
     }
 
     /// The inactive inequality with the most negative normalised slack beyond its tolerance
@@ -1413,7 +1399,7 @@ impl DenseActiveSet {
     /// solve's dual-feasible iterate if the budget stops here).
     fn finish_equality_start(&mut self, q: &[f64], ctr: &mut Counter) -> Result<(), Stop> {
         self.equality_multipliers(q);
-        if !(self.x_finite() & all_finite(&self.u[..self.me])) {
+        if !self.x_finite() || self.u[..self.me].iter().any(|v| !v.is_finite()) {
             return Err(Stop::Numerical);
         }
         for _ in 0..self.me {
@@ -1456,7 +1442,7 @@ impl DenseActiveSet {
     #[inline]
     fn x_from_theta(&mut self, theta: &[f64]) -> bool {
         let Some(st) = self.affine.as_ref() else { return false };
-        if theta.len() != st.m || !all_finite(theta) {
+        if theta.len() != st.m || !theta.iter().all(|v| v.is_finite()) {
             return false;
         }
         match theta {
@@ -1830,7 +1816,7 @@ impl DenseActiveSet {
             }
         }
         self.equality_multipliers(q);
-        if !(self.x_finite() & all_finite(&self.u[..me])) {
+        if !self.x_finite() || self.u[..me].iter().any(|v| !v.is_finite()) {
             return None;
         }
         let limit = self.settings.max_iter.unwrap_or(self.default_max_iter).min(budget.max_iter);
@@ -1858,7 +1844,7 @@ impl DenseActiveSet {
         if q.len() != n || b_ineq.len() != mi || b_eq.len() != self.me || z.len() != n {
             return fail(QpStatus::NumericalError);
         }
-        if !(all_finite(q) & all_finite(b_eq)) {
+        if q.iter().chain(b_eq).any(|v| !v.is_finite()) {
             return fail(QpStatus::NumericalError);
         }
         if let Some(theta) = theta {

@@ -10,7 +10,6 @@
 //! The machinery itself is internal to the crate; its one public item is [`GUARD_TOLERANCE`],
 //! the threshold above which a clamp of the final guard is counted (`guard_clamped`).
 
-use super::active_set::all_finite;
 use super::prediction::PredictionMatrices;
 use super::qp::{free_response, free_response_and_error};
 use super::warm_point::{admissible_interval, clamp_forward, shift};
@@ -455,7 +454,7 @@ impl MpcCore {
             } else {
                 StepPath::Hold
             };
-            if !all_finite(&self.du0) {
+            if self.du0.iter().any(|v| !v.is_finite()) {
                 self.hold_plan(u_prev, ur);
             }
         }
