@@ -48,7 +48,7 @@ fn main() {
     faulty.validate().expect("the fault profile");
     std::fs::create_dir_all(&out).unwrap();
 
-    println!("| Ts_wall | link | round trip p50 µs | p99 | p99.9 | max | deadline misses | datagrams lost (to controller / to plant) |");
+    println!("| Ts_wall | link | round trip p50 µs (answers in time) | p99 | p99.9 | max | deadline misses | datagrams lost (to controller / to plant) |");
     println!("|---|---|---:|---:|---:|---:|---:|---:|");
     for (label, profile) in
         [("direct", None), ("forwarder, no fault", Some(FaultProfile::none())), ("forwarder, fault profile", Some(faulty.clone()))]
