@@ -474,6 +474,9 @@ pub struct Sender<T: Wire> {
 }
 
 /// The transport's end of a [`Sender`].
+// The iceoryx2 port is the hot path: held inline (one per port, never in a collection), not
+// boxed behind a pointer for the smaller Zenoh variant's sake.
+#[allow(clippy::large_enum_variant)]
 enum TxPort<T: Wire> {
     Iceoryx2(IoxTx<T>),
     #[cfg(feature = "zenoh")]
@@ -586,6 +589,9 @@ pub struct Receiver<T: Wire> {
 }
 
 /// The transport's end of a [`Receiver`].
+// The iceoryx2 port is the hot path: held inline (one per port, never in a collection), not
+// boxed behind a pointer for the smaller Zenoh variant's sake.
+#[allow(clippy::large_enum_variant)]
 enum RxPort<T: Wire> {
     Iceoryx2(IoxRx<T>),
     #[cfg(feature = "zenoh")]
@@ -745,6 +751,8 @@ impl<T: Wire> Receiver<T> {
     /// Take the oldest buffered sample with the node that published it.
     #[inline]
     pub fn try_receive_from(&self) -> Result<Option<(T, Origin)>, TransportError> {
+        // one arm without the `zenoh` feature
+        #[cfg_attr(not(feature = "zenoh"), allow(clippy::infallible_destructuring_match))]
         let p = match &self.port {
             RxPort::Iceoryx2(p) => p,
             #[cfg(feature = "zenoh")]
@@ -777,6 +785,8 @@ impl<T: Wire> Receiver<T> {
     /// of them) in shared memory, however many notifications arrived.
     #[inline]
     fn drain_notifications(&self) -> Result<(), TransportError> {
+        // one arm without the `zenoh` feature
+        #[cfg_attr(not(feature = "zenoh"), allow(clippy::infallible_destructuring_match))]
         let p = match &self.port {
             RxPort::Iceoryx2(p) => p,
             #[cfg(feature = "zenoh")]
@@ -795,6 +805,8 @@ impl<T: Wire> Receiver<T> {
     /// something may have arrived or `deadline_ns` passed.
     #[inline]
     fn wait_once(&self, deadline_ns: u64) -> Result<(), TransportError> {
+        // one arm without the `zenoh` feature
+        #[cfg_attr(not(feature = "zenoh"), allow(clippy::infallible_destructuring_match))]
         let p = match &self.port {
             RxPort::Iceoryx2(p) => p,
             #[cfg(feature = "zenoh")]
@@ -1097,6 +1109,8 @@ impl PlantPorts {
     /// As [`PlantPorts::open`], over `transport`.
     pub fn open_with(loop_name: &LoopName, wait: WaitStrategy, transport: &TransportKind) -> Result<PlantPorts, TransportError> {
         let link = Link::open(transport, &plant_node_name(loop_name))?;
+        // one arm without the `zenoh` feature
+        #[cfg_attr(not(feature = "zenoh"), allow(clippy::infallible_destructuring_match))]
         let node = match link {
             Link::Iceoryx2(node) => node,
             #[cfg(feature = "zenoh")]
@@ -1147,6 +1161,8 @@ impl ControllerPorts {
         transport: &TransportKind,
     ) -> Result<ControllerPorts, TransportError> {
         let link = Link::open(transport, node_name)?;
+        // one arm without the `zenoh` feature
+        #[cfg_attr(not(feature = "zenoh"), allow(clippy::infallible_destructuring_match))]
         let node = match link {
             Link::Iceoryx2(node) => node,
             #[cfg(feature = "zenoh")]

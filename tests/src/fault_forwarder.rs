@@ -589,7 +589,7 @@ mod tests {
         // delay uniform in [300, 700] µs: mean 500 µs, extremes near the ends
         let mean = delay_sum / forwarded as f64;
         assert!((mean - 500e-6).abs() < 5e-6, "mean delay {mean}");
-        assert!(dmin >= 300e-6 - 1e-9 && dmin < 301e-6, "min delay {dmin}");
+        assert!((300e-6 - 1e-9..301e-6).contains(&dmin), "min delay {dmin}");
         assert!(dmax <= 700e-6 + 1e-9 && dmax > 699e-6, "max delay {dmax}");
     }
 

@@ -94,8 +94,8 @@ fn the_namespaces_are_joined_only_through_the_forwarder_and_a_cut_stops_the_traf
 
 #[test]
 fn a_panicking_test_leaves_no_namespace_behind() {
-    let names = std::panic::catch_unwind(|| {
-        let Some(pair) = pair_or_skip("netns_harness panic") else { return None::<()> };
+    let names = std::panic::catch_unwind(|| -> Option<()> {
+        let pair = pair_or_skip("netns_harness panic")?;
         let names = (pair.name(Side::Controller).to_string(), pair.name(Side::Plant).to_string());
         std::panic::panic_any(names)
     });

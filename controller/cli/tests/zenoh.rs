@@ -343,7 +343,7 @@ fn the_bridge_makes_a_local_plant_controllable_over_zenoh() {
         assert_eq!(b[dir_][what], 0, "{dir_}.{what}: {b}");
     }
     // every forward timed (hellos and their repeats too)
-    assert!(b["up"]["forward_ns"]["count"].as_u64().unwrap() >= n + 1, "{b}");
+    assert!(b["up"]["forward_ns"]["count"].as_u64().unwrap() > n, "{b}"); // n measurements and the end of run
     assert!(b["up"]["from_plant_ns"]["p50"].as_u64().unwrap() >= b["up"]["forward_ns"]["p50"].as_u64().unwrap(), "{b}");
     let p = json(&dir.join("plant.json"));
     assert_eq!(p["completed"], true, "{p}");
