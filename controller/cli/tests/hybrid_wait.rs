@@ -80,7 +80,13 @@ fn a_hybrid_realtime_run_completes_within_the_limits_with_every_sample_accounted
     assert!(polled + fallbacks >= handled, "{polled} + {fallbacks} waits for {handled} samples");
     let m = json(&dir.join("metrics.json"));
     assert!(m["audit"]["u_violation_max"].as_f64().unwrap() <= 1e-9);
-    assert!(m["audit"]["du_violation_max"].as_f64().unwrap() <= 1e-9);
+    // The audit's rate is between the controller's consecutive outputs; each step's rate rows are
+    // relative to the input the plant really applied (docs/method.md §5). After a missed answer
+    // (the plant held) the two differ, and the applied input's rate is what the plant's clamp
+    // count above (magnitude and rate, against what it applied) already checks.
+    if missed == 0 {
+        assert!(m["audit"]["du_violation_max"].as_f64().unwrap() <= 1e-9, "{}", m["audit"]);
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
