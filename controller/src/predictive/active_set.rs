@@ -654,15 +654,15 @@ fn two_product(a: f64, b: f64) -> (f64, f64) {
 }
 
 /// A sum of products in twice the working precision (Ogita, Rump & Oishi's `Dot2`), for the
-/// maps built at start-up.
+/// maps and forms built at start-up (also `qp::TrackingForm`).
 #[derive(Debug, Clone, Copy, Default)]
-struct Dot2 {
+pub(crate) struct Dot2 {
     sum: f64,
     err: f64,
 }
 
 impl Dot2 {
-    fn add_product(&mut self, a: f64, b: f64) {
+    pub(crate) fn add_product(&mut self, a: f64, b: f64) {
         let (p, pe) = two_product(a, b);
         // Knuth's TwoSum of sum and p.
         let s = self.sum + p;
@@ -672,7 +672,7 @@ impl Dot2 {
         self.err += pe + se;
     }
 
-    fn value(self) -> f64 {
+    pub(crate) fn value(self) -> f64 {
         self.sum + self.err
     }
 }

@@ -23,6 +23,7 @@
 //! The comparison OF-MPC (docs/method.md §6) uses the same rows "without compensation": `ur = 0` and
 //! `u0_{k-1} = u_{k-1}`.
 
+use super::active_set::Dot2;
 use super::backend::{ParametricVectors, QpStructure};
 use super::prediction::PredictionMatrices;
 use nalgebra::{DMatrix, DVector};
@@ -129,7 +130,7 @@ impl TrackingForm {
         if p_mat.ncols() != 2 || (0..p_mat.nrows()).any(|i| p_mat[(i, 0)] != 1.0) {
             return None;
         }
-        let mut acc = [Dot2Sum::default(); 6];
+        let mut acc = [Dot2::default(); 6];
         for i in 0..p_mat.nrows() {
             let b = [1.0, -p_mat[(i, 1)], -v[i]];
             for (k, (a, c)) in [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)].into_iter().enumerate() {
@@ -146,30 +147,6 @@ impl TrackingForm {
         let (w0, w1, w2) = (r - x[0], x[1], u_in);
         let g = &self.g;
         ((g[0] * w0 * w0 + g[1] * w1 * w1) + g[2] * w2 * w2) + ((g[3] * w0 * w1 + g[4] * w0 * w2) + g[5] * w1 * w2)
-    }
-}
-
-/// A sum of products in twice the working precision (Ogita, Rump & Oishi), for the forms built
-/// at start-up.
-#[derive(Debug, Clone, Copy, Default)]
-struct Dot2Sum {
-    sum: f64,
-    err: f64,
-}
-
-impl Dot2Sum {
-    fn add_product(&mut self, a: f64, b: f64) {
-        let p = a * b;
-        let pe = a.mul_add(b, -p);
-        let s = self.sum + p;
-        let bb = s - self.sum;
-        let se = (self.sum - (s - bb)) + (p - bb);
-        self.sum = s;
-        self.err += pe + se;
-    }
-
-    fn value(self) -> f64 {
-        self.sum + self.err
     }
 }
 
