@@ -280,6 +280,51 @@ struct RowGroups {
     prefix_runs: Vec<Run>,
     /// Row values of the runs, `run_vals[off..off + len]`.
     run_vals: Vec<f64>,
+    /// The runs regrouped for the start-point test ([`DenseActiveSet::solve_at_start_point`]):
+    /// two runs on the same entries of the same source (the upper and lower rows of a rate or
+    /// magnitude limit) are tested in one pass over that source, the rest alone.
+    start_pairs: Vec<(RunSource, Run, Run)>,
+    start_singles: Vec<(RunSource, Run)>,
+}
+
+/// What the rows of a [`Run`] read: `x` (unit rows) or its prefix sums (prefix rows).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum RunSource {
+    X,
+    Prefix,
+}
+
+/// Runs tested in pairs and alone, [`RowGroups::start_pairs`] and [`RowGroups::start_singles`].
+type PairedRuns = (Vec<(RunSource, Run, Run)>, Vec<(RunSource, Run)>);
+
+/// Pair the runs that read the same entries of the same source (over their common length; what
+/// is left of a run beyond it stays a single), for [`RowGroups::start_pairs`].
+fn pair_runs(runs: &[(RunSource, Run)]) -> PairedRuns {
+    let mut paired = vec![false; runs.len()];
+    let (mut pairs, mut singles) = (Vec::new(), Vec::new());
+    let tail = |r: Run, len: usize| Run { k0: r.k0 + len, j0: r.j0 + len, len: r.len - len, off: r.off + len };
+    for a in 0..runs.len() {
+        if paired[a] {
+            continue;
+        }
+        let (src, ra) = runs[a];
+        let partner = (a + 1..runs.len()).find(|&b| !paired[b] && runs[b].0 == src && runs[b].1.j0 == ra.j0);
+        match partner {
+            Some(b) => {
+                paired[b] = true;
+                let rb = runs[b].1;
+                let len = ra.len.min(rb.len);
+                pairs.push((src, Run { len, ..ra }, Run { len, ..rb }));
+                for r in [ra, rb] {
+                    if r.len > len {
+                        singles.push((src, tail(r, len)));
+                    }
+                }
+            }
+            None => singles.push((src, ra)),
+        }
+    }
+    (pairs, singles)
 }
 
 /// Rows `k0 .. k0 + len` reading `x` (unit rows) or the prefix sums (prefix rows) at
@@ -305,20 +350,36 @@ fn runs(entries: &[(usize, usize, f64)], vals: &mut Vec<f64>) -> Vec<Run> {
     out
 }
 
-/// Whether a row of one [`Run`] is violated (or NaN, or its right-hand side NaN or `-inf`) at the start of a solve, from the
-/// caller's right-hand sides: `!(val x_j - rhs_k >= -tol_k)` with `rhs_k = -b_k / |a_k|` and
-/// `tol_k = feas_tol (1 + |rhs_k|)` formed as the normalisation pass of a solve forms them.
+/// Whether a row of one [`Run`] may be violated (or is NaN, or its right-hand side NaN or `-inf`)
+/// at the start point, from the caller's right-hand sides: `!(val x_j - rhs_k >= 0)` with
+/// `rhs_k = -b_k / |a_k|`. The left side is the first scan's `val x_j - rhs_k` bit for bit (with
+/// `rhs_k` formed as the normalisation pass forms it, `x - (-c) = x + c` exactly), tested against
+/// 0 instead of `-tol_k <= 0`: a row that passes here passes the scan, and a row inside its
+/// tolerance only sends the solve to the general path (the same answer). A NaN or `-inf`
+/// right-hand side makes the left side NaN or `-inf`, which fails.
 #[inline]
 #[allow(clippy::needless_range_loop)] // one index over equal-length slices is what vectorises
-fn run_flagged(vals: &[f64], xs: &[f64], b: &[f64], inv: &[f64], feas_tol: f64) -> bool {
+fn run_flagged(vals: &[f64], xs: &[f64], b: &[f64], inv: &[f64]) -> bool {
     let n = vals.len();
     let (xs, b, inv) = (&xs[..n], &b[..n], &inv[..n]);
     let mut flagged = false;
     for i in 0..n {
-        let rk = -b[i] * inv[i];
-        let tk = feas_tol * (1.0 + rk.abs());
-        // ... and a NaN or -inf right-hand side (rk NaN or +inf), which the general path refuses.
-        flagged |= !(vals[i] * xs[i] - rk >= -tk) | !(rk < f64::INFINITY);
+        flagged |= !(vals[i] * xs[i] + b[i] * inv[i] >= 0.0);
+    }
+    flagged
+}
+
+/// [`run_flagged`] of two runs on the same source entries `xs` (the upper and lower rows of one
+/// limit), in one pass.
+#[inline]
+#[allow(clippy::needless_range_loop, clippy::too_many_arguments)] // as run_flagged
+fn pair_flagged(va: &[f64], vb: &[f64], xs: &[f64], ba: &[f64], bb: &[f64], ia: &[f64], ib: &[f64]) -> bool {
+    let n = xs.len();
+    let (va, vb, ba, bb, ia, ib) = (&va[..n], &vb[..n], &ba[..n], &bb[..n], &ia[..n], &ib[..n]);
+    let mut flagged = false;
+    for i in 0..n {
+        let x = xs[i];
+        flagged |= !(va[i] * x + ba[i] * ia[i] >= 0.0) | !(vb[i] * x + bb[i] * ib[i] >= 0.0);
     }
     flagged
 }
@@ -338,6 +399,9 @@ impl RowGroups {
         g.unit_runs = runs(&g.unit, &mut vals);
         g.prefix_runs = runs(&g.prefix, &mut vals);
         g.run_vals = vals;
+        let all: Vec<(RunSource, Run)> =
+            (g.unit_runs.iter().map(|&r| (RunSource::X, r))).chain(g.prefix_runs.iter().map(|&r| (RunSource::Prefix, r))).collect();
+        (g.start_pairs, g.start_singles) = pair_runs(&all);
         g
     }
 
@@ -1725,9 +1789,10 @@ impl QpBackend for DenseActiveSet {
 impl DenseActiveSet {
     /// The common case of a solve from `theta`, decided without the general iteration: the
     /// start point from `theta` (the equality-constrained optimum, [`AffineStart`]) satisfies
-    /// every inequality row, so it is the optimum. The test of each structured row is the first
-    /// scan's (`!(n_k'x - rhs_k >= -tol_k)` with `rhs_k`, `tol_k` formed as the normalisation
-    /// pass forms them), the dense rows are cleared by the screen's bounds alone
+    /// every inequality row, so it is the optimum. Each structured row is tested on the first
+    /// scan's left side `n_k'x - rhs_k` (with `rhs_k` formed as the normalisation pass forms it)
+    /// against 0, stricter than the scan's `-tol_k` ([`run_flagged`]; the two rows of a limit in
+    /// one pass, [`pair_flagged`]), the dense rows are cleared by the screen's bounds alone
     /// ([`SlackScreen::clears`]); start point, multipliers, iterations and objective are the
     /// general path's, so the answer is the general path's bit for bit. The right-hand sides of
     /// the inequalities are not stored and the scan's reference is not moved (it stays the
@@ -1781,17 +1846,31 @@ impl DenseActiveSet {
             }
         }
         let ft = self.settings.feas_tol;
+        let source = |s: RunSource| match s {
+            RunSource::X => &self.x[..],
+            RunSource::Prefix => &self.prefix[..],
+        };
+        let (vals, inv) = (&g.run_vals[..], &self.inv_norm[..]);
         let mut flagged = false;
-        for (runs, src) in [(&g.unit_runs, &self.x[..]), (&g.prefix_runs, &self.prefix[..])] {
-            for r in runs {
-                flagged |= run_flagged(
-                    &g.run_vals[r.off..r.off + r.len],
-                    &src[r.j0..r.j0 + r.len],
-                    &b_ineq[r.k0..r.k0 + r.len],
-                    &self.inv_norm[r.k0..r.k0 + r.len],
-                    ft,
-                );
-            }
+        for &(src, a, b) in &g.start_pairs {
+            let len = a.len;
+            flagged |= pair_flagged(
+                &vals[a.off..a.off + len],
+                &vals[b.off..b.off + len],
+                &source(src)[a.j0..a.j0 + len],
+                &b_ineq[a.k0..a.k0 + len],
+                &b_ineq[b.k0..b.k0 + len],
+                &inv[a.k0..a.k0 + len],
+                &inv[b.k0..b.k0 + len],
+            );
+        }
+        for &(src, r) in &g.start_singles {
+            flagged |= run_flagged(
+                &vals[r.off..r.off + r.len],
+                &source(src)[r.j0..r.j0 + r.len],
+                &b_ineq[r.k0..r.k0 + r.len],
+                &inv[r.k0..r.k0 + r.len],
+            );
         }
         if flagged {
             return None;
@@ -1930,5 +2009,62 @@ impl DenseActiveSet {
                 QpReport { status: stop.status(), iterations, objective: f64::NAN }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every row of every run, as `(source, row, column, value offset)`.
+    fn rows_of(runs: impl Iterator<Item = (RunSource, Run)>) -> Vec<(RunSource, usize, usize, usize)> {
+        let mut out: Vec<_> = runs.flat_map(|(s, r)| (0..r.len).map(move |i| (s, r.k0 + i, r.j0 + i, r.off + i))).collect();
+        out.sort_by_key(|&(s, k, j, o)| (k, j, o, s == RunSource::Prefix));
+        out
+    }
+
+    #[test]
+    fn paired_runs_cover_every_row_once_and_pair_only_equal_entries() {
+        // The layout of MADRPC's rows with c = 4: magnitude upper/lower on the prefix sums, rate
+        // upper/lower on x, the `xi1 >= 0` row (column 4) merged into the last rate run; plus a
+        // prefix run with no partner and a unit run starting elsewhere.
+        let run = |k0, j0, len, off| Run { k0, j0, len, off };
+        let all = vec![
+            (RunSource::X, run(8, 0, 4, 0)),
+            (RunSource::X, run(12, 0, 5, 4)),
+            (RunSource::X, run(20, 2, 3, 9)),
+            (RunSource::Prefix, run(0, 0, 4, 12)),
+            (RunSource::Prefix, run(4, 0, 4, 16)),
+            (RunSource::Prefix, run(17, 1, 2, 20)),
+        ];
+        let (pairs, singles) = pair_runs(&all);
+        for &(_, a, b) in &pairs {
+            assert_eq!((a.j0, a.len), (b.j0, b.len), "a pair reads the same entries");
+        }
+        assert_eq!(pairs.len(), 2);
+        let paired = pairs.iter().flat_map(|&(s, a, b)| [(s, a), (s, b)]);
+        assert_eq!(rows_of(paired.chain(singles.iter().copied())), rows_of(all.into_iter()));
+        // The merged `xi1` row is left alone, as the run that had no partner.
+        assert!(singles.contains(&(RunSource::X, run(16, 4, 1, 8))));
+        assert!(singles.contains(&(RunSource::Prefix, run(17, 1, 2, 20))));
+    }
+
+    #[test]
+    fn the_start_test_is_stricter_than_the_scan() {
+        // One row `x >= 1` (b = -1, normalised value 1): inside the scan's tolerance below the
+        // bound it passes the scan but not the start test; at the bound and above it passes both;
+        // NaN and -inf right-hand sides fail.
+        let (vals, inv) = ([1.0], [1.0]);
+        let tol = 1e-9 * (1.0 + 1.0);
+        let scan_passes = |x: f64| 1.0 * x - 1.0 >= -tol;
+        for (x, start) in [(1.0 - tol / 2.0, false), (1.0, true), (2.0, true)] {
+            assert!(scan_passes(x));
+            assert_eq!(!run_flagged(&vals, &[x], &[-1.0], &inv), start, "x = {x}");
+        }
+        assert!(run_flagged(&vals, &[1.0], &[f64::NAN], &inv));
+        assert!(run_flagged(&vals, &[1.0], &[f64::NEG_INFINITY], &inv));
+        assert!(!run_flagged(&vals, &[1.0], &[f64::INFINITY], &inv));
+        let pair = |x: f64| pair_flagged(&vals, &[-1.0], &[x], &[-1.0], &[3.0], &inv, &inv);
+        assert!(!pair(2.0) && pair(0.5) && pair(3.5), "1 <= x <= 3");
     }
 }
