@@ -364,9 +364,15 @@ fn run_flagged(vals: &[f64], xs: &[f64], b: &[f64], inv: &[f64]) -> bool {
     let (xs, b, inv) = (&xs[..n], &b[..n], &inv[..n]);
     let mut flagged = false;
     for i in 0..n {
-        flagged |= !(vals[i] * xs[i] + b[i] * inv[i] >= 0.0);
+        flagged |= start_row_flagged(vals[i], xs[i], b[i], inv[i]);
     }
     flagged
+}
+
+/// The test of one row of [`run_flagged`]: `!(val x + b inv >= 0)`.
+#[inline(always)]
+fn start_row_flagged(val: f64, x: f64, b: f64, inv: f64) -> bool {
+    !(val * x + b * inv >= 0.0)
 }
 
 /// [`run_flagged`] of two runs on the same source entries `xs` (the upper and lower rows of one
@@ -379,7 +385,7 @@ fn pair_flagged(va: &[f64], vb: &[f64], xs: &[f64], ba: &[f64], bb: &[f64], ia: 
     let mut flagged = false;
     for i in 0..n {
         let x = xs[i];
-        flagged |= !(va[i] * x + ba[i] * ia[i] >= 0.0) | !(vb[i] * x + bb[i] * ib[i] >= 0.0);
+        flagged |= start_row_flagged(va[i], x, ba[i], ia[i]) | start_row_flagged(vb[i], x, bb[i], ib[i]);
     }
     flagged
 }
